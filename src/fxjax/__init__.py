@@ -1,0 +1,41 @@
+"""fxjax: first-excursion probabilities of stochastic linear systems in JAX.
+
+Implements Greytak & Hover (2011), "A Single Differential Equation for First-Excursion Time
+in a Class of Linear Systems": the covariance Riccati equation and the survival ODE of its
+Eq. (1) as one jit-compiled, differentiable, batchable diffrax solve.
+"""
+
+import importlib.metadata
+
+from . import examples as examples
+from ._corridor import Corridor as Corridor, WallState as WallState
+from ._cost import risk_cost as risk_cost
+from ._first_excursion import first_excursion as first_excursion
+from ._hazard import (
+    AbstractHazard as AbstractHazard,
+    AbstractWallFluxHazard as AbstractWallFluxHazard,
+    HazardInputs as HazardInputs,
+    PaperHazard as PaperHazard,
+    RiceHazard as RiceHazard,
+    available_methods as available_methods,
+    register_hazard as register_hazard,
+)
+from ._solution import FirstExcursionSolution as FirstExcursionSolution
+from ._system import (
+    AbstractTimeFunction as AbstractTimeFunction,
+    Constant as Constant,
+    FunctionOfTime as FunctionOfTime,
+    LinearSystem as LinearSystem,
+)
+from ._walls import (
+    AbstractWall as AbstractWall,
+    ConstantWall as ConstantWall,
+    FunctionWall as FunctionWall,
+    InterpolatedWall as InterpolatedWall,
+    SinusoidWall as SinusoidWall,
+)
+
+try:
+    __version__ = importlib.metadata.version("fxjax")
+except importlib.metadata.PackageNotFoundError:  # pragma: no cover
+    __version__ = "0.0.0"

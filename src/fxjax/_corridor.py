@@ -1,0 +1,113 @@
+"""The corridor `d_L(t) < y < d_U(t)`, switched on at `t_on`, walls removed at `t_off`
+(paper, Remark 1)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._walls import AbstractWall, ConstantWall, _float_array, as_wall
+
+
+class WallState(eqx.Module):
+    """The walls at one time: positions `d_L, d_U` (`∓inf` where there is no wall, or the
+    wall has been removed) and velocities `ḋ_L, ḋ_U` (0 for a missing wall)."""
+
+    lower: Float[Array, ""]
+    upper: Float[Array, ""]
+    lower_velocity: Float[Array, ""]
+    upper_velocity: Float[Array, ""]
+
+
+def _optional_time(x, name):
+    if x is None:
+        return None
+    x = _float_array(x)
+    if x.ndim != 0:
+        raise ValueError(f"`{name}` must be a scalar time, got shape {x.shape}")
+    return x
+
+
+class Corridor(eqx.Module):
+    """Walls `d_L(t) < y < d_U(t)` (paper, Section 2.1 and Remark 1).
+
+    **Arguments:**
+
+    - `lower`, `upper`: each a float (`-inf` / `+inf` for no wall on that side), an
+      `AbstractWall` (e.g. `SinusoidWall`, `InterpolatedWall`) or a callable `t -> scalar`.
+      Wall velocities come from autodiff.
+    - `t_on`: the time the corridor is switched on (`P_a(t_on) = n(t_on)`); `None` means the
+      start of the solve.
+    - `t_off`: the time both walls are removed (`P_hit` is frozen afterwards); `None`: never.
+    - `t_off_lower`, `t_off_upper`: remove one wall on its own (its terms `C1, C3` or `C2, C4`
+      are zero afterwards and the corridor is one-sided). Override `t_off` for that wall.
+
+    A wall exists on `[t_on, t_off)`: switch-on is right-continuous, and at exactly `t_off`
+    the wall is gone.
+    """
+
+    lower: AbstractWall
+    upper: AbstractWall
+    t_on: Float[Array, ""] | None
+    t_off_lower: Float[Array, ""] | None
+    t_off_upper: Float[Array, ""] | None
+
+    def __init__(self, lower, upper, *, t_on=None, t_off=None, t_off_lower=None,
+                 t_off_upper=None):
+        self.lower = as_wall(lower, name="lower")
+        self.upper = as_wall(upper, name="upper")
+        self.t_on = _optional_time(t_on, "t_on")
+        t_off = _optional_time(t_off, "t_off")
+        self.t_off_lower = _optional_time(t_off_lower, "t_off_lower")
+        self.t_off_upper = _optional_time(t_off_upper, "t_off_upper")
+        if self.t_off_lower is None:
+            self.t_off_lower = t_off
+        if self.t_off_upper is None:
+            self.t_off_upper = t_off
+
+    def __check_init__(self):
+        for name, wall in (("lower", self.lower), ("upper", self.upper)):
+            if isinstance(wall, ConstantWall) and not isinstance(wall.value, jax.core.Tracer):
+                if np.isnan(np.asarray(wall.value)):
+                    raise ValueError(f"the {name} wall is NaN")
+        lo, up = self.lower, self.upper
+        if (isinstance(lo, ConstantWall) and isinstance(up, ConstantWall)
+                and not isinstance(lo.value, jax.core.Tracer)
+                and not isinstance(up.value, jax.core.Tracer)):
+            if np.any(np.asarray(lo.value) >= np.asarray(up.value)):
+                raise ValueError(f"the corridor needs d_L < d_U, got d_L = {lo.value}, "
+                                 f"d_U = {up.value}")
+            if np.isneginf(np.asarray(up.value)) or np.isposinf(np.asarray(lo.value)):
+                raise ValueError("the upper wall cannot be -inf nor the lower wall +inf")
+        for name in ("t_on", "t_off_lower", "t_off_upper"):
+            x = getattr(self, name)
+            if x is not None and not isinstance(x, jax.core.Tracer):
+                if not np.isfinite(np.asarray(x)):
+                    raise ValueError(f"`{name}` must be finite (use None for 'never'/'start')")
+        if self.t_on is not None and not isinstance(self.t_on, jax.core.Tracer):
+            for name in ("t_off_lower", "t_off_upper"):
+                x = getattr(self, name)
+                if x is not None and not isinstance(x, jax.core.Tracer):
+                    if np.asarray(x) < np.asarray(self.t_on):
+                        raise ValueError(f"`{name}` = {x} is before `t_on` = {self.t_on}")
+
+    def walls_at(self, t) -> WallState:
+        """The walls at time `t`, with removed walls replaced by `∓inf` (after `t_off`)."""
+        d_l, v_l = self.lower.value_and_velocity(t)
+        d_u, v_u = self.upper.value_and_velocity(t)
+        if self.t_off_lower is not None:
+            gone = t >= self.t_off_lower
+            d_l = jnp.where(gone, -jnp.inf, d_l)
+            v_l = jnp.where(gone, 0.0, v_l)
+        if self.t_off_upper is not None:
+            gone = t >= self.t_off_upper
+            d_u = jnp.where(gone, jnp.inf, d_u)
+            v_u = jnp.where(gone, 0.0, v_u)
+        return WallState(d_l, d_u, v_l, v_u)
+
+    def jump_times(self) -> list[Array]:
+        """The times where the hazard is discontinuous (switch-on, removals)."""
+        return [x for x in (self.t_on, self.t_off_lower, self.t_off_upper) if x is not None]

@@ -1,0 +1,93 @@
+"""Gaussian helpers in a stable, gradient-safe form (paper, Eq. 2-5).
+
+Every division, `log` and `sqrt` of a quantity that can vanish (the start from zero
+covariance: `Σ_y = 0`, `Σ_c = 0`) uses the double-where pattern: the unsafe input is
+replaced *before* the operation, so values and gradients stay finite.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import log_ndtr, ndtr
+
+
+def variance_floor(dtype) -> float:
+    """Below this a variance is treated as zero (≈1e-154 in float64, 1e-19 in float32)."""
+    return float(np.finfo(dtype).tiny) ** 0.5
+
+
+def max_exponent(dtype) -> float:
+    """`x²/var` beyond which `exp(-x²/2var)` underflows (≈1400 in float64, 170 in float32)."""
+    return -2.0 * float(np.log(np.finfo(dtype).tiny)) * 0.98
+
+
+def log1mexp(x):
+    """`log(1 - exp(x))` for `x ≤ 0`, accurate at both ends (Mächler 2012)."""
+    x = jnp.minimum(x, 0.0)
+    near = x > -0.6931471805599453
+    x_near = jnp.where(near, x, -1.0)
+    x_far = jnp.where(near, -1.0, x)
+    x_near = jnp.minimum(x_near, -jnp.finfo(jnp.result_type(x)).tiny)
+    return jnp.where(near, jnp.log(-jnp.expm1(x_near)), jnp.log1p(-jnp.exp(x_far)))
+
+
+def log_normal_pdf(x, var):
+    """`log N(x : 0, var)` (Eq. 2); `var` must be positive."""
+    return -0.5 * (x * x / var + jnp.log(2 * jnp.pi * var))
+
+
+def log_prob_inside(lower, upper, var):
+    """`log n`, `n = P(d_L < y < d_U)` for `y ~ N(0, var)` (Eq. 5), accurate when `n` is
+    close to 1 (far walls: `log n ≈ -tails`) and when it is tiny (narrow corridors).
+
+    `lower` may be `-inf` and `upper` `+inf`. For `var = 0`, `n` is 1 when `0` is inside
+    the corridor and 0 otherwise. The result is clamped below at `log(tiny)`.
+    """
+    dtype = jnp.result_type(lower, upper, var)
+    floor = variance_floor(dtype)
+    tiny_log = float(np.log(np.finfo(dtype).tiny))
+    degenerate = var <= floor
+    s = jnp.sqrt(jnp.where(degenerate, 1.0, var))
+    # A missing wall (±inf) sits at ∓10⁴σ: its tail is far below anything representable, and
+    # finite, so no inf - inf or 0 · inf reaches a gradient.
+    lower_finite = jnp.isfinite(lower)
+    upper_finite = jnp.isfinite(upper)
+    a = jnp.where(lower_finite, jnp.where(lower_finite, lower, 0.0) / s, -1e4)
+    b = jnp.where(upper_finite, jnp.where(upper_finite, upper, 0.0) / s, 1e4)
+    # Three regimes: corridor straddles 0, lies above 0, lies below 0.
+    straddle = (a <= 0) & (b >= 0)
+    above = a > 0
+    # straddle: n = 1 - Phi(a) - Phi(-b).
+    tails = ndtr(jnp.where(straddle, a, -1.0)) + ndtr(-jnp.where(straddle, b, 1.0))
+    log_straddle = jnp.log1p(-jnp.minimum(tails, 1.0 - jnp.finfo(dtype).eps))
+    # above: n = Phi(-a) - Phi(-b); below: n = Phi(b) - Phi(a).
+    hi = jnp.where(above, -jnp.where(straddle, 1.0, a), jnp.where(straddle, -1.0, b))
+    lo = jnp.where(above, -jnp.where(straddle, 2.0, b), jnp.where(straddle, -2.0, a))
+    log_hi = log_ndtr(hi)
+    log_lo = log_ndtr(lo)
+    log_side = log_hi + log1mexp(jnp.minimum(log_lo - log_hi, 0.0))
+    log_n = jnp.where(straddle, log_straddle, log_side)
+    log_n_degenerate = jnp.where((lower < 0) & (upper > 0), 0.0, tiny_log)
+    log_n = jnp.where(degenerate, log_n_degenerate, log_n)
+    return jnp.maximum(log_n, tiny_log)
+
+
+def expected_positive_part(mean, var):
+    """`E[u⁺]` for `u ~ N(mean, var)`: `var N(mean : 0, var) + mean E_1(mean : 0, var)`,
+    which is `max(mean, 0)` at `var = 0`."""
+    dtype = jnp.result_type(mean, var)
+    degenerate = var <= variance_floor(dtype)
+    var_safe = jnp.where(degenerate, 1.0, var)
+    s = jnp.sqrt(var_safe)
+    z = mean / s
+    smooth = s * jnp.exp(-0.5 * z * z) / jnp.sqrt(2 * jnp.pi) + mean * ndtr(z)
+    return jnp.where(degenerate, jnp.maximum(mean, 0.0), smooth)
+
+
+def normal_cdf(mean, var):
+    """`E_1(mean : 0, var) = P(u < mean)` for `u ~ N(0, var)`, a step at `var = 0`."""
+    dtype = jnp.result_type(mean, var)
+    degenerate = var <= variance_floor(dtype)
+    s = jnp.sqrt(jnp.where(degenerate, 1.0, var))
+    return jnp.where(degenerate, (mean > 0).astype(dtype), ndtr(mean / s))

@@ -1,0 +1,190 @@
+"""Hazards `C(t)` of `P_a' = -C P_a` (paper, Eq. 1), as pluggable `eqx.Module`s.
+
+A hazard is a pure function of the output moments at `t` (from `Σ(t)`, `A(t)`, `C`) and the
+walls at `t`. The joint solve (`first_excursion`) and the shared-covariance batched solve
+both call `hazard_rate`, so adding a hazard never touches them.
+
+Under the truncated-Gaussian assumption (paper, Remark 2) the surviving density is
+`N(y : 0, Σ_y) / n` on `d_L < y < d_U`, and given `y` the output velocity is
+`ẏ | y ~ N(y Σ_ρ / Σ_y, Σ_c)` (paper, Eq. 14, Table 2; `ẏ = C A x` because `C G = 0`).
+At the lower wall the conditional mean is `h_L` (Eq. 8), at the upper wall `h_U` (Eq. 9).
+With `u` the speed of the particle *out through* a wall relative to the wall:
+
+- lower wall: `u = ḋ_L - ẏ ~ N(μ₀ + w, Σ_c)` with `μ₀ = -h_L`, `w = ḋ_L`;
+- upper wall: `u = ẏ - ḋ_U ~ N(μ₀ + w, Σ_c)` with `μ₀ = h_U`, `w = -ḋ_U`;
+
+and the hazard is `Σ_walls N(d : 0, Σ_y) / n · flux(μ₀, w, Σ_c)`.
+
+- `"paper"` (`PaperHazard`): `flux = E[(u₀)⁺] + w P(u₀ > 0)` with `u₀ ~ N(μ₀, Σ_c)`: Eq. (1)
+  exactly (`C3`, `C4` are the first part, `C1`, `C2` the second: first order in `w`).
+- `"rice"` (`RiceHazard`): `flux = E[(u₀ + w)⁺]`, the exact Rice flux through a moving wall;
+  equal to `"paper"` for fixed walls, never negative.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._corridor import Corridor, WallState
+from ._gaussian import (
+    expected_positive_part,
+    log_normal_pdf,
+    log_prob_inside,
+    max_exponent,
+    normal_cdf,
+    variance_floor,
+)
+from ._system import LinearSystem, output_moments
+
+
+class HazardInputs(eqx.Module):
+    """What a hazard may use at time `t`: the state covariance and plant at `t`, and the
+    output moments of Table 2 (`Σ_y`, `Σ_ρ`, `Σ_ẏ`, and `Σ_c` of Eq. 7, clamped at 0)."""
+
+    t: Float[Array, ""]
+    cov: Float[Array, "q q"]
+    A: Float[Array, "q q"]
+    C: Float[Array, " q"]
+    cov_y: Float[Array, ""]
+    cov_rho: Float[Array, ""]
+    cov_ydot: Float[Array, ""]
+    cov_c: Float[Array, ""]
+    degenerate: Array  # bool: Σ_y ≈ 0 (e.g. the start from zero covariance)
+
+    @classmethod
+    def from_covariance(cls, t, cov, A, C) -> HazardInputs:
+        cov_y, cov_rho, cov_ydot = output_moments(A, C, cov)
+        degenerate = cov_y <= variance_floor(cov_y.dtype)
+        cov_y_safe = jnp.where(degenerate, 1.0, cov_y)
+        cov_c = jnp.maximum(cov_ydot - cov_rho**2 / cov_y_safe, 0.0)  # Eq. (7)
+        cov_c = jnp.where(degenerate, 0.0, cov_c)
+        return cls(t, cov, A, C, cov_y, cov_rho, cov_ydot, cov_c, degenerate)
+
+
+class AbstractHazard(eqx.Module):
+    """The hazard `C(t) ≥ 0` of `P_a' = -C P_a`. Subclasses implement `__call__`.
+
+    `prepare(system)` is called once per solve, before integration, and may return a copy
+    holding plant-dependent constants (e.g. a spectral bandwidth for clumping corrections).
+    """
+
+    def prepare(self, system: LinearSystem) -> AbstractHazard:
+        return self
+
+    @abc.abstractmethod
+    def __call__(self, inputs: HazardInputs, walls: WallState) -> Float[Array, ""]:
+        """The hazard at one time, for walls `walls` (`∓inf` where there is none)."""
+
+
+class AbstractWallFluxHazard(AbstractHazard):
+    """A hazard of the form `Σ_walls N(d : 0, Σ_y) / n · flux(μ₀, w, Σ_c)` (see module
+    docstring). Subclasses implement `flux`; missing walls and the singular start
+    (`Σ_y = 0`, where the hazard's limit is 0) are handled here, gradient-safely."""
+
+    @abc.abstractmethod
+    def flux(self, mu0, w, cov_c):
+        """Mean outward flux per unit density at the wall."""
+
+    def wall_terms(self, inputs: HazardInputs, walls: WallState):
+        """`(lower, upper)`: the lower wall's `C1 + C3` and the upper wall's `C2 + C4`."""
+        dtype = inputs.cov_y.dtype
+        cov_y_safe = jnp.where(inputs.degenerate, 1.0, inputs.cov_y)
+        log_n = log_prob_inside(walls.lower, walls.upper, inputs.cov_y)  # Eq. (5)
+        limit = max_exponent(dtype)
+
+        def one_wall(d, velocity, sign):
+            # sign = -1 for the lower wall, +1 for the upper wall.
+            present = jnp.isfinite(d) & ~inputs.degenerate
+            d_safe = jnp.where(present, d, 0.0)
+            present = present & (d_safe * d_safe < limit * cov_y_safe)
+            d_safe = jnp.where(present, d_safe, 0.0)
+            h = d_safe * inputs.cov_rho / cov_y_safe  # Eq. (8), (9)
+            mu0 = sign * h
+            w = -sign * velocity
+            log_density = log_normal_pdf(d_safe, cov_y_safe) - log_n
+            term = jnp.exp(log_density) * self.flux(mu0, w, inputs.cov_c)
+            return jnp.where(present, term, 0.0)
+
+        lower = one_wall(walls.lower, walls.lower_velocity, -1.0)
+        upper = one_wall(walls.upper, walls.upper_velocity, 1.0)
+        return lower, upper
+
+    def __call__(self, inputs, walls):
+        lower, upper = self.wall_terms(inputs, walls)
+        return lower + upper
+
+
+class PaperHazard(AbstractWallFluxHazard):
+    """Eq. (1) as published: `C = C1 + C2 + C3 + C4`. First order in the wall velocity, so
+    for a wall receding faster than the diffusion `C1 + C3` (or `C2 + C4`) can turn
+    negative; use `RiceHazard` if that matters."""
+
+    def flux(self, mu0, w, cov_c):
+        # C3/C4: Σ_c N(h : 0, Σ_c) ∓ h E(h : 0, Σ_c) = E[u₀⁺]; C1/C2: ḋ-terms = w P(u₀ > 0).
+        return expected_positive_part(mu0, cov_c) + w * normal_cdf(mu0, cov_c)
+
+
+class RiceHazard(AbstractWallFluxHazard):
+    """The exact Rice flux through a moving wall, `E[(u₀ + w)⁺]`: the same truncated-Gaussian
+    model as `PaperHazard`, without linearising in the wall velocity. Never negative."""
+
+    def flux(self, mu0, w, cov_c):
+        return expected_positive_part(mu0 + w, cov_c)
+
+
+_HAZARDS: dict[str, Callable[[], AbstractHazard]] = {
+    "paper": PaperHazard,
+    "rice": RiceHazard,
+}
+
+
+def register_hazard(name: str, factory: Callable[[], AbstractHazard]) -> None:
+    """Make `method=name` available in `first_excursion` (and the batched solve)."""
+    _HAZARDS[name] = factory
+
+
+def available_methods() -> tuple[str, ...]:
+    return tuple(_HAZARDS)
+
+
+def resolve_hazard(method) -> AbstractHazard:
+    """A hazard from a `method` name or an `AbstractHazard` instance."""
+    if isinstance(method, AbstractHazard):
+        return method
+    if isinstance(method, str):
+        try:
+            return _HAZARDS[method]()
+        except KeyError:
+            raise ValueError(f"unknown method {method!r}; choose one of "
+                             f"{sorted(_HAZARDS)} or pass an AbstractHazard") from None
+    raise TypeError(f"`method` must be a name or an AbstractHazard, got {method!r}")
+
+
+def hazard_rate(hazard: AbstractHazard, system: LinearSystem, corridor: Corridor, t, cov,
+                dtype=None):
+    """`C(t)` for the corridor (0 before `t_on`), given `Σ(t)`. The one place the joint
+    and the batched solves evaluate the hazard."""
+    A = system.A(t)
+    cov = 0.5 * (cov + cov.T)
+    inputs = HazardInputs.from_covariance(t, cov, A, system.C)
+    walls = corridor.walls_at(t)
+    if dtype is not None:
+        walls = WallState(*(jnp.asarray(x, dtype) for x in (
+            walls.lower, walls.upper, walls.lower_velocity, walls.upper_velocity)))
+    rate = hazard(inputs, walls)
+    if corridor.t_on is not None:
+        rate = jnp.where(t >= corridor.t_on, rate, 0.0)
+    return rate
+
+
+def log_n_at(system: LinearSystem, corridor: Corridor, t, cov):
+    """`log n(t)` (Eq. 5): the log-survival right after switching the corridor on at `t`."""
+    cov_y = system.C @ cov @ system.C
+    walls = corridor.walls_at(t)
+    return log_prob_inside(walls.lower.astype(cov_y.dtype), walls.upper.astype(cov_y.dtype),
+                           cov_y)

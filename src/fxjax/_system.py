@@ -1,0 +1,180 @@
+"""The plant `dx = A(t) x dt + G(t) dw`, `y = C x` (paper, Section 2.1)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+
+class AbstractTimeFunction(eqx.Module):
+    """A matrix- or scalar-valued function of time, held as a pytree.
+
+    Subclasses implement `__call__(t)`. Array-valued parameters of a subclass are pytree
+    leaves, so they can be differentiated, vmapped and jit-compiled like any other input.
+    """
+
+    def __call__(self, t):
+        raise NotImplementedError
+
+
+class Constant(AbstractTimeFunction):
+    """A value that does not depend on time."""
+
+    value: Array
+
+    def __call__(self, t):
+        return self.value
+
+
+class FunctionOfTime(AbstractTimeFunction):
+    """Wraps a user callable `t -> value`.
+
+    Arrays captured by the callable's closure are constants to JAX transforms: to
+    differentiate or vmap with respect to them, write the function as an `eqx.Module`
+    (its fields are then leaves), e.g. `fxjax.examples.MassVaryingOscillator`.
+    """
+
+    fn: Callable
+
+    def __call__(self, t):
+        return self.fn(t)
+
+
+def as_time_function(value, *, name: str) -> AbstractTimeFunction | Callable:
+    """Arrays become `Constant`; `eqx.Module` callables stay as they are (their fields are
+    leaves); other callables are wrapped in `FunctionOfTime`. Never guessed from rank."""
+    if isinstance(value, AbstractTimeFunction):
+        return value
+    if isinstance(value, eqx.Module) and callable(value):
+        return value
+    if callable(value) and not isinstance(value, (jax.Array, np.ndarray)):
+        return FunctionOfTime(value)
+    try:
+        arr = jnp.asarray(value)
+    except TypeError as e:
+        raise TypeError(f"`{name}` must be an array or a callable `t -> array`, got {value!r}") from e
+    if not jnp.issubdtype(arr.dtype, jnp.inexact):
+        arr = arr.astype(jnp.result_type(float))
+    return Constant(arr)
+
+
+def is_time_invariant(fn) -> bool:
+    """True when `fn` is a `Constant` (known not to depend on time)."""
+    return isinstance(fn, Constant)
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+class LinearSystem(eqx.Module):
+    """The plant `dx = A(t) x dt + G(t) dw`, `y = C x` with `C G = 0` (paper, Section 2.1).
+
+    **Arguments:**
+
+    - `A`: `(q, q)` array, or a callable `t -> (q, q)`.
+    - `G`: `(q, m)` array, or a callable `t -> (q, m)`; `w` is a unit Wiener process.
+    - `C`: `(q,)` output row. The method requires `C G(t) = 0` for all `t` (no direct
+      feed-through of noise to the output); `first_excursion` checks it.
+
+    Arrays are wrapped in `Constant`, so the code always calls `system.A(t)`. A callable that
+    is an `eqx.Module` keeps its array fields as differentiable leaves.
+    """
+
+    A: Callable
+    G: Callable
+    C: Float[Array, " q"]
+
+    def __init__(self, A, G, C):
+        self.A = as_time_function(A, name="A")
+        self.G = as_time_function(G, name="G")
+        C = jnp.asarray(C)
+        if not jnp.issubdtype(C.dtype, jnp.inexact):
+            C = C.astype(jnp.result_type(float))
+        if C.ndim == 2 and C.shape[0] == 1:
+            C = C[0]
+        self.C = C
+
+    def __check_init__(self):
+        if self.C.ndim != 1:
+            raise ValueError(f"`C` must be a (q,) row, got shape {self.C.shape}")
+        q = self.C.shape[0]
+        a_shape = jax.eval_shape(self.A, 0.0).shape
+        g_shape = jax.eval_shape(self.G, 0.0).shape
+        if a_shape != (q, q):
+            raise ValueError(f"`A(t)` must have shape ({q}, {q}) to match `C` of shape ({q},), "
+                             f"got {a_shape}")
+        if len(g_shape) != 2 or g_shape[0] != q:
+            raise ValueError(f"`G(t)` must have shape ({q}, m), got {g_shape}")
+        # Eager checks for constant, concrete matrices; everything else is checked
+        # inside the solve with `eqx.error_if`.
+        for name, fn in (("A", self.A), ("G", self.G)):
+            if is_time_invariant(fn) and _is_concrete(fn.value):
+                if not np.all(np.isfinite(np.asarray(fn.value))):
+                    raise ValueError(f"`{name}` contains NaN or inf")
+        if (is_time_invariant(self.G) and _is_concrete(self.G.value)
+                and _is_concrete(self.C)):
+            cg = np.asarray(self.C) @ np.asarray(self.G.value)
+            scale = np.linalg.norm(np.asarray(self.C)) * np.linalg.norm(np.asarray(self.G.value))
+            if np.any(np.abs(cg) > cg_tolerance(self.C.dtype) * max(scale, 1e-300)):
+                raise ValueError(
+                    "the method needs `C @ G = 0` (noise must not act on the output directly), "
+                    f"got C @ G = {cg}"
+                )
+
+    @property
+    def num_states(self) -> int:
+        return self.C.shape[0]
+
+    @property
+    def time_invariant(self) -> bool:
+        """Whether `A` and `G` are constants (enables closed-form covariances)."""
+        return is_time_invariant(self.A) and is_time_invariant(self.G)
+
+    def output_moments(self, t, cov):
+        """`(Σ_y, Σ_ρ, Σ_ẏ)` at time `t` (paper, Table 2): `CΣCᵀ`, `CΣAᵀCᵀ`, `CAΣAᵀCᵀ`."""
+        return output_moments(self.A(t), self.C, cov)
+
+
+def output_moments(A, C, cov):
+    """`(Σ_y, Σ_ρ, Σ_ẏ)` from `A (q, q)`, `C (q,)`, `Σ (q, q)` (paper, Eq. 6 and Table 2)."""
+    CA = C @ A
+    cov_y = C @ cov @ C  # Eq. (6)
+    cov_rho = C @ cov @ CA
+    cov_ydot = CA @ cov @ CA
+    return cov_y, cov_rho, cov_ydot
+
+
+def cg_tolerance(dtype) -> float:
+    """Relative tolerance on `|C G| / (|C| |G|)` for the `C G = 0` check."""
+    return float(1e3 * jnp.finfo(dtype).eps)
+
+
+def covariance_rhs(A, G, cov):
+    """`Σ' = AΣ + ΣAᵀ + GGᵀ` (paper, Section 2.1), symmetric by construction."""
+    AS = A @ cov
+    GG = G @ G.T
+    return AS + AS.T + 0.5 * (GG + GG.T)
+
+
+def check_system_values(system: LinearSystem, ts: ArrayLike, token):
+    """Value checks inside jit (`eqx.error_if`) at the sample times `ts`: finite `A`, `G`
+    and `C G = 0`. Returns `token` with the checks attached."""
+    A = jax.vmap(system.A)(ts)
+    G = jax.vmap(system.G)(ts)
+    A = jnp.broadcast_to(A, (ts.shape[0],) + A.shape[-2:])
+    G = jnp.broadcast_to(G, (ts.shape[0],) + G.shape[-2:])
+    token = eqx.error_if(token, ~jnp.all(jnp.isfinite(A)), "`A(t)` contains NaN or inf")
+    token = eqx.error_if(token, ~jnp.all(jnp.isfinite(G)), "`G(t)` contains NaN or inf")
+    cg = jnp.einsum("q,tqm->tm", system.C, G)
+    scale = jnp.linalg.norm(system.C) * jnp.linalg.norm(G, axis=(1, 2))
+    bad = jnp.any(jnp.abs(cg) > cg_tolerance(cg.dtype) * scale[:, None])
+    token = eqx.error_if(
+        token, bad, "the method needs `C @ G(t) = 0` at every time (noise must not act on "
+        "the output directly); it fails at some sampled time")
+    return token
