@@ -20,6 +20,7 @@ from ._hazard import (
     available_methods as available_methods,
     register_hazard as register_hazard,
 )
+from ._montecarlo import MonteCarloSolution as MonteCarloSolution, monte_carlo as monte_carlo
 from ._solution import FirstExcursionSolution as FirstExcursionSolution
 from ._system import (
     AbstractTimeFunction as AbstractTimeFunction,

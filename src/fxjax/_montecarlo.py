@@ -1,0 +1,468 @@
+"""`monte_carlo`: an independent simulation of the SDE `dx = A x dt + G dw`, `y = C x`, and
+the fraction of paths that have left the corridor by each time.
+
+The state is advanced on a time grid by its exact Gaussian transition
+`x_{k+1} = Φ_k x_k + w_k`, `w_k ~ N(0, Q_k)`:
+
+- time-invariant plants: `Φ_k = expm(A h_k)` and `Q_k` by Van Loan's method (one `expm` of
+  the `2q × 2q` block matrix `[[-A, G Gᵀ], [0, Aᵀ]] h_k`);
+- time-varying plants: `Φ_k` and `Q_k` from the ODEs `Φ' = A(t) Φ`, `Q' = A Q + Q Aᵀ + G Gᵀ`
+  over each step (diffrax, tight tolerances), the same covariance equation as
+  `first_excursion`.
+
+So the states on the grid have exactly the law of the continuous-time SDE (no zero-order
+hold of the noise, unlike the paper's Monte Carlo). Excursions are detected on the grid and,
+by default, inside each step on the cubic Hermite interpolant of `y` built from `y` and
+`ẏ = C A x` at both ends (`y` is C¹ because `C G = 0`), which removes most of the bias of
+monitoring `y` only at grid points.
+
+The grid contains `t0`, `t1`, every report time in `ts`, the switch-on time and the removal
+times exactly, so switch-on (hit if outside at `t_on`, right-continuous) and removal (a wall
+exists on `[t_on, t_off)`) follow `Corridor.walls_at` with no rounding of times.
+"""
+
+from __future__ import annotations
+
+import math
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._corridor import Corridor
+from ._first_excursion import check_values, prepare_inputs
+from ._system import LinearSystem, covariance_rhs
+
+__all__ = ["MonteCarloSolution", "monte_carlo"]
+
+
+class MonteCarloSolution(eqx.Module):
+    """The result of `monte_carlo`.
+
+    **Fields:**
+
+    - `ts`: `(times,)` the requested report times.
+    - `p_hit`: `(times,)` the fraction of paths that have left the corridor by each time.
+    - `stderr`: `(times,)` its binomial standard error `sqrt(p (1 - p) / num_paths)`.
+    - `num_hits`: `(times,)` the number of paths that have left by each time.
+    - `mean_y`, `std_y`: `(times,)` the sample mean and standard deviation of the output
+      `y = C x` over all paths (unconstrained: hit paths are not removed).
+    - `num_paths`, `num_steps`, `dt`: the number of paths, of grid steps, the largest step.
+    - `crossing`: how excursions were detected (`"hermite"` or `"grid"`).
+    - `sample_ts`: `(grid,)` the simulation grid, or `None` without sample trajectories.
+    - `sample_y`: `(trajectories, grid)` the outputs of the first `num_trajectories` paths.
+    - `sample_hit`: `(trajectories,)` whether each sample path left the corridor by `t1`.
+    """
+
+    ts: Float[Array, " times"]
+    p_hit: Float[Array, " times"]
+    stderr: Float[Array, " times"]
+    num_hits: Int[Array, " times"]
+    mean_y: Float[Array, " times"]
+    std_y: Float[Array, " times"]
+    num_paths: int = eqx.field(static=True)
+    num_steps: int = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+    crossing: str = eqx.field(static=True)
+    sample_ts: Float[Array, " grid"] | None = None
+    sample_y: Float[Array, "trajectories grid"] | None = None
+    sample_hit: Bool[Array, " trajectories"] | None = None
+
+    @property
+    def reliability(self) -> Float[Array, " times"]:
+        """The fraction of paths still inside, `1 - p_hit`."""
+        return 1.0 - self.p_hit
+
+
+# --------------------------------------------------------------------------------------
+# The time grid (built from concrete times, outside jit: its length is static)
+# --------------------------------------------------------------------------------------
+
+
+def _concrete_float(x, name):
+    if isinstance(x, jax.core.Tracer):
+        raise TypeError(f"`monte_carlo` builds its time grid from `{name}`, which must be "
+                        "concrete: call it outside `jit`/`vmap` over times")
+    return np.asarray(x, dtype=np.float64)
+
+
+def default_dt(system: LinearSystem, t0: float, t1: float) -> float:
+    """The default grid step: `0.05 / max|λ(A(t))|` (at 9 sampled times), i.e. about 125
+    steps per period of the fastest mode, capped at `(t1 - t0) / 200`."""
+    ts = jnp.linspace(t0, t1, 9)
+    A = jax.vmap(system.A)(ts)
+    A = np.broadcast_to(np.asarray(A, dtype=np.float64), (9,) + A.shape[-2:])
+    rate = max(float(np.max(np.abs(np.linalg.eigvals(a)))) for a in A)
+    dt = (t1 - t0) / 200.0
+    if np.isfinite(rate) and rate > 0:
+        dt = min(dt, 0.05 / rate)
+    return dt
+
+
+def _build_grid(t0, t1, ts, corridor, dt, dtype):
+    """`(grid, ts_index)`: a grid on `[t0, t1]` with steps `<= dt` through every breakpoint
+    (`ts`, `t_on`, removal times), and the grid index of each report time."""
+    t0f, t1f = float(t0), float(t1)
+    points = [np.asarray(t0, np.float64), np.asarray(t1, np.float64)]
+    points += list(_concrete_float(ts, "ts"))
+    for name in ("t_on", "t_off_lower", "t_off_upper"):
+        x = getattr(corridor, name)
+        if x is not None:
+            x = float(_concrete_float(x, name))
+            if t0f < x < t1f:
+                points.append(np.asarray(jnp.asarray(x, dtype), np.float64))
+    # The breakpoints as they are in `dtype`, so that `t >= t_off` holds at the grid point.
+    breaks = np.unique(np.asarray(jnp.asarray(np.asarray(points), dtype), np.float64))
+    grid = [breaks[:1]]
+    for a, b in zip(breaks[:-1], breaks[1:]):
+        n = max(1, math.ceil((b - a) / dt - 1e-9))
+        seg = a + (b - a) * np.arange(1, n + 1) / n
+        seg[-1] = b
+        grid.append(seg)
+    grid = np.concatenate(grid)
+    ts_np = np.asarray(jnp.asarray(ts, dtype), np.float64)
+    ts_index = np.searchsorted(grid, ts_np)
+    return grid, ts_index
+
+
+# --------------------------------------------------------------------------------------
+# Exact transitions over the grid steps
+# --------------------------------------------------------------------------------------
+
+
+def _van_loan(A, G, h):
+    """`(Φ, Q)` over a step `h` of a constant plant: `Φ = expm(A h)`,
+    `Q = ∫_0^h expm(A s) G Gᵀ expm(Aᵀ s) ds` (Van Loan 1978)."""
+    q = A.shape[0]
+    GG = G @ G.T
+    M = jnp.block([[-A, GG], [jnp.zeros_like(A), A.T]]) * h
+    E = jax.scipy.linalg.expm(M)
+    phi = E[q:, q:].T
+    Q = phi @ E[:q, q:]
+    return phi, Q
+
+
+def _ode_transition(system, ta, tb, rtol, atol):
+    """`(Φ, Q)` over `[ta, tb]` of a time-varying plant from `Φ' = A Φ`, `Q' = A Q + Q Aᵀ +
+    G Gᵀ` (the covariance equation of `first_excursion`), `Φ(ta) = I`, `Q(ta) = 0`."""
+    q = system.num_states
+    dtype = ta.dtype
+
+    def field(t, state, args):
+        phi, Q = state
+        A = system.A(t)
+        return (A @ phi).astype(dtype), covariance_rhs(A, system.G(t), Q).astype(dtype)
+
+    y0 = (jnp.eye(q, dtype=dtype), jnp.zeros((q, q), dtype))
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(field), diffrax.Tsit5(), ta, tb, tb - ta, y0,
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        saveat=diffrax.SaveAt(t1=True), max_steps=4096,
+    )
+    phi, Q = sol.ys
+    return phi[0], Q[0]
+
+
+def _noise_factor(Q):
+    """A factor `L` with `L Lᵀ = Q` for a symmetric PSD `Q` (eigh: `Q` is often singular,
+    e.g. integrated noise over short steps, where Cholesky fails)."""
+    Q = 0.5 * (Q + Q.T)
+    w, V = jnp.linalg.eigh(Q)
+    return V * jnp.sqrt(jnp.maximum(w, 0.0))
+
+
+def _transitions(system, grid, rtol, atol):
+    """`(Φ, L)`: `(steps, q, q)` transitions and noise factors of every grid step."""
+    h = grid[1:] - grid[:-1]
+    if system.time_invariant:
+        A, G = system.A(grid[0]), system.G(grid[0])
+        phi, Q = jax.vmap(_van_loan, in_axes=(None, None, 0))(A, G, h)
+    else:
+        phi, Q = jax.vmap(_ode_transition, in_axes=(None, 0, 0, None, None))(
+            system, grid[:-1], grid[1:], rtol, atol)
+    return phi, jax.vmap(_noise_factor)(Q)
+
+
+# --------------------------------------------------------------------------------------
+# Excursion tests
+# --------------------------------------------------------------------------------------
+
+
+def _cubic_max(g0, g1, m0, m1):
+    """The maximum over `s ∈ [0, 1]` of the cubic Hermite interpolant with values `g0, g1`
+    and (step-scaled) slopes `m0, m1` at `s = 0, 1`."""
+    a3 = 2 * g0 + m0 - 2 * g1 + m1
+    a2 = -3 * g0 - 2 * m0 + 3 * g1 - m1
+    a1 = m0
+
+    def p(s):
+        return ((a3 * s + a2) * s + a1) * s + g0
+
+    # Critical points: roots of 3 a3 s² + 2 a2 s + a1 (double-where: no NaN from sqrt or
+    # division when the cubic degenerates to a quadratic).
+    disc = a2 * a2 - 3 * a3 * a1
+    ok = disc >= 0
+    sq = jnp.sqrt(jnp.where(ok, disc, 0.0))
+    cubic = jnp.abs(a3) > 1e-12 * (jnp.abs(a2) + jnp.abs(a1) + 1e-300)
+    a3_safe = jnp.where(cubic, a3, 1.0)
+    a2_safe = jnp.where(a2 != 0, a2, 1.0)
+    s1 = jnp.where(cubic, (-a2 + sq) / (3 * a3_safe), -a1 / (2 * a2_safe))
+    s2 = jnp.where(cubic, (-a2 - sq) / (3 * a3_safe), s1)
+    best = jnp.maximum(g0, g1)
+    for s in (s1, s2):
+        inside = ok & (s > 0) & (s < 1)
+        best = jnp.where(inside, jnp.maximum(best, p(jnp.clip(s, 0.0, 1.0))), best)
+    return best
+
+
+class _Grid(eqx.Module):
+    """Everything a path needs at each grid step, precomputed once per call."""
+
+    phi: Float[Array, "steps q q"]
+    noise: Float[Array, "steps q q"]
+    CA: Float[Array, "grid q"]  # ẏ = C A(t) x, since C G = 0
+    h: Float[Array, " steps"]
+    lower: Float[Array, " grid"]  # walls at the grid points, ∓inf where absent
+    upper: Float[Array, " grid"]
+    # The raw wall curves (as if never removed) and whether each wall is on during each
+    # step [t_k, t_{k+1}) (switch-on and removal times are grid points).
+    lower_raw: Float[Array, " grid"]
+    upper_raw: Float[Array, " grid"]
+    lower_raw_velocity: Float[Array, " grid"]
+    upper_raw_velocity: Float[Array, " grid"]
+    lower_on: Bool[Array, " steps"]
+    upper_on: Bool[Array, " steps"]
+
+
+def _make_grid(system, corridor, grid, rtol, atol) -> _Grid:
+    dtype = grid.dtype
+    phi, noise = _transitions(system, grid, rtol, atol)
+    A = jax.vmap(system.A)(grid)
+    A = jnp.broadcast_to(A, grid.shape + A.shape[-2:])
+    CA = jnp.einsum("i,tij->tj", system.C, A).astype(dtype)
+    walls = jax.vmap(corridor.walls_at)(grid)
+    lower = walls.lower.astype(dtype)
+    upper = walls.upper.astype(dtype)
+    if corridor.t_on is not None:
+        before = grid < corridor.t_on
+        lower = jnp.where(before, -jnp.inf, lower)
+        upper = jnp.where(before, jnp.inf, upper)
+    d_l, v_l = jax.vmap(corridor.lower.value_and_velocity)(grid)
+    d_u, v_u = jax.vmap(corridor.upper.value_and_velocity)(grid)
+    lower_on = jnp.isfinite(lower[:-1]) & jnp.isfinite(d_l[1:])
+    upper_on = jnp.isfinite(upper[:-1]) & jnp.isfinite(d_u[1:])
+    return _Grid(phi.astype(dtype), noise.astype(dtype), CA, (grid[1:] - grid[:-1]),
+                 lower, upper, d_l.astype(dtype), d_u.astype(dtype), v_l.astype(dtype),
+                 v_u.astype(dtype), lower_on, upper_on)
+
+
+# --------------------------------------------------------------------------------------
+# Simulation of one chunk of paths
+# --------------------------------------------------------------------------------------
+
+
+def _simulate_chunk(g: _Grid, C, init_factor, key, path_ids, num_paths, hermite, record):
+    """Simulates paths `path_ids` (padding ids `>= num_paths` are masked out).
+
+    Returns per grid point `(new_hits, sum_y, sum_y²)` and, if `record`, `y` of each path
+    and whether it hit by `t1`. Each path's noise depends only on `key` and its id, so the
+    result does not depend on how paths are grouped into chunks."""
+    dtype = C.dtype
+    q = C.shape[0]
+    key_init, key_steps = jax.random.split(key)
+    valid = path_ids < num_paths
+    normal = jax.vmap(lambda k, i: jax.random.normal(jax.random.fold_in(k, i), (q,), dtype),
+                      in_axes=(None, 0))
+    x = normal(key_init, path_ids) @ init_factor.T
+    y = x @ C
+    hit = valid & ((y <= g.lower[0]) | (y >= g.upper[0]))
+
+    def outputs(y, new):
+        yv = jnp.where(valid, y, 0.0)
+        return (jnp.sum(new, dtype=jnp.int32), jnp.sum(yv), jnp.sum(yv * yv)), y
+
+    out0 = outputs(y, hit)
+
+    def step(carry, k):
+        x, y, hit = carry
+        z = normal(jax.random.fold_in(key_steps, k), path_ids)
+        x_new = x @ g.phi[k].T + z @ g.noise[k].T
+        y_new = x_new @ C
+        outside = (y_new <= g.lower[k + 1]) | (y_new >= g.upper[k + 1])
+        if hermite:
+            v = x @ g.CA[k]
+            v_new = x_new @ g.CA[k + 1]
+            h = g.h[k]
+            up = _cubic_max(y - g.upper_raw[k], y_new - g.upper_raw[k + 1],
+                            h * (v - g.upper_raw_velocity[k]),
+                            h * (v_new - g.upper_raw_velocity[k + 1]))
+            lo = _cubic_max(g.lower_raw[k] - y, g.lower_raw[k + 1] - y_new,
+                            h * (g.lower_raw_velocity[k] - v),
+                            h * (g.lower_raw_velocity[k + 1] - v_new))
+            outside = outside | (g.upper_on[k] & (up >= 0)) | (g.lower_on[k] & (lo >= 0))
+        new = valid & ~hit & outside
+        return (x_new, y_new, hit | new), outputs(y_new, new)
+
+    steps = jnp.arange(g.h.shape[0])
+    (_, _, hit), (stats, ys) = jax.lax.scan(step, (x, y, hit), steps)
+    stats = tuple(jnp.concatenate([a[None], b]) for a, b in zip(out0[0], stats))
+    if record:
+        return stats, jnp.concatenate([y[None], ys]).T, hit
+    return stats
+
+
+@eqx.filter_jit
+def _prepare(system, corridor, t0, t1, ts, cov0, grid, rtol, atol):
+    cov0 = check_values(system, corridor, t0, t1, ts, cov0)
+    return _make_grid(system, corridor, grid, rtol, atol), _noise_factor(cov0)
+
+
+@eqx.filter_jit
+def _run_chunks(g, C, init_factor, key, chunk_ids, chunk_size, num_paths, hermite):
+    """Sums the per-grid-point statistics over chunks `chunk_ids` (`lax.map`: one chunk in
+    memory at a time)."""
+
+    def one(c):
+        ids = c * chunk_size + jnp.arange(chunk_size)
+        return _simulate_chunk(g, C, init_factor, key, ids, num_paths, hermite, False)
+
+    hits, s1, s2 = jax.lax.map(one, chunk_ids)
+    return hits.sum(0), s1.sum(0), s2.sum(0)
+
+
+@eqx.filter_jit
+def _run_samples(g, C, init_factor, key, num, num_paths, hermite):
+    ids = jnp.arange(num)
+    _, ys, hit = _simulate_chunk(g, C, init_factor, key, ids, num_paths, hermite, True)
+    return ys, hit
+
+
+def _check_key(key):
+    if isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if key.shape != ():
+            raise ValueError(f"`key` must be a single PRNG key, got shape {key.shape}")
+        return key
+    arr = jnp.asarray(key) if isinstance(key, (jax.Array, np.ndarray)) else None
+    if arr is None or arr.dtype != jnp.uint32 or arr.shape != (2,):
+        raise TypeError("`key` must be a JAX PRNG key, e.g. `jax.random.key(0)`, got "
+                        f"{key!r}")
+    return arr
+
+
+def _positive_int(x, name, minimum=1):
+    if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
+        raise TypeError(f"`{name}` must be an int, got {x!r}")
+    if x < minimum:
+        raise ValueError(f"`{name}` must be >= {minimum}, got {x}")
+    return int(x)
+
+
+def monte_carlo(
+    system: LinearSystem,
+    corridor: Corridor,
+    t0,
+    t1,
+    *,
+    ts,
+    num_paths: int,
+    key,
+    dt=None,
+    cov0=None,
+    chunk_size: int = 8192,
+    num_trajectories: int = 0,
+    crossing: str = "hermite",
+    progress: bool = False,
+    rtol: float = 1e-10,
+    atol: float = 1e-13,
+) -> MonteCarloSolution:
+    """Monte Carlo estimate of `P_hit(t)`, the probability that `y = C x` has left
+    `d_L(t) < y < d_U(t)` by each time in `ts` (the quantity `first_excursion` approximates).
+
+    Same inputs and semantics as `first_excursion`: the plant starts at `t0` from
+    `x(t0) ~ N(0, cov0)`; the corridor is on from `t_on` (a path outside at `t_on` has hit
+    at `t_on`), a wall exists on `[t_on, t_off)`, `∓inf` walls are absent.
+
+    **Arguments:**
+
+    - `system`, `corridor`, `t0`, `t1`, `ts`, `cov0`: as in `first_excursion`. Times must be
+      concrete (the grid is built from them).
+    - `num_paths`: the number of simulated paths.
+    - `key`: a JAX PRNG key. Path `i` uses `fold_in(key, i)`-derived noise only, so results
+      are reproducible from `key` and do not depend on `chunk_size`.
+    - `dt`: the largest grid step; default `default_dt`: `0.05 / max|λ(A)|`, at most
+      `(t1 - t0) / 200` (the transitions are exact for any step; `dt` only sets how finely
+      excursions are looked for).
+    - `cov0`: `(q, q)` initial covariance (default zero).
+    - `chunk_size`: paths simulated together; memory is `O(chunk_size · q + steps · q²)`.
+    - `num_trajectories`: also return the outputs of this many paths on the grid.
+    - `crossing`: `"hermite"` (default) also looks for excursions inside each step on the
+      cubic Hermite interpolant of `y` (from `y`, `ẏ` at both ends); `"grid"` only at grid
+      points (biased low by `O(dt)`).
+    - `progress`: show a tqdm progress bar over chunks.
+    - `rtol`, `atol`: tolerances of the per-step transition ODEs (time-varying plants).
+
+    **Returns:** a `MonteCarloSolution`.
+    """
+    dtype, t0, t1, ts, cov0 = prepare_inputs(system, corridor, t0, t1, ts, cov0)
+    if not isinstance(corridor, Corridor):
+        raise TypeError("`corridor` must be a fxjax.Corridor")
+    num_paths = _positive_int(num_paths, "num_paths")
+    chunk_size = _positive_int(chunk_size, "chunk_size")
+    num_trajectories = _positive_int(num_trajectories, "num_trajectories", minimum=0)
+    if num_trajectories > num_paths:
+        raise ValueError(f"`num_trajectories` = {num_trajectories} exceeds `num_paths` = "
+                         f"{num_paths}")
+    if crossing not in ("hermite", "grid"):
+        raise ValueError(f"`crossing` must be 'hermite' or 'grid', got {crossing!r}")
+    key = _check_key(key)
+    t0f = float(_concrete_float(t0, "t0"))
+    t1f = float(_concrete_float(t1, "t1"))
+    if dt is None:
+        dt = default_dt(system, t0f, t1f)
+    else:
+        dt = float(_concrete_float(dt, "dt"))
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"`dt` must be a positive finite step, got {dt}")
+    grid_np, ts_index = _build_grid(t0, t1, ts, corridor, dt, dtype)
+    grid = jnp.asarray(grid_np, dtype)
+    g, init_factor = _prepare(system, corridor, t0, t1, ts, cov0, grid, rtol, atol)
+    hermite = crossing == "hermite"
+    C = system.C.astype(dtype)
+
+    chunk_size = min(chunk_size, num_paths)
+    num_chunks = -(-num_paths // chunk_size)
+    if progress:
+        from tqdm.auto import tqdm
+
+        totals = None
+        for c in tqdm(range(num_chunks), desc="monte_carlo", unit="chunk"):
+            part = _run_chunks(g, C, init_factor, key, jnp.asarray([c]), chunk_size,
+                               num_paths, hermite)
+            part = jax.block_until_ready(part)
+            totals = part if totals is None else tuple(a + b for a, b in zip(totals, part))
+    else:
+        totals = _run_chunks(g, C, init_factor, key, jnp.arange(num_chunks), chunk_size,
+                             num_paths, hermite)
+    new_hits, s1, s2 = totals
+    idx = jnp.asarray(ts_index)
+    num_hits = jnp.cumsum(new_hits)[idx]
+    p_hit = (num_hits / num_paths).astype(dtype)
+    stderr = jnp.sqrt(p_hit * (1 - p_hit) / num_paths)
+    mean_y = (s1[idx] / num_paths).astype(dtype)
+    var_y = jnp.maximum(s2[idx] / num_paths - mean_y**2, 0.0) * (num_paths / max(num_paths - 1,
+                                                                                   1))
+    std_y = jnp.sqrt(var_y).astype(dtype)
+
+    sample_ts = sample_y = sample_hit = None
+    if num_trajectories > 0:
+        sample_y, sample_hit = _run_samples(g, C, init_factor, key, num_trajectories,
+                                            num_paths, hermite)
+        sample_ts = grid
+    return MonteCarloSolution(
+        ts=ts, p_hit=p_hit, stderr=stderr, num_hits=num_hits, mean_y=mean_y, std_y=std_y,
+        num_paths=num_paths, num_steps=int(grid_np.shape[0] - 1),
+        dt=float(np.max(np.diff(grid_np))), crossing=crossing, sample_ts=sample_ts,
+        sample_y=sample_y, sample_hit=sample_hit)

@@ -1,0 +1,219 @@
+"""`fxjax.monte_carlo` against closed forms, against `first_excursion`, and its contracts
+(reproducibility, chunk invariance, bad inputs).
+
+Statistical tolerances are `K = 4.5` binomial standard errors (a false failure once in
+~150,000 runs per comparison, with fixed keys: the tests are deterministic), plus, where
+`first_excursion` is the reference, its model error measured at 10^6 paths (README)."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+import fxjax
+from fxjax._montecarlo import _transitions, _van_loan
+
+K = 4.5
+
+
+def double_integrator(noise=0.0):
+    """`ÿ = noise · w`: state `[y, ẏ]`."""
+    A = jnp.array([[0.0, 1.0], [0.0, 0.0]])
+    G = jnp.array([[0.0], [noise]])
+    return fxjax.LinearSystem(A, G, jnp.array([1.0, 0.0]))
+
+
+@functools.cache
+def example_runs(name):
+    ex = getattr(fxjax.examples, name)()
+    ts = ex.ts(11)
+    ode = fxjax.first_excursion(ex.system, ex.corridor, ex.t0, ex.t1, ts=ts)
+    mc = fxjax.monte_carlo(ex.system, ex.corridor, ex.t0, ex.t1, ts=ts, num_paths=20_000,
+                           key=jax.random.key(3), chunk_size=10_000)
+    return ex, ode, mc
+
+
+# ---------------------------------------------------------------------------------------
+# Exact discretisation
+# ---------------------------------------------------------------------------------------
+
+
+def test_van_loan_matches_closed_form_of_integrated_noise():
+    # ẏ = v, v̇ = w: Φ = [[1, h], [0, 1]], Q = [[h³/3, h²/2], [h²/2, h]].
+    h = 0.7
+    phi, Q = _van_loan(jnp.array([[0.0, 1.0], [0.0, 0.0]]), jnp.array([[0.0], [1.0]]), h)
+    np.testing.assert_allclose(phi, [[1, h], [0, 1]], atol=1e-14)
+    np.testing.assert_allclose(Q, [[h**3 / 3, h**2 / 2], [h**2 / 2, h]], rtol=1e-12)
+
+
+def test_time_varying_transitions_match_van_loan_for_a_constant_plant():
+    # The ODE route (used for callables A(t)) against the expm route on the same plant.
+    ex = fxjax.examples.example1()
+    A, G = ex.system.A(0.0), ex.system.G(0.0)
+    tv = fxjax.LinearSystem(lambda t: A + 0 * t, lambda t: G + 0 * t, ex.system.C)
+    assert not tv.time_invariant
+    grid = jnp.array([0.0, 0.3, 1.0, 3.5])
+    phi_tv, L_tv = _transitions(tv, grid, 1e-11, 1e-14)
+    phi, L = _transitions(ex.system, grid, 1e-11, 1e-14)
+    np.testing.assert_allclose(phi_tv, phi, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(L_tv @ jnp.swapaxes(L_tv, 1, 2), L @ jnp.swapaxes(L, 1, 2),
+                               rtol=1e-7, atol=1e-14)
+
+
+# ---------------------------------------------------------------------------------------
+# Closed forms
+# ---------------------------------------------------------------------------------------
+
+
+def test_zero_noise_from_rest_hits_exactly_when_the_wall_reaches_zero():
+    # y ≡ 0; the upper wall 1 - t reaches it at t = 1: P_hit = 0 before, 1 from t = 1 on.
+    system = double_integrator(0.0)
+    corridor = fxjax.Corridor(-5.0, fxjax.FunctionWall(lambda t: 1.0 - t))
+    ts = jnp.array([0.0, 0.5, 0.999, 1.0, 1.5, 2.0])
+    mc = fxjax.monte_carlo(system, corridor, 0.0, 2.0, ts=ts, num_paths=50,
+                           key=jax.random.key(0))
+    np.testing.assert_array_equal(mc.p_hit, [0, 0, 0, 1, 1, 1])
+    np.testing.assert_array_equal(mc.stderr, 0.0)
+
+
+def test_random_initial_velocity_matches_exact_first_passage_law():
+    # Zero noise, v(0) ~ N(0, s²): y = v t leaves |y| < 1 by t iff |v| t >= 1, so
+    # P_hit(t) = 2 Φ(-1 / (s t)) exactly (a first-passage law over the whole horizon).
+    s = 0.5
+    ts = jnp.linspace(0.0, 10.0, 6)
+    mc = fxjax.monte_carlo(double_integrator(0.0), fxjax.Corridor(-1.0, 1.0), 0.0, 10.0,
+                           ts=ts, num_paths=20_000, key=jax.random.key(1),
+                           cov0=jnp.diag(jnp.array([0.0, s**2])))
+    exact = np.where(ts > 0, 2 * norm.cdf(-1.0 / (s * np.maximum(ts, 1e-300))), 0.0)
+    se = np.sqrt(exact * (1 - exact) / 20_000)
+    assert np.all(np.abs(mc.p_hit - exact) <= K * se + 1e-12)
+
+
+@pytest.mark.parametrize("crossing", ["hermite", "grid"])
+def test_random_phase_oscillator_hits_iff_amplitude_exceeds_wall(crossing):
+    # ÿ = -y from x(0) ~ N(0, I): y = R cos(t - θ) with R Rayleigh. Over a full period the
+    # maximum of |y| is R, so P_hit(t >= 2π) = P(R >= d) = exp(-d²/2) exactly. A coarse grid
+    # (dt = 1, 6 steps per period) misses peaks by up to 1 - cos(1/2) = 12 %; the Hermite
+    # test finds them (its peak error is h⁴/384 ≈ 0.3 % of R, i.e. ≈ 2e-3 in P_hit).
+    d = 1.5
+    system = fxjax.LinearSystem(jnp.array([[0.0, 1.0], [-1.0, 0.0]]), jnp.zeros((2, 1)),
+                                jnp.array([1.0, 0.0]))
+    ts = jnp.array([7.0])
+    n = 20_000
+    mc = fxjax.monte_carlo(system, fxjax.Corridor(-d, d), 0.0, 7.0, ts=ts, num_paths=n,
+                           key=jax.random.key(2), cov0=jnp.eye(2), dt=1.0, crossing=crossing)
+    exact = np.exp(-(d**2) / 2)
+    se = np.sqrt(exact * (1 - exact) / n)
+    if crossing == "hermite":
+        assert abs(float(mc.p_hit[0]) - exact) <= K * se + 2.5e-3
+    else:
+        assert float(mc.p_hit[0]) < exact - K * se  # the grid alone is visibly biased low
+
+
+def test_fraction_outside_at_switch_on_is_one_minus_n():
+    # Example 1's plant, a one-sided wall switched on at t = 20: P_hit(t_on) = 1 - n(t_on),
+    # with n(t_on) = P(y(20) < d) for y(20) ~ N(0, Σ_y(20)) from the covariance ODE.
+    ex = fxjax.examples.example1()
+    corridor = fxjax.Corridor(-jnp.inf, 0.3, t_on=20.0)
+    ts = jnp.array([10.0, 19.9, 20.0])
+    ode = fxjax.first_excursion(ex.system, corridor, 0.0, 20.0, ts=ts)
+    mc = fxjax.monte_carlo(ex.system, corridor, 0.0, 20.0, ts=ts, num_paths=20_000,
+                           key=jax.random.key(4))
+    exact = 1 - norm.cdf(0.3 / float(ode.std_y[-1]))
+    np.testing.assert_array_equal(mc.p_hit[:2], 0.0)  # nothing counts before t_on
+    assert abs(float(mc.p_hit[-1]) - exact) <= K * np.sqrt(exact * (1 - exact) / 20_000)
+    np.testing.assert_allclose(float(ode.p_hit[-1]), exact, rtol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------
+# Against first_excursion on the paper's examples
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["example1", "example2"])
+def test_matches_first_excursion_on_paper_examples(name):
+    # Model error of Eq. (1) measured at 10^6 paths (README): < 1.2e-3 on Example 1,
+    # < 2e-3 on Example 2 over the whole horizon; 20,000 paths give SE <= 1.6e-3.
+    ex, ode, mc = example_runs(name)
+    model_error = {"example1": 1.5e-3, "example2": 2.5e-3}[name]
+    assert np.all(np.abs(mc.p_hit - ode.p_hit) <= K * mc.stderr + model_error)
+    assert float(mc.p_hit[-1]) > 0.03  # a non-trivial probability is being compared
+
+
+@pytest.mark.parametrize("name", ["example1", "example2"])
+def test_output_std_matches_covariance_ode(name):
+    # The sample std of y (all paths) against sqrt(Σ_y) from the Riccati ODE: the relative
+    # standard error of a sample std is 1/sqrt(2 N) = 0.5 %.
+    ex, ode, mc = example_runs(name)
+    rel = K / np.sqrt(2 * mc.num_paths)
+    np.testing.assert_allclose(mc.std_y[1:], ode.std_y[1:], rtol=rel)
+    assert np.all(np.abs(mc.mean_y[1:]) <= K * ode.std_y[1:] / np.sqrt(mc.num_paths))
+
+
+# ---------------------------------------------------------------------------------------
+# Contracts
+# ---------------------------------------------------------------------------------------
+
+
+@functools.cache
+def _small(chunk_size, seed=0, num_trajectories=0):
+    ex = fxjax.examples.example1()
+    return fxjax.monte_carlo(ex.system, ex.corridor, 0.0, 40.0, ts=ex.ts(5), num_paths=1500,
+                             key=jax.random.key(seed), chunk_size=chunk_size, dt=0.2,
+                             num_trajectories=num_trajectories)
+
+
+def test_results_are_reproducible_from_the_key_and_independent_of_chunk_size():
+    a, b, c = _small(512), _small(512), _small(1500)
+    np.testing.assert_array_equal(a.num_hits, b.num_hits)
+    np.testing.assert_array_equal(a.num_hits, c.num_hits)
+    np.testing.assert_allclose(a.std_y, c.std_y, rtol=1e-12)
+    assert not np.array_equal(a.num_hits, _small(512, seed=1).num_hits)
+
+
+def test_sample_trajectories_are_the_first_simulated_paths():
+    mc = _small(512, num_trajectories=20)
+    assert mc.sample_y.shape == (20, mc.num_steps + 1)
+    assert mc.sample_ts.shape == (mc.num_steps + 1,)
+    # A sample path that leaves the corridor on the grid is flagged as a hit.
+    ex = fxjax.examples.example1()
+    walls = jax.vmap(ex.corridor.walls_at)(mc.sample_ts)
+    outside = np.any((mc.sample_y <= walls.lower) | (mc.sample_y >= walls.upper), axis=1)
+    assert np.all(mc.sample_hit[outside])
+    assert mc.sample_hit.dtype == bool
+
+
+def test_removed_walls_stop_hits_and_grid_contains_removal_time():
+    # Example 2's walls are removed at t = 80: no new hits afterwards.
+    ex, ode, mc = example_runs("example2")
+    after = np.asarray(ex.ts(11)) >= 80.0
+    np.testing.assert_array_equal(mc.num_hits[after], mc.num_hits[after][0])
+
+
+def test_bad_inputs_raise_clear_errors():
+    ex = fxjax.examples.example1()
+    args = (ex.system, ex.corridor, 0.0, 40.0)
+    kw = dict(ts=ex.ts(3), num_paths=10, key=jax.random.key(0))
+    with pytest.raises(ValueError, match="num_paths"):
+        fxjax.monte_carlo(*args, **{**kw, "num_paths": 0})
+    with pytest.raises(TypeError, match="num_paths"):
+        fxjax.monte_carlo(*args, **{**kw, "num_paths": 10.5})
+    with pytest.raises(TypeError, match="key"):
+        fxjax.monte_carlo(*args, **{**kw, "key": 0})
+    with pytest.raises(ValueError, match="dt"):
+        fxjax.monte_carlo(*args, **kw, dt=-0.1)
+    with pytest.raises(ValueError, match="num_trajectories"):
+        fxjax.monte_carlo(*args, **kw, num_trajectories=11)
+    with pytest.raises(ValueError, match="crossing"):
+        fxjax.monte_carlo(*args, **kw, crossing="bridge")
+    with pytest.raises(ValueError, match="ts"):
+        fxjax.monte_carlo(*args, **{**kw, "ts": jnp.array([0.0, 50.0])})
+    with pytest.raises(ValueError, match="cov0"):
+        fxjax.monte_carlo(*args, **kw, cov0=jnp.eye(3))
+    with pytest.raises(TypeError, match="system"):
+        fxjax.monte_carlo("system", ex.corridor, 0.0, 40.0, **kw)
+    with pytest.raises(TypeError, match="concrete"):
+        jax.jit(lambda t1: fxjax.monte_carlo(ex.system, ex.corridor, 0.0, t1, **kw).p_hit)(40.0)
