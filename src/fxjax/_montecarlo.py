@@ -181,8 +181,10 @@ def _transitions(system, grid, rtol, atol):
         A, G = system.A(grid[0]), system.G(grid[0])
         phi, Q = jax.vmap(_van_loan, in_axes=(None, None, 0))(A, G, h)
     else:
+        # Zero-length (padding) steps are solved over a unit step and discarded later.
+        tb = jnp.where(h > 0, grid[1:], grid[:-1] + 1)
         phi, Q = jax.vmap(_ode_transition, in_axes=(None, 0, 0, None, None))(
-            system, grid[:-1], grid[1:], rtol, atol)
+            system, grid[:-1], tb, rtol, atol)
     return phi, jax.vmap(_noise_factor)(Q)
 
 
@@ -237,9 +239,15 @@ class _Grid(eqx.Module):
     upper_on: Bool[Array, " steps"]
 
 
-def _make_grid(system, corridor, grid, rtol, atol) -> _Grid:
+def _make_grid(system, corridor, grid, num_steps, rtol, atol) -> _Grid:
+    """The grid's precomputed data; steps from `num_steps` on are padding (identity
+    transition, no noise, no walls) so that grids of similar length share a compilation."""
     dtype = grid.dtype
+    q = system.num_states
     phi, noise = _transitions(system, grid, rtol, atol)
+    pad = jnp.arange(grid.shape[0] - 1) >= num_steps
+    phi = jnp.where(pad[:, None, None], jnp.eye(q, dtype=phi.dtype), phi)
+    noise = jnp.where(pad[:, None, None], 0.0, noise)
     A = jax.vmap(system.A)(grid)
     A = jnp.broadcast_to(A, grid.shape + A.shape[-2:])
     CA = jnp.einsum("i,tij->tj", system.C, A).astype(dtype)
@@ -252,8 +260,10 @@ def _make_grid(system, corridor, grid, rtol, atol) -> _Grid:
         upper = jnp.where(before, jnp.inf, upper)
     d_l, v_l = jax.vmap(corridor.lower.value_and_velocity)(grid)
     d_u, v_u = jax.vmap(corridor.upper.value_and_velocity)(grid)
-    lower_on = jnp.isfinite(lower[:-1]) & jnp.isfinite(d_l[1:])
-    upper_on = jnp.isfinite(upper[:-1]) & jnp.isfinite(d_u[1:])
+    lower = jnp.where(jnp.concatenate([jnp.zeros(1, bool), pad]), -jnp.inf, lower)
+    upper = jnp.where(jnp.concatenate([jnp.zeros(1, bool), pad]), jnp.inf, upper)
+    lower_on = jnp.isfinite(lower[:-1]) & jnp.isfinite(d_l[1:]) & ~pad
+    upper_on = jnp.isfinite(upper[:-1]) & jnp.isfinite(d_u[1:]) & ~pad
     return _Grid(phi.astype(dtype), noise.astype(dtype), CA, (grid[1:] - grid[:-1]),
                  lower, upper, d_l.astype(dtype), d_u.astype(dtype), v_l.astype(dtype),
                  v_u.astype(dtype), lower_on, upper_on)
@@ -264,12 +274,13 @@ def _make_grid(system, corridor, grid, rtol, atol) -> _Grid:
 # --------------------------------------------------------------------------------------
 
 
-def _simulate_chunk(g: _Grid, C, init_factor, key, path_ids, num_paths, hermite, record):
+def _simulate_chunk(g: _Grid, C, init_factor, key, path_ids, num_paths, hermite, num_record):
     """Simulates paths `path_ids` (padding ids `>= num_paths` are masked out).
 
-    Returns per grid point `(new_hits, sum_y, sum_y²)` and, if `record`, `y` of each path
-    and whether it hit by `t1`. Each path's noise depends only on `key` and its id, so the
-    result does not depend on how paths are grouped into chunks."""
+    Returns per grid point `(new_hits, sum_y, sum_y²)`, and `y` on the grid of the first
+    `num_record` paths of the chunk with whether each hit by `t1`. Each path's noise depends
+    only on `key` and its id, so the result does not depend on how paths are grouped into
+    chunks."""
     dtype = C.dtype
     q = C.shape[0]
     key_init, key_steps = jax.random.split(key)
@@ -282,7 +293,7 @@ def _simulate_chunk(g: _Grid, C, init_factor, key, path_ids, num_paths, hermite,
 
     def outputs(y, new):
         yv = jnp.where(valid, y, 0.0)
-        return (jnp.sum(new, dtype=jnp.int32), jnp.sum(yv), jnp.sum(yv * yv)), y
+        return (jnp.sum(new, dtype=jnp.int32), jnp.sum(yv), jnp.sum(yv * yv)), y[:num_record]
 
     out0 = outputs(y, hit)
 
@@ -309,35 +320,21 @@ def _simulate_chunk(g: _Grid, C, init_factor, key, path_ids, num_paths, hermite,
     steps = jnp.arange(g.h.shape[0])
     (_, _, hit), (stats, ys) = jax.lax.scan(step, (x, y, hit), steps)
     stats = tuple(jnp.concatenate([a[None], b]) for a, b in zip(out0[0], stats))
-    if record:
-        return stats, jnp.concatenate([y[None], ys]).T, hit
-    return stats
+    return stats, jnp.concatenate([out0[1][None], ys]).T, hit[:num_record]
 
 
 @eqx.filter_jit
-def _prepare(system, corridor, t0, t1, ts, cov0, grid, rtol, atol):
+def _prepare(system, corridor, t0, t1, ts, cov0, grid, num_steps, rtol, atol):
     cov0 = check_values(system, corridor, t0, t1, ts, cov0)
-    return _make_grid(system, corridor, grid, rtol, atol), _noise_factor(cov0)
+    return _make_grid(system, corridor, grid, num_steps, rtol, atol), _noise_factor(cov0)
 
 
 @eqx.filter_jit
-def _run_chunks(g, C, init_factor, key, chunk_ids, chunk_size, num_paths, hermite):
-    """Sums the per-grid-point statistics over chunks `chunk_ids` (`lax.map`: one chunk in
-    memory at a time)."""
-
-    def one(c):
-        ids = c * chunk_size + jnp.arange(chunk_size)
-        return _simulate_chunk(g, C, init_factor, key, ids, num_paths, hermite, False)
-
-    hits, s1, s2 = jax.lax.map(one, chunk_ids)
-    return hits.sum(0), s1.sum(0), s2.sum(0)
-
-
-@eqx.filter_jit
-def _run_samples(g, C, init_factor, key, num, num_paths, hermite):
-    ids = jnp.arange(num)
-    _, ys, hit = _simulate_chunk(g, C, init_factor, key, ids, num_paths, hermite, True)
-    return ys, hit
+def _run_chunk(g, C, init_factor, key, chunk, chunk_size, num_paths, hermite, num_record):
+    """Chunk number `chunk` (paths `chunk · chunk_size` onwards), see `_simulate_chunk`.
+    Compiled once per `(q, steps, chunk_size, num_record)`, whatever `num_paths` is."""
+    ids = chunk * chunk_size + jnp.arange(chunk_size)
+    return _simulate_chunk(g, C, init_factor, key, ids, num_paths, hermite, num_record)
 
 
 def _check_key(key):
@@ -358,6 +355,9 @@ def _positive_int(x, name, minimum=1):
     if x < minimum:
         raise ValueError(f"`{name}` must be >= {minimum}, got {x}")
     return int(x)
+
+
+_STEP_BLOCK = 32  # grids are padded to a multiple of this many steps
 
 
 def monte_carlo(
@@ -427,25 +427,32 @@ def monte_carlo(
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"`dt` must be a positive finite step, got {dt}")
     grid_np, ts_index = _build_grid(t0, t1, ts, corridor, dt, dtype)
-    grid = jnp.asarray(grid_np, dtype)
-    g, init_factor = _prepare(system, corridor, t0, t1, ts, cov0, grid, rtol, atol)
+    num_steps = grid_np.shape[0] - 1
+    padded = np.pad(grid_np, (0, -num_steps % _STEP_BLOCK), mode="edge")
+    g, init_factor = _prepare(system, corridor, t0, t1, ts, cov0, jnp.asarray(padded, dtype),
+                              jnp.asarray(num_steps), rtol, atol)
     hermite = crossing == "hermite"
     C = system.C.astype(dtype)
 
-    chunk_size = min(chunk_size, num_paths)
+    # One chunk of paths in memory at a time; a Python loop over chunks (rather than
+    # `lax.map`) so that the compiled chunk does not depend on `num_paths` and progress can
+    # be shown. Sums of integer counts are exact, so chunking never changes `num_hits`.
+    chunk_size = max(min(chunk_size, num_paths), num_trajectories)
     num_chunks = -(-num_paths // chunk_size)
+    chunks = range(num_chunks)
     if progress:
         from tqdm.auto import tqdm
 
-        totals = None
-        for c in tqdm(range(num_chunks), desc="monte_carlo", unit="chunk"):
-            part = _run_chunks(g, C, init_factor, key, jnp.asarray([c]), chunk_size,
-                               num_paths, hermite)
+        chunks = tqdm(chunks, desc="monte_carlo", unit="chunk")
+    totals = None
+    for c in chunks:
+        part, ys, hit = _run_chunk(g, C, init_factor, key, jnp.asarray(c), chunk_size,
+                                   num_paths, hermite, num_trajectories)
+        if c == 0:
+            sample_y, sample_hit = ys, hit  # the first `num_trajectories` paths
+        if progress:
             part = jax.block_until_ready(part)
-            totals = part if totals is None else tuple(a + b for a, b in zip(totals, part))
-    else:
-        totals = _run_chunks(g, C, init_factor, key, jnp.arange(num_chunks), chunk_size,
-                             num_paths, hermite)
+        totals = part if totals is None else tuple(a + b for a, b in zip(totals, part))
     new_hits, s1, s2 = totals
     idx = jnp.asarray(ts_index)
     num_hits = jnp.cumsum(new_hits)[idx]
@@ -456,13 +463,14 @@ def monte_carlo(
                                                                                    1))
     std_y = jnp.sqrt(var_y).astype(dtype)
 
-    sample_ts = sample_y = sample_hit = None
+    sample_ts = None
     if num_trajectories > 0:
-        sample_y, sample_hit = _run_samples(g, C, init_factor, key, num_trajectories,
-                                            num_paths, hermite)
-        sample_ts = grid
+        sample_y = sample_y[:, : num_steps + 1]
+        sample_ts = jnp.asarray(grid_np, dtype)
+    else:
+        sample_y = sample_hit = None
     return MonteCarloSolution(
         ts=ts, p_hit=p_hit, stderr=stderr, num_hits=num_hits, mean_y=mean_y, std_y=std_y,
-        num_paths=num_paths, num_steps=int(grid_np.shape[0] - 1),
+        num_paths=num_paths, num_steps=int(num_steps),
         dt=float(np.max(np.diff(grid_np))), crossing=crossing, sample_ts=sample_ts,
         sample_y=sample_y, sample_hit=sample_hit)
