@@ -20,12 +20,12 @@ def _concrete(*xs) -> bool:
 
 
 def _system_dtype(system: LinearSystem, cov0):
-    a = jax.eval_shape(system.A, 0.0)
-    g = jax.eval_shape(system.G, 0.0)
-    dtypes = [a.dtype, g.dtype, system.C.dtype]
-    if cov0 is not None:
-        dtypes.append(jnp.asarray(cov0).dtype)
-    dtype = jnp.result_type(*dtypes)
+    """The working dtype: that of the system's array leaves (and `cov0`), not a guess."""
+    leaves = [x for x in jax.tree_util.tree_leaves(system) if eqx.is_array(x)]
+    dtypes = [x.dtype for x in leaves if jnp.issubdtype(x.dtype, jnp.inexact)]
+    if cov0 is not None and hasattr(cov0, "dtype"):
+        dtypes.append(cov0.dtype)
+    dtype = jnp.result_type(*dtypes) if dtypes else jnp.result_type(float)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
     return dtype
@@ -116,6 +116,12 @@ def check_values(system, corridor, t0, t1, ts, cov0):
     return cov0
 
 
+# The cumulative hazard is carried as `Λ / HAZARD_SCALE`: its absolute tolerance is then
+# `atol · HAZARD_SCALE`, so that P_hit of 1e-9 and below keeps its relative accuracy while
+# `rtol` governs large values.
+HAZARD_SCALE = 1e-4
+
+
 def _vector_field(t, state, args):
     system, corridor, hazard = args
     cov, _ = state
@@ -123,7 +129,7 @@ def _vector_field(t, state, args):
     G = system.G(t)
     dcov = covariance_rhs(A, G, cov).astype(cov.dtype)
     rate = hazard_rate(hazard, system, corridor, t, cov, dtype=cov.dtype)
-    return dcov, rate.astype(cov.dtype)
+    return dcov, (rate / HAZARD_SCALE).astype(cov.dtype)
 
 
 def default_controller(rtol, atol, jump_ts):
@@ -143,8 +149,8 @@ def first_excursion(
     cov0=None,
     method: str | AbstractHazard = "paper",
     solver: diffrax.AbstractSolver | None = None,
-    rtol: float = 1e-8,
-    atol: float = 1e-12,
+    rtol: float = 1e-7,
+    atol: float = 1e-10,
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
     max_steps: int = 4096,
@@ -166,7 +172,8 @@ def first_excursion(
     - `cov0`: `(q, q)` initial state covariance (default zero, the paper's examples).
     - `method`: `"paper"` (Eq. 1 as published), `"rice"` (exact moving-wall flux), any name
       registered with `fxjax.register_hazard`, or an `AbstractHazard` instance.
-    - `solver`: a diffrax solver (default `diffrax.Tsit5()`).
+    - `solver`: a diffrax solver (default `diffrax.Dopri8()`: the hazard is smooth between
+      jumps, so a high order takes few steps; about 30 on Example 1 at the defaults).
     - `rtol`, `atol`: tolerances of the default `diffrax.PIDController`.
     - `stepsize_controller`: replaces the default controller. Switch-on and removal times
       are always given to it as `jump_ts` (wrapped in a `diffrax.ClipStepSizeController`).
@@ -179,7 +186,7 @@ def first_excursion(
     """
     dtype, t0, t1, ts, cov0 = prepare_inputs(system, corridor, t0, t1, ts, cov0)
     hazard = resolve_hazard(method)
-    solver = diffrax.Tsit5() if solver is None else solver
+    solver = diffrax.Dopri8() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     return _solve(system, corridor, hazard, t0, t1, ts, cov0, solver, rtol, atol,
                   stepsize_controller, adjoint, max_steps, dt0, throw)
@@ -215,10 +222,12 @@ def _solve(system, corridor, hazard, t0, t1, ts, cov0, solver, rtol, atol,
     )
     if t_on is None:
         covs, cum_hazard = sol.ys
+        cum_hazard = cum_hazard * HAZARD_SCALE
         log_n_on = log_n_at(system, corridor, t0, cov0)
         log_rel = log_n_on - cum_hazard
     else:
         (covs, cum_hazard), (cov_on, _) = sol.ys
+        cum_hazard = cum_hazard * HAZARD_SCALE
         log_n_on = log_n_at(system, corridor, t_on, cov_on[0])
         log_rel = jnp.where(ts >= t_on, log_n_on - cum_hazard, 0.0)
     covs = 0.5 * (covs + jnp.swapaxes(covs, -1, -2))

@@ -34,7 +34,7 @@ class FirstExcursionSolution(eqx.Module):
     @property
     def p_hit(self) -> Float[Array, " times"]:
         """`P_hit(t) = 1 - P_a(t)`, as `-expm1(log P_a)` (exact for tiny values)."""
-        return -jnp.expm1(self.log_reliability)
+        return -jnp.expm1(self.log_reliability) + 0.0  # + 0.0: no -0.0
 
     @property
     def reliability(self) -> Float[Array, " times"]:

@@ -57,7 +57,8 @@ def as_time_function(value, *, name: str) -> AbstractTimeFunction | Callable:
     try:
         arr = jnp.asarray(value)
     except TypeError as e:
-        raise TypeError(f"`{name}` must be an array or a callable `t -> array`, got {value!r}") from e
+        raise TypeError(
+            f"`{name}` must be an array or a callable `t -> array`, got {value!r}") from e
     if not jnp.issubdtype(arr.dtype, jnp.inexact):
         arr = arr.astype(jnp.result_type(float))
     return Constant(arr)

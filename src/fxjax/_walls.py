@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
@@ -29,6 +28,8 @@ class AbstractWall(AbstractTimeFunction):
     def value_and_velocity(self, t) -> tuple[Array, Array]:
         """`(d(t), ḋ(t))`, the velocity by forward-mode autodiff (a jvp in `t`)."""
         t = jnp.asarray(t)
+        if not jnp.issubdtype(t.dtype, jnp.inexact):
+            t = t.astype(jnp.result_type(float))
         d, v = jax.jvp(self.__call__, (t,), (jnp.ones_like(t),))
         # An infinite wall has no velocity; avoid inf - inf in its tangent.
         v = jnp.where(jnp.isfinite(d), v, 0.0)
