@@ -80,8 +80,6 @@ class Corridor(eqx.Module):
             if np.any(np.asarray(lo.value) >= np.asarray(up.value)):
                 raise ValueError(f"the corridor needs d_L < d_U, got d_L = {lo.value}, "
                                  f"d_U = {up.value}")
-            if np.isneginf(np.asarray(up.value)) or np.isposinf(np.asarray(lo.value)):
-                raise ValueError("the upper wall cannot be -inf nor the lower wall +inf")
         for name in ("t_on", "t_off_lower", "t_off_upper"):
             x = getattr(self, name)
             if x is not None and not isinstance(x, jax.core.Tracer):

@@ -1,0 +1,118 @@
+"""Bad input gets a clear error: at construction / trace time where values are concrete,
+and from `eqx.error_if` inside jit where they are traced."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fxjax
+
+EX1 = fxjax.examples.example1()
+A1, G1, C1 = EX1.system.A.value, EX1.system.G.value, EX1.system.C
+TS = jnp.linspace(0.0, 10.0, 3)
+
+
+def solve(system=EX1.system, corridor=EX1.corridor, t0=0.0, t1=10.0, **kwargs):
+    kwargs.setdefault("ts", TS)
+    return fxjax.first_excursion(system, corridor, t0, t1, **kwargs)
+
+
+@pytest.mark.parametrize(
+    "A, G, C, match",
+    [
+        (jnp.zeros((3, 3)), G1, C1, r"A\(t\)` must have shape \(4, 4\)"),
+        (A1, jnp.zeros((3, 2)), C1, r"G\(t\)` must have shape \(4, m\)"),
+        (A1, G1, jnp.zeros((4, 4)), r"`C` must be a \(q,\) row"),
+        (A1.at[0, 0].set(jnp.nan), G1, C1, "`A` contains NaN or inf"),
+        (A1, G1.at[0, 0].set(jnp.inf), C1, "`G` contains NaN or inf"),
+        (A1, G1.at[2, 0].set(0.1), C1, "C @ G = 0"),
+    ],
+)
+def test_bad_plant_raises_at_construction(A, G, C, match):
+    with pytest.raises(ValueError, match=match):
+        fxjax.LinearSystem(A, G, C)
+
+
+def test_time_varying_noise_on_output_is_caught_inside_the_solve():
+    # C G(t) = 0 only for t < 5: the check samples G over the horizon.
+    G = lambda t: G1.at[2, 0].set(jnp.where(t > 5.0, 0.1, 0.0))
+    system = fxjax.LinearSystem(A1, G, C1)
+    with pytest.raises(Exception, match=r"C @ G\(t\) = 0"):
+        solve(system)
+
+
+def test_time_varying_nan_in_A_is_caught_inside_the_solve():
+    system = fxjax.LinearSystem(lambda t: A1 * jnp.where(t > 7.0, jnp.nan, 1.0), G1, C1)
+    with pytest.raises(Exception, match=r"`A\(t\)` contains NaN or inf"):
+        solve(system)
+
+
+def test_bad_corridor_raises():
+    with pytest.raises(ValueError, match="d_L < d_U"):
+        fxjax.Corridor(0.5, 0.4)
+    with pytest.raises(ValueError, match="d_L < d_U"):
+        fxjax.Corridor(0.5, 0.5)
+    with pytest.raises(ValueError, match="NaN"):
+        fxjax.Corridor(jnp.nan, 0.5)
+    with pytest.raises(ValueError, match="d_L < d_U"):
+        fxjax.Corridor(-jnp.inf, -jnp.inf)
+    with pytest.raises(ValueError, match="before `t_on`"):
+        fxjax.Corridor(-1.0, 1.0, t_on=5.0, t_off=2.0)
+    with pytest.raises(ValueError, match="must be finite"):
+        fxjax.Corridor(-1.0, 1.0, t_on=jnp.inf)
+    with pytest.raises(ValueError, match="scalar wall position"):
+        fxjax.Corridor(jnp.zeros(3), 1.0)
+    with pytest.raises(TypeError, match="callable"):
+        fxjax.Corridor("wall", 1.0)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        fxjax.InterpolatedWall([0.0, 2.0, 1.0], [0.1, 0.2, 0.3])
+
+
+def test_crossing_time_varying_walls_are_caught_inside_the_solve():
+    corridor = fxjax.Corridor(fxjax.SinusoidWall(0.0, 0.5, 20.0), 0.3)
+    with pytest.raises(Exception, match=r"d_L\(t\) < d_U\(t\)"):
+        solve(corridor=corridor)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(t0=5.0, t1=5.0), "need t1 > t0"),
+        (dict(t0=5.0, t1=1.0), "need t1 > t0"),
+        (dict(ts=jnp.array([0.0, 20.0])), r"`ts` must lie in \[t0, t1\]"),
+        (dict(ts=jnp.array([3.0, 1.0])), "non-decreasing"),
+        (dict(ts=jnp.zeros((2, 2))), "1-D"),
+        (dict(cov0=jnp.ones((3, 3))), r"`cov0` must have shape \(4, 4\)"),
+        (dict(cov0=jnp.eye(4).at[0, 1].set(0.5)), "symmetric"),
+        (dict(cov0=-jnp.eye(4)), "positive semi-definite"),
+        (dict(cov0=jnp.eye(4) * jnp.nan), "NaN"),
+        (dict(corridor=fxjax.Corridor(-1.0, 1.0, t_on=20.0)), r"`t_on` = 20.0 must lie in"),
+    ],
+)
+def test_bad_solve_arguments_raise_value_error(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        solve(**kwargs)
+
+
+def test_wrong_types_and_methods_raise():
+    with pytest.raises(TypeError, match="fxjax.LinearSystem"):
+        fxjax.first_excursion("plant", EX1.corridor, 0.0, 1.0, ts=[1.0])
+    with pytest.raises(TypeError, match="fxjax.Corridor"):
+        fxjax.first_excursion(EX1.system, (-1.0, 1.0), 0.0, 1.0, ts=[1.0])
+    with pytest.raises(ValueError, match="unknown method 'bogus'"):
+        solve(method="bogus")
+    with pytest.raises(TypeError, match="`ts`"):
+        fxjax.first_excursion(EX1.system, EX1.corridor, 0.0, 1.0, ts=None)
+
+
+def test_traced_bad_values_are_caught_inside_jit():
+    @jax.jit
+    def f(t1, cov0):
+        return solve(t1=t1, ts=jnp.array([1.0]), cov0=cov0).p_hit
+
+    with pytest.raises(Exception, match="need t1 > t0"):
+        f(-1.0, jnp.zeros((4, 4)))
+    with pytest.raises(Exception, match="positive semi-definite"):
+        f(10.0, -jnp.eye(4))
+    assert np.isfinite(float(f(10.0, jnp.zeros((4, 4)))[0]))
