@@ -395,12 +395,13 @@ def test_risk_cost_is_log_space_exact():
 
 def test_float32_is_finite_and_close_to_float64():
     ex32 = fxjax.examples.example1(jnp.float32)
-    sol = fxjax.first_excursion(ex32.system, ex32.corridor, 0.0, 40.0, ts=TS1, rtol=1e-5,
-                                atol=1e-8)
+    sol = fxjax.first_excursion(ex32.system, ex32.corridor, 0.0, 40.0, ts=TS1)
     assert sol.p_hit.dtype == jnp.float32
     assert np.all(np.isfinite(np.asarray(sol.p_hit)))
-    # float32 resolves P_hit to about 1e-6 absolute here (measured 2e-7; see README).
-    np.testing.assert_allclose(sol.p_hit, ref_ex1(), atol=3e-6, rtol=0)
+    # At its default tolerances (1e-5, 1e-8) float32 gives P_hit to ~2e-8 absolute here
+    # (measured; README): allow 1e-6, float32's resolution of log P_a ~ 0.05 times a few eps.
+    np.testing.assert_allclose(np.asarray(sol.p_hit, np.float64), ref_ex1(), atol=1e-6, rtol=0)
+    assert int(sol.stats["num_steps"]) < 60
 
 
 def test_p_hit_is_not_rounded_for_tiny_values():

@@ -132,6 +132,17 @@ def _vector_field(t, state, args):
     return dcov, (rate / HAZARD_SCALE).astype(cov.dtype)
 
 
+def default_tolerances(dtype, rtol=None, atol=None):
+    """`(rtol, atol)`: 1e-7, 1e-10 in float64 (P_hit to ~1e-8 on the paper's examples),
+    1e-5, 1e-8 in float32."""
+    single = jnp.finfo(dtype).bits <= 32
+    if rtol is None:
+        rtol = 1e-5 if single else 1e-7
+    if atol is None:
+        atol = 1e-8 if single else 1e-10
+    return rtol, atol
+
+
 def default_controller(rtol, atol, jump_ts):
     pid = diffrax.PIDController(rtol=rtol, atol=atol)
     if not jump_ts:
@@ -149,8 +160,8 @@ def first_excursion(
     cov0=None,
     method: str | AbstractHazard = "paper",
     solver: diffrax.AbstractSolver | None = None,
-    rtol: float = 1e-7,
-    atol: float = 1e-10,
+    rtol: float | None = None,
+    atol: float | None = None,
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
     max_steps: int = 4096,
@@ -174,7 +185,9 @@ def first_excursion(
       registered with `fxjax.register_hazard`, or an `AbstractHazard` instance.
     - `solver`: a diffrax solver (default `diffrax.Dopri8()`: the hazard is smooth between
       jumps, so a high order takes few steps; about 30 on Example 1 at the defaults).
-    - `rtol`, `atol`: tolerances of the default `diffrax.PIDController`.
+    - `rtol`, `atol`: tolerances of the default `diffrax.PIDController`; by default
+      `1e-7`, `1e-10` in float64 and `1e-5`, `1e-8` in float32 (tighter than float32's
+      resolution only costs steps).
     - `stepsize_controller`: replaces the default controller. Switch-on and removal times
       are always given to it as `jump_ts` (wrapped in a `diffrax.ClipStepSizeController`).
     - `adjoint`: a diffrax adjoint (default `RecursiveCheckpointAdjoint`, reverse mode).
@@ -186,6 +199,7 @@ def first_excursion(
     """
     dtype, t0, t1, ts, cov0 = prepare_inputs(system, corridor, t0, t1, ts, cov0)
     hazard = resolve_hazard(method)
+    rtol, atol = default_tolerances(dtype, rtol, atol)
     solver = diffrax.Dopri8() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     return _solve(system, corridor, hazard, t0, t1, ts, cov0, solver, rtol, atol,
