@@ -217,3 +217,9 @@ def test_bad_inputs_raise_clear_errors():
         fxjax.monte_carlo("system", ex.corridor, 0.0, 40.0, **kw)
     with pytest.raises(TypeError, match="concrete"):
         jax.jit(lambda t1: fxjax.monte_carlo(ex.system, ex.corridor, 0.0, t1, **kw).p_hit)(40.0)
+
+
+def test_results_keep_the_dtype_of_the_system():
+    mc = _small(512)
+    assert mc.p_hit.dtype == mc.std_y.dtype == mc.stderr.dtype == jnp.float64
+    np.testing.assert_allclose(mc.p_hit, np.asarray(mc.num_hits) / 1500, rtol=1e-15)

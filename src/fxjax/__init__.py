@@ -21,6 +21,7 @@ from ._hazard import (
     register_hazard as register_hazard,
 )
 from ._montecarlo import MonteCarloSolution as MonteCarloSolution, monte_carlo as monte_carlo
+from ._plotting import plot_first_excursion as plot_first_excursion
 from ._solution import FirstExcursionSolution as FirstExcursionSolution
 from ._system import (
     AbstractTimeFunction as AbstractTimeFunction,

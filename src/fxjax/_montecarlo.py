@@ -441,7 +441,7 @@ def monte_carlo(
     num_chunks = -(-num_paths // chunk_size)
     chunks = range(num_chunks)
     if progress:
-        from tqdm.auto import tqdm
+        from tqdm import tqdm
 
         chunks = tqdm(chunks, desc="monte_carlo", unit="chunk")
     totals = None
@@ -456,12 +456,12 @@ def monte_carlo(
     new_hits, s1, s2 = totals
     idx = jnp.asarray(ts_index)
     num_hits = jnp.cumsum(new_hits)[idx]
-    p_hit = (num_hits / num_paths).astype(dtype)
+    p_hit = num_hits.astype(dtype) / num_paths
     stderr = jnp.sqrt(p_hit * (1 - p_hit) / num_paths)
-    mean_y = (s1[idx] / num_paths).astype(dtype)
-    var_y = jnp.maximum(s2[idx] / num_paths - mean_y**2, 0.0) * (num_paths / max(num_paths - 1,
-                                                                                   1))
-    std_y = jnp.sqrt(var_y).astype(dtype)
+    mean_y = s1[idx] / num_paths
+    var_y = jnp.maximum(s2[idx] / num_paths - mean_y**2, 0.0) * (num_paths
+                                                                 / max(num_paths - 1, 1))
+    std_y = jnp.sqrt(var_y)
 
     sample_ts = None
     if num_trajectories > 0:
