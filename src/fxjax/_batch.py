@@ -1,0 +1,422 @@
+"""`first_excursion_batch`: many corridors for one plant, sharing one covariance solve.
+
+`Σ(t)` does not depend on the walls (paper, end of Section 2.2), so it is computed once, at the
+nodes of composite Gauss-Legendre panels on `[t0, t1]`: in closed form for a time-invariant
+plant (Van Loan's block exponential, chained panel by panel), otherwise by one diffrax solve of
+the Riccati equation alone. The hazard of every candidate is then evaluated at those nodes with
+`fxjax._hazard.hazard_rate` (the same function the joint solve integrates, so every registered
+`method` works unchanged) and `Λ = ∫ C dt` is accumulated by quadrature:
+
+- panel integrals are Gauss-Legendre sums, `Λ` at panel ends their cumulative sum;
+- `Λ` at a report time inside a panel integrates the panel's Lagrange interpolant of the hazard
+  (spectral integration), so report times never need to be panel ends;
+- switch-on and removal times (`t_on`, `t_off`) are panel ends, so no panel straddles a jump of
+  the hazard. Jump times that do not depend on the candidate's parameters go into the shared
+  grid; jump times that do (e.g. a per-candidate arrival time) split that candidate's panels,
+  and `Σ` at the moved nodes comes from the shared panel's degree-`K-1` interpolant of `Σ`
+  (exact to ~1e-12 for panels short against the plant's time scales).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ._corridor import Corridor
+from ._first_excursion import check_values, prepare_inputs
+from ._hazard import AbstractHazard, hazard_rate, log_n_at, resolve_hazard
+from ._solution import FirstExcursionSolution
+from ._system import LinearSystem, covariance_rhs
+
+_JUMP_NAMES = ("t_on", "t_off_lower", "t_off_upper")
+
+
+# ---------------------------------------------------------------------------------------------
+# Quadrature rule on [-1, 1]: Gauss-Legendre nodes, weights, Lagrange basis and its integrals.
+# ---------------------------------------------------------------------------------------------
+
+
+@functools.cache
+def _rule(num_nodes: int):
+    """`(x, w, basis_denominators, integral_coefficients)` of the `num_nodes`-point rule:
+    `∫_{-1}^{x} ℓ_k(u) du = Σ_j coef[j, k] x^j` for the Lagrange basis `ℓ_k` on the nodes."""
+    x, w = np.polynomial.legendre.leggauss(num_nodes)
+    denom = np.array([np.prod([x[k] - x[j] for j in range(num_nodes) if j != k])
+                      for k in range(num_nodes)])
+    coef = np.zeros((num_nodes + 1, num_nodes))
+    for k in range(num_nodes):
+        basis = np.polynomial.Polynomial.fromroots(np.delete(x, k)) / denom[k]
+        coef[:, k] = basis.integ(lbnd=-1.0).coef
+    return x, w, denom, coef
+
+
+def _lagrange_basis(x, nodes, denom):
+    """`ℓ_k(x)` for `x (...,)`: `(..., K)`, in product form (exact at the nodes, no 0/0)."""
+    diffs = x[..., None] - nodes  # (..., K)
+    k = nodes.shape[0]
+    eye = np.eye(k, dtype=bool)
+    numer = jnp.prod(jnp.where(eye, 1.0, diffs[..., None, :]), axis=-1)
+    return numer / denom
+
+
+def _basis_integral(x, coef):
+    """`∫_{-1}^{x} ℓ_k`, `(..., K)`."""
+    out = jnp.zeros(x.shape + (coef.shape[1],), x.dtype)
+    for j in range(coef.shape[0] - 1, -1, -1):  # Horner (x**0 would have a NaN gradient at 0)
+        out = out * x[..., None] + coef[j]
+    return out
+
+
+def _local_coordinate(t, start, width):
+    width_safe = jnp.where(width > 0, width, 1.0)
+    return jnp.clip(2.0 * (t - start) / width_safe - 1.0, -1.0, 1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The shared covariance Σ(t) at the panel nodes.
+# ---------------------------------------------------------------------------------------------
+
+
+def _van_loan(A, G, s):
+    """`(Φ(s), W(s))` with `Φ = e^{As}` and `W = ∫_0^s Φ(u) G Gᵀ Φ(u)ᵀ du` from one block
+    exponential (Van Loan 1978): `expm([[A, GGᵀ], [0, -Aᵀ]] s) = [[Φ, W Φ^{-ᵀ}], [0, Φ^{-ᵀ}]]`."""
+    q = A.shape[0]
+    GG = G @ G.T
+    GG = 0.5 * (GG + GG.T)
+    M = jnp.block([[A, GG], [jnp.zeros_like(A), -A.T]])
+    E = jax.scipy.linalg.expm(M * s)
+    phi = E[:q, :q]
+    W = E[:q, q:] @ phi.T
+    return phi, 0.5 * (W + W.T)
+
+
+def _covariance_closed_form(system, breaks, offsets, cov0):
+    """`Σ` at the nodes `breaks[p] + offsets[p, k]` of a time-invariant plant: `(P, K, q, q)`.
+    Panel ends are chained `Σ_{p+1} = Φ(h_p) Σ_p Φ(h_p)ᵀ + W(h_p)`, so each exponential is
+    over one short panel (no growth of `e^{-Aᵀs}` over long horizons)."""
+    A = system.A(breaks[0])
+    G = system.G(breaks[0])
+    widths = jnp.diff(breaks)
+    phi_h, W_h = jax.vmap(lambda s: _van_loan(A, G, s))(widths)
+
+    def step(cov, xs):
+        phi, W = xs
+        nxt = phi @ cov @ phi.T + W
+        return 0.5 * (nxt + nxt.T), cov
+
+    _, starts = jax.lax.scan(step, cov0, (phi_h, W_h))
+    phi_s, W_s = jax.vmap(jax.vmap(lambda s: _van_loan(A, G, s)))(offsets)
+    cov = jnp.einsum("pkij,pjl,pkml->pkim", phi_s, starts, phi_s) + W_s
+    return 0.5 * (cov + jnp.swapaxes(cov, -1, -2)), diffrax.RESULTS.successful, {}
+
+
+def _covariance_rhs_field(t, cov, system):
+    return covariance_rhs(system.A(t), system.G(t), cov).astype(cov.dtype)
+
+
+def _covariance_ode(system, t0, t1, times, cov0, solver, rtol, atol, max_steps, throw):
+    """`Σ` at `times (N,)` (non-decreasing) from one diffrax solve of the Riccati equation."""
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_covariance_rhs_field), solver, t0, t1, None, cov0, args=system,
+        saveat=diffrax.SaveAt(ts=times),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        max_steps=max_steps, throw=throw,
+    )
+    cov = 0.5 * (sol.ys + jnp.swapaxes(sol.ys, -1, -2))
+    return cov, sol.result, sol.stats
+
+
+# ---------------------------------------------------------------------------------------------
+# One candidate.
+# ---------------------------------------------------------------------------------------------
+
+
+def _shared_jump_times(corridor: Corridor):
+    """`(shared, per_candidate)`: jump times that are constants of the trace (they do not
+    depend on the parameters) and the names of those that do."""
+    shared, per_candidate, seen = [], [], []
+    for name in _JUMP_NAMES:
+        x = getattr(corridor, name)
+        if x is None or any(x is y for y in seen):
+            continue
+        seen.append(x)
+        if isinstance(x, jax.core.Tracer):
+            per_candidate.append(name)
+        else:
+            shared.append(x)
+    return shared, tuple(per_candidate)
+
+
+def _check_corridor(corridor: Corridor, samples, t0, t1, token):
+    """The joint solve's corridor checks (`eqx.error_if`), for one candidate."""
+    walls = jax.vmap(corridor.walls_at)(samples)
+    active = jnp.ones_like(samples, dtype=bool)
+    if corridor.t_on is not None:
+        active = samples >= corridor.t_on
+    token = eqx.error_if(token, jnp.any(active & (walls.lower >= walls.upper)),
+                         "the corridor needs d_L(t) < d_U(t) while it is on; it fails for some "
+                         "candidate at some sampled time")
+    token = eqx.error_if(token, jnp.any(jnp.isnan(walls.lower) | jnp.isnan(walls.upper)),
+                         "a wall is NaN for some candidate at some sampled time")
+    if corridor.t_on is not None:
+        token = eqx.error_if(token, (corridor.t_on < t0) | (corridor.t_on > t1),
+                             "`t_on` must lie in [t0, t1] for every candidate")
+    return token
+
+
+def _candidate(p, *, corridor_fn, per_candidate, system, hazard, grid, ts, t0, t1, samples,
+               dtype):
+    """`log P_a (times,)` for the candidate with parameters `p`."""
+    x, w, denom, coef = grid["rule"]
+    shared_breaks, shared_cov = grid["breaks"], grid["cov"]
+    corridor = corridor_fn(p)
+    num_nodes = x.shape[0]
+
+    if per_candidate:
+        # This candidate's jump times split the shared panels; Σ at the moved nodes from the
+        # interpolant of Σ on the shared panel that contains them.
+        jumps = [jnp.clip(jnp.asarray(getattr(corridor, n), dtype), t0, t1)
+                 for n in per_candidate]
+        breaks = jnp.sort(jnp.concatenate([shared_breaks, jnp.stack(jumps)]))
+        widths = jnp.diff(breaks)
+        nodes = breaks[:-1, None] + 0.5 * widths[:, None] * (x + 1.0)
+        mids = 0.5 * (breaks[:-1] + breaks[1:])
+        home = jnp.clip(jnp.searchsorted(shared_breaks, mids, side="right") - 1, 0,
+                        shared_breaks.shape[0] - 2)
+        home_start = shared_breaks[home]
+        home_width = shared_breaks[home + 1] - home_start
+        u = _local_coordinate(nodes, home_start[:, None], home_width[:, None])
+        basis = _lagrange_basis(u, x, denom)  # (P, K, K)
+        cov = jnp.einsum("pkj,pjab->pkab", basis, shared_cov[home])
+    else:
+        breaks = shared_breaks
+        widths = jnp.diff(breaks)
+        nodes = grid["nodes"]
+        cov = shared_cov
+
+    # ---- the hazard at every node: the one shared implementation ----
+    num_panels = widths.shape[0]
+    rate = jax.vmap(lambda t, S: hazard_rate(hazard, system, corridor, t, S, dtype))(
+        nodes.reshape(-1), cov.reshape((-1,) + cov.shape[-2:]))
+    rate = rate.reshape(num_panels, num_nodes).astype(dtype)
+
+    # ---- Λ at panel starts (Gauss-Legendre), then at the report times (interpolant) ----
+    half = 0.5 * widths
+    panel_integrals = half * (rate @ w)
+    cum = jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(panel_integrals)])
+    idx = jnp.clip(jnp.searchsorted(breaks, ts, side="right") - 1, 0, num_panels - 1)
+    u_ts = _local_coordinate(ts, breaks[idx], widths[idx])
+    partial = half[idx] * jnp.sum(_basis_integral(u_ts, coef) * rate[idx], axis=-1)
+    cum_hazard = cum[idx] + partial
+
+    # ---- switch-on: P_a(t_on) = n(t_on) (paper, Remark 1) ----
+    if corridor.t_on is None:
+        log_rel = log_n_at(system, corridor, t0, grid["cov0"]) - cum_hazard
+    else:
+        t_on = jnp.clip(jnp.asarray(corridor.t_on, dtype), t0, t1)
+        cov_on = _interpolate_shared(grid, t_on)
+        log_rel = jnp.where(ts >= corridor.t_on,
+                            log_n_at(system, corridor, t_on, cov_on) - cum_hazard, 0.0)
+    log_rel = jnp.minimum(log_rel, 0.0)
+    return _check_corridor(corridor, samples, t0, t1, log_rel)
+
+
+def _interpolate_shared(grid, t):
+    """`Σ(t)` from the shared panels' interpolants (`t` scalar or `(n,)`)."""
+    x, _, denom, _ = grid["rule"]
+    breaks, cov = grid["breaks"], grid["cov"]
+    # A time at a panel end belongs to the panel on its right (the switch-on convention).
+    p = jnp.clip(jnp.searchsorted(breaks, t, side="right") - 1, 0, breaks.shape[0] - 2)
+    u = _local_coordinate(t, breaks[p], breaks[p + 1] - breaks[p])
+    basis = _lagrange_basis(u, x, denom)
+    return jnp.einsum("...k,...kab->...ab", basis, cov[p])
+
+
+# ---------------------------------------------------------------------------------------------
+# The public function.
+# ---------------------------------------------------------------------------------------------
+
+
+def first_excursion_batch(
+    system: LinearSystem,
+    corridor_fn,
+    params,
+    t0,
+    t1,
+    *,
+    ts,
+    cov0=None,
+    method: str | AbstractHazard = "paper",
+    num_panels: int = 16,
+    nodes_per_panel: int = 8,
+    grading: float = 1.5,
+    covariance: str = "auto",
+    solver: diffrax.AbstractSolver | None = None,
+    rtol: float = 1e-10,
+    atol: float = 1e-14,
+    max_steps: int = 4096,
+    chunk_size: int | None = None,
+    devices=None,
+    throw: bool = True,
+) -> FirstExcursionSolution:
+    """First-excursion probabilities of many corridors for one plant, with `Σ(t)` computed
+    once and shared (paper, end of Section 2.2).
+
+    Agrees with `first_excursion` (the joint solve) candidate by candidate; use the joint solve
+    when the plant itself depends on the candidate (e.g. `A` on the speed `U`).
+
+    **Arguments:**
+
+    - `system`: the shared `LinearSystem`.
+    - `corridor_fn`: `p -> Corridor`, one candidate from its parameters. Define it once and
+      reuse it: it is a static argument of the compiled function.
+    - `params`: a pytree of arrays with a leading batch axis `(batch, ...)`; candidate `i` is
+      `corridor_fn(tree_map(lambda x: x[i], params))`. Differentiable.
+    - `t0`, `t1`, `ts`, `cov0`, `method`: as in `first_excursion`.
+    - `num_panels`: Gauss-Legendre panels on `[t0, t1]`, with ends `t0 + (t1 - t0)(i/P)^grading`
+      (jump times add panel ends). The defaults (16 panels of 8 nodes, grading 1.5) agree with
+      a tight joint solve to ~1e-9 in `P_hit` on Example 1 and ~3e-8 on Example 2; 32 panels
+      give ~1e-11. For Example 1, 8 panels (half the cost) still give ~2e-7.
+    - `nodes_per_panel`: Gauss-Legendre nodes per panel (`K`, 1 to 32).
+    - `grading`: `≥ 1`; shorter panels near `t0`, where a start from rest makes the hazard rise
+      like `exp(-c / t³)` (hard for polynomials). Use 1 for a stationary start.
+    - `covariance`: `"auto"` (closed form for a time-invariant plant, else ODE), `"closed_form"`
+      or `"ode"`.
+    - `solver`, `rtol`, `atol`, `max_steps`, `throw`: for the covariance ODE (default
+      `diffrax.Tsit5()`); unused by the closed form.
+    - `chunk_size`: candidates evaluated together (memory is `O(chunk_size · nodes)`); chunks
+      run one after another with `lax.map`. Default: all at once up to 2048.
+    - `devices`: the devices to shard the batch over (default `jax.devices()`); the batch axis
+      is split over a one-axis `Mesh` with `NamedSharding`.
+
+    **Returns:** a `FirstExcursionSolution` whose `log_reliability`, `p_hit`, `reliability`,
+    `ts` and `cov_y` have shape `(batch, times)`; `cov` is the shared `(times, q, q)` (it does
+    not depend on the walls, and a batch copy would cost `batch · times · q²`). `stats` are
+    those of the covariance solve.
+    """
+    dtype, t0, t1, ts, cov0 = prepare_inputs(system, None, t0, t1, ts, cov0)
+    if not callable(corridor_fn):
+        raise TypeError(f"`corridor_fn` must be a callable `params -> Corridor`, got "
+                        f"{corridor_fn!r}")
+    leaves = jax.tree.leaves(params)
+    if not leaves:
+        raise ValueError("`params` has no array leaves; it needs a leading batch axis")
+    leaves = [jnp.asarray(x) for x in leaves]
+    if any(x.ndim == 0 for x in leaves):
+        raise ValueError("every leaf of `params` needs a leading batch axis (got a scalar)")
+    sizes = {x.shape[0] for x in leaves}
+    if len(sizes) != 1:
+        raise ValueError(f"the leaves of `params` disagree on the batch size: {sorted(sizes)}")
+    batch = sizes.pop()
+    if batch == 0:
+        raise ValueError("`params` has an empty batch")
+    if not any(isinstance(x, jax.core.Tracer) for x in leaves):
+        # Trace-time checks on the first candidate (type, a constant `t_on` in [t0, t1]).
+        probe = corridor_fn(jax.tree.map(lambda x: jnp.asarray(x)[0], params))
+        if not isinstance(probe, Corridor):
+            raise TypeError(f"`corridor_fn` must return a fxjax.Corridor, got "
+                            f"{type(probe).__name__}")
+        prepare_inputs(system, probe, t0, t1, ts, cov0)
+    for name, val, lo, hi in (("num_panels", num_panels, 1, 100_000),
+                              ("nodes_per_panel", nodes_per_panel, 1, 32)):
+        if not isinstance(val, (int, np.integer)) or not lo <= val <= hi:
+            raise ValueError(f"`{name}` must be an integer in [{lo}, {hi}], got {val!r}")
+    if not isinstance(grading, (int, float)) or not 1.0 <= grading <= 4.0:
+        raise ValueError(f"`grading` must be a number in [1, 4], got {grading!r}")
+    if covariance not in ("auto", "closed_form", "ode"):
+        raise ValueError(f"`covariance` must be 'auto', 'closed_form' or 'ode', got "
+                         f"{covariance!r}")
+    if covariance == "auto":
+        covariance = "closed_form" if system.time_invariant else "ode"
+    if covariance == "closed_form" and not system.time_invariant:
+        raise ValueError("`covariance='closed_form'` needs a time-invariant plant (constant "
+                         "`A` and `G`); use 'ode'")
+    devices = tuple(jax.devices()) if devices is None else tuple(devices)
+    if not devices:
+        raise ValueError("`devices` is empty")
+    num_devices = len(devices)
+    if chunk_size is None:
+        chunk_size = min(batch, 2048)
+    if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+        raise ValueError(f"`chunk_size` must be a positive integer, got {chunk_size!r}")
+    chunk_size = -(-int(chunk_size) // num_devices) * num_devices
+    mesh = Mesh(np.asarray(devices), ("batch",)) if num_devices > 1 else None
+    hazard = resolve_hazard(method)
+    solver = diffrax.Tsit5() if solver is None else solver
+    return _solve_batch(system, corridor_fn, params, hazard, t0, t1, ts, cov0,
+                        int(num_panels), int(nodes_per_panel), float(grading), covariance,
+                        solver, rtol, atol, max_steps, int(chunk_size), mesh, throw, batch)
+
+
+@eqx.filter_jit
+def _solve_batch(system, corridor_fn, params, hazard, t0, t1, ts, cov0, num_panels,
+                 nodes_per_panel, grading, covariance, solver, rtol, atol, max_steps,
+                 chunk_size, mesh, throw, batch):
+    dtype = cov0.dtype
+    cov0 = check_values(system, None, t0, t1, ts, cov0)
+    hazard = hazard.prepare(system)
+    params = jax.tree.map(jnp.asarray, params)
+
+    # ---- probe one candidate: its type, and which jump times depend on the parameters ----
+    probe = corridor_fn(jax.tree.map(lambda x: x[0], params))
+    if not isinstance(probe, Corridor):
+        raise TypeError(f"`corridor_fn` must return a fxjax.Corridor, got "
+                        f"{type(probe).__name__}")
+    shared_jumps, per_candidate = _shared_jump_times(probe)
+
+    # ---- the shared grid and Σ at its nodes ----
+    rule = tuple(jnp.asarray(a, dtype) for a in _rule(nodes_per_panel))
+    x = rule[0]
+    breaks = t0 + (t1 - t0) * jnp.linspace(0.0, 1.0, num_panels + 1, dtype=dtype) ** grading
+    if shared_jumps:
+        jumps = jnp.stack([jnp.clip(jnp.asarray(j, dtype), t0, t1) for j in shared_jumps])
+        breaks = jnp.sort(jnp.concatenate([breaks, jumps]))
+    widths = jnp.diff(breaks)
+    offsets = 0.5 * widths[:, None] * (x + 1.0)
+    nodes = breaks[:-1, None] + offsets
+    if covariance == "closed_form":
+        cov, result, stats = _covariance_closed_form(system, breaks, offsets, cov0)
+    else:
+        cov, result, stats = _covariance_ode(system, t0, t1, nodes.reshape(-1), cov0, solver,
+                                             rtol, atol, max_steps, throw)
+        cov = cov.reshape(nodes.shape + cov.shape[-2:])
+    grid = dict(rule=rule, breaks=breaks, nodes=nodes, cov=cov, cov0=cov0)
+    samples = jnp.concatenate([jnp.linspace(t0, t1, 17, dtype=dtype), ts])
+    one = functools.partial(_candidate, corridor_fn=corridor_fn, per_candidate=per_candidate,
+                            system=system, hazard=hazard, grid=grid, ts=ts, t0=t0, t1=t1,
+                            samples=samples, dtype=dtype)
+
+    # ---- chunks of candidates, each sharded over the devices ----
+    num_chunks = -(-batch // chunk_size)
+    padded = num_chunks * chunk_size
+
+    def pad(leaf):
+        extra = jnp.broadcast_to(leaf[-1:], (padded - batch,) + leaf.shape[1:])
+        leaf = jnp.concatenate([leaf, extra]) if padded > batch else leaf
+        return leaf.reshape((num_chunks, chunk_size) + leaf.shape[1:])
+
+    chunks = jax.tree.map(pad, params)
+    if mesh is not None:
+        spec = NamedSharding(mesh, PartitionSpec(None, "batch"))
+        chunks = jax.tree.map(lambda c: jax.lax.with_sharding_constraint(c, spec), chunks)
+    if num_chunks == 1:
+        log_rel = jax.vmap(one)(jax.tree.map(lambda c: c[0], chunks))[None]
+    else:
+        log_rel = jax.lax.map(jax.vmap(one), chunks)
+    if mesh is not None:
+        log_rel = jax.lax.with_sharding_constraint(log_rel, spec)
+    log_rel = log_rel.reshape((padded,) + log_rel.shape[2:])[:batch]
+
+    # ---- shared outputs ----
+    cov_ts = _interpolate_shared(grid, ts)
+    cov_ts = 0.5 * (cov_ts + jnp.swapaxes(cov_ts, -1, -2))
+    cov_y = jnp.einsum("i,tij,j->t", system.C, cov_ts, system.C)
+    return FirstExcursionSolution(
+        ts=jnp.broadcast_to(ts, log_rel.shape), log_reliability=log_rel,
+        cov_y=jnp.broadcast_to(cov_y, log_rel.shape), cov=cov_ts, stats=stats, result=result)
