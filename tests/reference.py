@@ -48,7 +48,8 @@ def hazard_paper(Sigma, A, C, dL, dU, dLdot, dUdot):
     return total
 
 
-def reference_p_hit(A_fn, G_fn, C, walls_fn, t0, t1, ts, cov0=None, t_on=None):
+def reference_p_hit(A_fn, G_fn, C, walls_fn, t0, t1, ts, cov0=None, t_on=None, rtol=1e-12,
+                    atol=1e-15):
     """P_hit at `ts` by plain integration of [vec Σ, P_a] (no log space).
 
     `walls_fn(t) -> (dL, dU, dLdot, dUdot)` with removals already applied (±inf)."""
@@ -64,8 +65,8 @@ def reference_p_hit(A_fn, G_fn, C, walls_fn, t0, t1, ts, cov0=None, t_on=None):
 
     # Phase 1: plant only, up to t_on.
     if t_on > t0:
-        sol = solve_ivp(cov_rhs, (t0, t_on), cov0.ravel(), method="DOP853", rtol=1e-12,
-                        atol=1e-15)
+        sol = solve_ivp(cov_rhs, (t0, t_on), cov0.ravel(), method="DOP853", rtol=rtol,
+                        atol=atol)
         S_on = sol.y[:, -1].reshape(q, q)
     else:
         S_on = cov0
@@ -87,6 +88,6 @@ def reference_p_hit(A_fn, G_fn, C, walls_fn, t0, t1, ts, cov0=None, t_on=None):
     after = ts >= t_on
     if after.any():
         sol = solve_ivp(rhs, (t_on, ts[after][-1]), np.concatenate([S_on.ravel(), [n_on]]),
-                        method="DOP853", rtol=1e-12, atol=1e-15, t_eval=ts[after])
+                        method="DOP853", rtol=rtol, atol=atol, t_eval=ts[after])
         out[after] = 1.0 - sol.y[-1]
     return out
