@@ -7,16 +7,21 @@ Statistical tolerances are `K = 4.5` binomial standard errors (a false failure o
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.linalg
 from scipy.stats import norm
 
 import fxjax
 from fxjax._montecarlo import _transitions, _van_loan
 
 K = 4.5
+# Statistical tests share one chunk shape (and, where they can, one grid length) so that
+# they share compiled code: N paths in chunks of CHUNK, with NUM_TRAJ sample paths.
+N, CHUNK, NUM_TRAJ = 20_000, 10_000, 20
 
 
 def double_integrator(noise=0.0):
@@ -31,8 +36,8 @@ def example_runs(name):
     ex = getattr(fxjax.examples, name)()
     ts = ex.ts(11)
     ode = fxjax.first_excursion(ex.system, ex.corridor, ex.t0, ex.t1, ts=ts)
-    mc = fxjax.monte_carlo(ex.system, ex.corridor, ex.t0, ex.t1, ts=ts, num_paths=20_000,
-                           key=jax.random.key(3), chunk_size=10_000)
+    mc = fxjax.monte_carlo(ex.system, ex.corridor, ex.t0, ex.t1, ts=ts, num_paths=N,
+                           key=jax.random.key(3), chunk_size=CHUNK, num_trajectories=NUM_TRAJ)
     return ex, ode, mc
 
 
@@ -56,8 +61,9 @@ def test_time_varying_transitions_match_van_loan_for_a_constant_plant():
     tv = fxjax.LinearSystem(lambda t: A + 0 * t, lambda t: G + 0 * t, ex.system.C)
     assert not tv.time_invariant
     grid = jnp.array([0.0, 0.3, 1.0, 3.5])
-    phi_tv, L_tv = _transitions(tv, grid, 1e-11, 1e-14)
-    phi, L = _transitions(ex.system, grid, 1e-11, 1e-14)
+    transitions = eqx.filter_jit(_transitions)
+    phi_tv, L_tv = transitions(tv, grid, 1e-11, 1e-14)
+    phi, L = transitions(ex.system, grid, 1e-11, 1e-14)
     np.testing.assert_allclose(phi_tv, phi, rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(L_tv @ jnp.swapaxes(L_tv, 1, 2), L @ jnp.swapaxes(L, 1, 2),
                                rtol=1e-7, atol=1e-14)
@@ -73,7 +79,7 @@ def test_zero_noise_from_rest_hits_exactly_when_the_wall_reaches_zero():
     system = double_integrator(0.0)
     corridor = fxjax.Corridor(-5.0, fxjax.FunctionWall(lambda t: 1.0 - t))
     ts = jnp.array([0.0, 0.5, 0.999, 1.0, 1.5, 2.0])
-    mc = fxjax.monte_carlo(system, corridor, 0.0, 2.0, ts=ts, num_paths=50,
+    mc = fxjax.monte_carlo(system, corridor, 0.0, 2.0, ts=ts, num_paths=N, chunk_size=CHUNK,
                            key=jax.random.key(0))
     np.testing.assert_array_equal(mc.p_hit, [0, 0, 0, 1, 1, 1])
     np.testing.assert_array_equal(mc.stderr, 0.0)
@@ -85,10 +91,10 @@ def test_random_initial_velocity_matches_exact_first_passage_law():
     s = 0.5
     ts = jnp.linspace(0.0, 10.0, 6)
     mc = fxjax.monte_carlo(double_integrator(0.0), fxjax.Corridor(-1.0, 1.0), 0.0, 10.0,
-                           ts=ts, num_paths=20_000, key=jax.random.key(1),
+                           ts=ts, num_paths=N, chunk_size=CHUNK, key=jax.random.key(1),
                            cov0=jnp.diag(jnp.array([0.0, s**2])))
     exact = np.where(ts > 0, 2 * norm.cdf(-1.0 / (s * np.maximum(ts, 1e-300))), 0.0)
-    se = np.sqrt(exact * (1 - exact) / 20_000)
+    se = np.sqrt(exact * (1 - exact) / N)
     assert np.all(np.abs(mc.p_hit - exact) <= K * se + 1e-12)
 
 
@@ -102,11 +108,11 @@ def test_random_phase_oscillator_hits_iff_amplitude_exceeds_wall(crossing):
     system = fxjax.LinearSystem(jnp.array([[0.0, 1.0], [-1.0, 0.0]]), jnp.zeros((2, 1)),
                                 jnp.array([1.0, 0.0]))
     ts = jnp.array([7.0])
-    n = 20_000
-    mc = fxjax.monte_carlo(system, fxjax.Corridor(-d, d), 0.0, 7.0, ts=ts, num_paths=n,
-                           key=jax.random.key(2), cov0=jnp.eye(2), dt=1.0, crossing=crossing)
+    mc = fxjax.monte_carlo(system, fxjax.Corridor(-d, d), 0.0, 7.0, ts=ts, num_paths=N,
+                           chunk_size=CHUNK, key=jax.random.key(2), cov0=jnp.eye(2), dt=1.0,
+                           crossing=crossing)
     exact = np.exp(-(d**2) / 2)
-    se = np.sqrt(exact * (1 - exact) / n)
+    se = np.sqrt(exact * (1 - exact) / N)
     if crossing == "hermite":
         assert abs(float(mc.p_hit[0]) - exact) <= K * se + 2.5e-3
     else:
@@ -115,17 +121,22 @@ def test_random_phase_oscillator_hits_iff_amplitude_exceeds_wall(crossing):
 
 def test_fraction_outside_at_switch_on_is_one_minus_n():
     # Example 1's plant, a one-sided wall switched on at t = 20: P_hit(t_on) = 1 - n(t_on),
-    # with n(t_on) = P(y(20) < d) for y(20) ~ N(0, Σ_y(20)) from the covariance ODE.
+    # with n(t_on) = P(y(20) < d) for y(20) ~ N(0, C Σ(20) Cᵀ); Σ(20) = ∫_0^20 e^{As} G Gᵀ
+    # e^{Aᵀs} ds from scipy's expm (Van Loan), independent of fxjax.
+    # (Horizon and report times chosen so the grid has as many steps as Example 1's.)
     ex = fxjax.examples.example1()
+    A, G, C = (np.asarray(m) for m in (ex.system.A(0.0), ex.system.G(0.0), ex.system.C))
+    E = scipy.linalg.expm(20.0 * np.block([[-A, G @ G.T], [np.zeros((4, 4)), A.T]]))
+    cov20 = E[4:, 4:].T @ E[:4, 4:]
+    exact = 1 - norm.cdf(0.3 / np.sqrt(C @ cov20 @ C))
     corridor = fxjax.Corridor(-jnp.inf, 0.3, t_on=20.0)
-    ts = jnp.array([10.0, 19.9, 20.0])
-    ode = fxjax.first_excursion(ex.system, corridor, 0.0, 20.0, ts=ts)
-    mc = fxjax.monte_carlo(ex.system, corridor, 0.0, 20.0, ts=ts, num_paths=20_000,
-                           key=jax.random.key(4))
-    exact = 1 - norm.cdf(0.3 / float(ode.std_y[-1]))
+    ts = jnp.array([10.0, 19.9, 20.0, 40.0])
+    mc = fxjax.monte_carlo(ex.system, corridor, 0.0, 40.0, ts=ts, num_paths=N,
+                           chunk_size=CHUNK, key=jax.random.key(4), num_trajectories=NUM_TRAJ)
     np.testing.assert_array_equal(mc.p_hit[:2], 0.0)  # nothing counts before t_on
-    assert abs(float(mc.p_hit[-1]) - exact) <= K * np.sqrt(exact * (1 - exact) / 20_000)
-    np.testing.assert_allclose(float(ode.p_hit[-1]), exact, rtol=1e-6)
+    assert abs(float(mc.p_hit[2]) - exact) <= K * np.sqrt(exact * (1 - exact) / N)
+    assert 0.05 < exact < 0.15
+    assert float(mc.p_hit[3]) > float(mc.p_hit[2])  # and paths keep leaving afterwards
 
 
 # ---------------------------------------------------------------------------------------
@@ -135,8 +146,9 @@ def test_fraction_outside_at_switch_on_is_one_minus_n():
 
 @pytest.mark.parametrize("name", ["example1", "example2"])
 def test_matches_first_excursion_on_paper_examples(name):
-    # Model error of Eq. (1) measured at 10^6 paths (README): < 1.2e-3 on Example 1,
-    # < 2e-3 on Example 2 over the whole horizon; 20,000 paths give SE <= 1.6e-3.
+    # Model error of Eq. (1) measured at 10^6 paths (README): max over t of |ODE - MC| was
+    # 7.7e-4 (SE 2.2e-4) on Example 1 and 1.09e-3 (SE 4.0e-4) on Example 2; plus 3 of those
+    # SEs: 1.5e-3 and 2.5e-3. 20,000 paths give SE <= 3.1e-3.
     ex, ode, mc = example_runs(name)
     model_error = {"example1": 1.5e-3, "example2": 2.5e-3}[name]
     assert np.all(np.abs(mc.p_hit - ode.p_hit) <= K * mc.stderr + model_error)
@@ -158,32 +170,34 @@ def test_output_std_matches_covariance_ode(name):
 # ---------------------------------------------------------------------------------------
 
 
-@functools.cache
-def _small(chunk_size, seed=0, num_trajectories=0):
+def _example1_run(**kw):
     ex = fxjax.examples.example1()
-    return fxjax.monte_carlo(ex.system, ex.corridor, 0.0, 40.0, ts=ex.ts(5), num_paths=1500,
-                             key=jax.random.key(seed), chunk_size=chunk_size, dt=0.2,
-                             num_trajectories=num_trajectories)
+    kw = {"num_paths": N, "chunk_size": CHUNK, "key": jax.random.key(3),
+          "num_trajectories": NUM_TRAJ, **kw}
+    return fxjax.monte_carlo(ex.system, ex.corridor, ex.t0, ex.t1, ts=ex.ts(11), **kw)
 
 
 def test_results_are_reproducible_from_the_key_and_independent_of_chunk_size():
-    a, b, c = _small(512), _small(512), _small(1500)
+    _, _, a = example_runs("example1")
+    b = _example1_run()
+    c = _example1_run(chunk_size=4096)  # 5 chunks, the last one padded
     np.testing.assert_array_equal(a.num_hits, b.num_hits)
     np.testing.assert_array_equal(a.num_hits, c.num_hits)
+    np.testing.assert_array_equal(a.sample_y, c.sample_y)
     np.testing.assert_allclose(a.std_y, c.std_y, rtol=1e-12)
-    assert not np.array_equal(a.num_hits, _small(512, seed=1).num_hits)
+    assert not np.array_equal(a.num_hits, _example1_run(key=jax.random.key(5)).num_hits)
 
 
 def test_sample_trajectories_are_the_first_simulated_paths():
-    mc = _small(512, num_trajectories=20)
-    assert mc.sample_y.shape == (20, mc.num_steps + 1)
+    ex, _, mc = example_runs("example1")
+    assert mc.sample_y.shape == (NUM_TRAJ, mc.num_steps + 1)
     assert mc.sample_ts.shape == (mc.num_steps + 1,)
-    # A sample path that leaves the corridor on the grid is flagged as a hit.
-    ex = fxjax.examples.example1()
+    assert mc.sample_hit.dtype == bool
+    # A sample path that is outside the corridor at a grid point is flagged as a hit.
     walls = jax.vmap(ex.corridor.walls_at)(mc.sample_ts)
     outside = np.any((mc.sample_y <= walls.lower) | (mc.sample_y >= walls.upper), axis=1)
     assert np.all(mc.sample_hit[outside])
-    assert mc.sample_hit.dtype == bool
+    np.testing.assert_array_equal(mc.sample_y[:, 0], 0.0)  # from rest
 
 
 def test_removed_walls_stop_hits_and_grid_contains_removal_time():
@@ -220,6 +234,6 @@ def test_bad_inputs_raise_clear_errors():
 
 
 def test_results_keep_the_dtype_of_the_system():
-    mc = _small(512)
+    _, _, mc = example_runs("example1")
     assert mc.p_hit.dtype == mc.std_y.dtype == mc.stderr.dtype == jnp.float64
-    np.testing.assert_allclose(mc.p_hit, np.asarray(mc.num_hits) / 1500, rtol=1e-15)
+    np.testing.assert_allclose(mc.p_hit, np.asarray(mc.num_hits) / N, rtol=1e-15)

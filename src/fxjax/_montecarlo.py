@@ -303,17 +303,19 @@ def _simulate_chunk(g: _Grid, C, init_factor, key, path_ids, num_paths, hermite,
         x_new = x @ g.phi[k].T + z @ g.noise[k].T
         y_new = x_new @ C
         outside = (y_new <= g.lower[k + 1]) | (y_new >= g.upper[k + 1])
-        if hermite:
-            v = x @ g.CA[k]
-            v_new = x_new @ g.CA[k + 1]
-            h = g.h[k]
-            up = _cubic_max(y - g.upper_raw[k], y_new - g.upper_raw[k + 1],
-                            h * (v - g.upper_raw_velocity[k]),
-                            h * (v_new - g.upper_raw_velocity[k + 1]))
-            lo = _cubic_max(g.lower_raw[k] - y, g.lower_raw[k + 1] - y_new,
-                            h * (g.lower_raw_velocity[k] - v),
-                            h * (g.lower_raw_velocity[k + 1] - v_new))
-            outside = outside | (g.upper_on[k] & (up >= 0)) | (g.lower_on[k] & (lo >= 0))
+        # Between grid points: the maximum of the cubic Hermite interpolant of the gap to
+        # each wall (`hermite` is traced, so "grid" shares the compiled code).
+        v = x @ g.CA[k]
+        v_new = x_new @ g.CA[k + 1]
+        h = g.h[k]
+        up = _cubic_max(y - g.upper_raw[k], y_new - g.upper_raw[k + 1],
+                        h * (v - g.upper_raw_velocity[k]),
+                        h * (v_new - g.upper_raw_velocity[k + 1]))
+        lo = _cubic_max(g.lower_raw[k] - y, g.lower_raw[k + 1] - y_new,
+                        h * (g.lower_raw_velocity[k] - v),
+                        h * (g.lower_raw_velocity[k + 1] - v_new))
+        between = (g.upper_on[k] & (up >= 0)) | (g.lower_on[k] & (lo >= 0))
+        outside = outside | (hermite & between)
         new = valid & ~hit & outside
         return (x_new, y_new, hit | new), outputs(y_new, new)
 
@@ -332,7 +334,8 @@ def _prepare(system, corridor, t0, t1, ts, cov0, grid, num_steps, rtol, atol):
 @eqx.filter_jit
 def _run_chunk(g, C, init_factor, key, chunk, chunk_size, num_paths, hermite, num_record):
     """Chunk number `chunk` (paths `chunk · chunk_size` onwards), see `_simulate_chunk`.
-    Compiled once per `(q, steps, chunk_size, num_record)`, whatever `num_paths` is."""
+    Compiled once per `(q, steps, chunk_size, num_record)`, whatever `num_paths` is, and
+    for both crossing tests."""
     ids = chunk * chunk_size + jnp.arange(chunk_size)
     return _simulate_chunk(g, C, init_factor, key, ids, num_paths, hermite, num_record)
 
@@ -431,7 +434,7 @@ def monte_carlo(
     padded = np.pad(grid_np, (0, -num_steps % _STEP_BLOCK), mode="edge")
     g, init_factor = _prepare(system, corridor, t0, t1, ts, cov0, jnp.asarray(padded, dtype),
                               jnp.asarray(num_steps), rtol, atol)
-    hermite = crossing == "hermite"
+    hermite = jnp.asarray(crossing == "hermite")
     C = system.C.astype(dtype)
 
     # One chunk of paths in memory at a time; a Python loop over chunks (rather than
@@ -447,7 +450,7 @@ def monte_carlo(
     totals = None
     for c in chunks:
         part, ys, hit = _run_chunk(g, C, init_factor, key, jnp.asarray(c), chunk_size,
-                                   num_paths, hermite, num_trajectories)
+                                   jnp.asarray(num_paths), hermite, num_trajectories)
         if c == 0:
             sample_y, sample_hit = ys, hit  # the first `num_trajectories` paths
         if progress:
