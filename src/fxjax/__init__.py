@@ -21,9 +21,19 @@ from ._hazard import (
     available_methods as available_methods,
     register_hazard as register_hazard,
 )
+from ._lowdamping import (
+    AutoHazard as AutoHazard,
+    EnvelopeHazard as EnvelopeHazard,
+    VanmarckeHazard as VanmarckeHazard,
+)
 from ._montecarlo import MonteCarloSolution as MonteCarloSolution, monte_carlo as monte_carlo
 from ._plotting import plot_first_excursion as plot_first_excursion
 from ._solution import FirstExcursionSolution as FirstExcursionSolution
+from ._spectral import (
+    SpectralMoments as SpectralMoments,
+    spectral_moments as spectral_moments,
+    stationary_covariance as stationary_covariance,
+)
 from ._system import (
     AbstractTimeFunction as AbstractTimeFunction,
     Constant as Constant,

@@ -1,0 +1,224 @@
+"""Accuracy of the clumping-aware hazards at low damping (issue 5), against Monte Carlo.
+
+Cases:
+
+- Au & Beck (2001): `ẍ + 2ζω ẋ + ω² x = W`, `ω = 7.85`, `ζ = 0.02`, `E[W W] = 2πS δ`, `S = 1`
+  (`G = sqrt(2πS)` on the velocity), from rest, `|x| < b`, `b ∈ {1.0, ..., 1.8}`, `T = 30`;
+- the family `ẍ + 2ζ ẋ + x = sqrt(4ζ) ξ` (`σ∞ = 1`) from rest, `|x| < k`, `k ∈ {2.5, 3, 3.5}`,
+  `ζ ∈ {0.02, 0.05, 0.1, 0.2, 0.5}`, `T = 50`.
+
+Monte Carlo: `fxjax.monte_carlo` (exact discretisation, Hermite crossing test) with enough
+paths for a relative standard error of at most `--target-se` (3 %) from a pilot estimate;
+results are cached in `benchmarks/results/low_damping_mc.json` and re-used. The grid bias is
+checked on two cases: the same paths monitored only at grid points (`crossing="grid"`, an upper
+bound on the Hermite test's bias) and an independent run at half the step.
+
+Writes `benchmarks/results/low_damping.{md,json}` and `low_damping.png`.
+
+    python benchmarks/low_damping_accuracy.py            # everything (MC from cache if there)
+    python benchmarks/low_damping_accuracy.py --mc-only  # just fill the MC cache
+
+Enables float64 (a script, not the library).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import fxjax  # noqa: E402
+
+RESULTS = pathlib.Path(__file__).parent / "results"
+MC_CACHE = RESULTS / "low_damping_mc.json"
+METHODS = ("paper", "vanmarcke", "envelope", "auto")
+GOAL = 0.15
+PILOT_PATHS = 20_000
+
+
+def sdof(omega, zeta, g):
+    A = jnp.array([[0.0, 1.0], [-omega**2, -2.0 * zeta * omega]])
+    return fxjax.LinearSystem(A, jnp.array([[0.0], [g]]), jnp.array([1.0, 0.0]))
+
+
+def cases():
+    out = []
+    for b in (1.0, 1.2, 1.4, 1.6, 1.8):
+        out.append(dict(name=f"aubeck_b{b}", family="Au & Beck", omega=7.85, zeta=0.02,
+                        g=math.sqrt(2 * math.pi), level=b, T=30.0))
+    for zeta in (0.02, 0.05, 0.1, 0.2, 0.5):
+        for k in (2.5, 3.0, 3.5):
+            out.append(dict(name=f"family_z{zeta}_k{k}", family="unit oscillator", omega=1.0,
+                            zeta=zeta, g=math.sqrt(4 * zeta), level=k, T=50.0))
+    return out
+
+
+def run_mc(case, num_paths, seed, dt=None, crossing="hermite"):
+    system = sdof(case["omega"], case["zeta"], case["g"])
+    corridor = fxjax.Corridor(-case["level"], case["level"])
+    start = time.perf_counter()
+    mc = fxjax.monte_carlo(system, corridor, 0.0, case["T"], ts=jnp.array([case["T"]]),
+                           num_paths=num_paths, key=jax.random.key(seed), dt=dt,
+                           crossing=crossing, chunk_size=16384)
+    p = float(mc.p_hit[-1])
+    return dict(p=p, se=float(mc.stderr[-1]), num_paths=int(num_paths), dt=float(mc.dt),
+                num_steps=int(mc.num_steps), crossing=crossing, seed=seed,
+                seconds=time.perf_counter() - start)
+
+
+def load_cache():
+    return json.loads(MC_CACHE.read_text()) if MC_CACHE.exists() else {}
+
+
+def save_cache(cache):
+    RESULTS.mkdir(exist_ok=True)
+    MC_CACHE.write_text(json.dumps(cache, indent=1, sort_keys=True))
+
+
+def fill_mc(target_se, max_paths):
+    cache = load_cache()
+    for i, case in enumerate(cases()):
+        if case["name"] in cache:
+            continue
+        pilot = run_mc(case, PILOT_PATHS, seed=1000 + i)
+        p = max(pilot["p"], 1.0 / PILOT_PATHS)
+        need = math.ceil(1.1 * (1.0 - p) / (p * target_se**2))
+        n = int(min(max(need, PILOT_PATHS), max_paths))
+        # The pilot's paths are the first PILOT_PATHS of this run (same key): fold_in(key, i).
+        res = pilot if n == PILOT_PATHS else run_mc(case, n, seed=1000 + i)
+        cache[case["name"]] = res
+        save_cache(cache)
+        print(f"MC {case['name']}: P = {res['p']:.5f} ± {res['se']:.5f} "
+              f"({res['num_paths']} paths, {res['seconds']:.0f} s)", flush=True)
+    # Grid-bias checks on two cases.
+    checks = cache.setdefault("_grid_bias", {})
+    for name in ("aubeck_b1.6", "family_z0.02_k3.0"):
+        if name in checks:
+            continue
+        case = next(c for c in cases() if c["name"] == name)
+        ref = cache[name]
+        seed = ref["seed"]
+        grid_only = run_mc(case, ref["num_paths"], seed, crossing="grid")
+        half = run_mc(case, ref["num_paths"], seed + 500, dt=0.5 * ref["dt"])
+        checks[name] = dict(hermite=ref, grid_only_same_paths=grid_only, hermite_half_dt=half)
+        save_cache(cache)
+        print(f"grid bias {name}: hermite {ref['p']:.5f}, grid-only {grid_only['p']:.5f}, "
+              f"hermite dt/2 {half['p']:.5f} ± {half['se']:.5f}", flush=True)
+    return cache
+
+
+def run_methods(case):
+    system = sdof(case["omega"], case["zeta"], case["g"])
+    corridor = fxjax.Corridor(-case["level"], case["level"])
+    out = {}
+    for method in METHODS:
+        sol = fxjax.first_excursion(system, corridor, 0.0, case["T"],
+                                    ts=jnp.array([case["T"]]), method=method, rtol=1e-8,
+                                    atol=1e-12, max_steps=100_000)
+        out[method] = float(sol.p_hit[-1])
+    return out
+
+
+def in_goal(p):
+    return 1e-3 <= p <= 0.3
+
+
+def write_outputs(rows, cache):
+    worst = {}
+    for m in METHODS:
+        errs = [abs(r["rel_err"][m]) for r in rows if in_goal(r["mc"]["p"])]
+        worst[m] = max(errs)
+    lines = [
+        "# Low damping: first-excursion probability against Monte Carlo",
+        "",
+        "Generated by `benchmarks/low_damping_accuracy.py`. MC: `fxjax.monte_carlo` (exact "
+        "discretisation, Hermite crossing test), `P ± 1 SE`. Relative error `P/P_MC - 1`. "
+        f"Goal: |error| ≤ {GOAL:.0%} on every case with 1e-3 ≤ P ≤ 0.3 (marked *).",
+        "",
+        "| case | ζ | level | T | MC P ± SE | paths | " + " | ".join(METHODS) + " |",
+        "|---|---|---|---|---|---|" + "---|" * len(METHODS),
+    ]
+    for r in rows:
+        c, mc = r["case"], r["mc"]
+        star = "*" if in_goal(mc["p"]) else ""
+        cells = [f"{r['p'][m]:.4g} ({r['rel_err'][m]:+.0%})" for m in METHODS]
+        lines.append(f"| {c['family']}{star} | {c['zeta']} | {c['level']} | {c['T']:g} | "
+                     f"{mc['p']:.4g} ± {mc['se']:.2g} | {mc['num_paths']} | "
+                     + " | ".join(cells) + " |")
+    lines += ["", "Worst |relative error| over the goal cases: "
+              + ", ".join(f"`{m}` {worst[m]:.1%}" for m in METHODS), ""]
+    checks = cache.get("_grid_bias", {})
+    if checks:
+        lines += ["Grid bias of the MC (same paths monitored only at grid points bound the "
+                  "Hermite test's bias from above; an independent run at half the step):", ""]
+        for name, ch in checks.items():
+            h, g, half = ch["hermite"], ch["grid_only_same_paths"], ch["hermite_half_dt"]
+            lines.append(f"- {name}: Hermite {h['p']:.5f} ± {h['se']:.5f} (dt {h['dt']:.4g}); "
+                         f"grid-only, same paths {g['p']:.5f} "
+                         f"({g['p'] / h['p'] - 1:+.2%}); Hermite at dt/2 {half['p']:.5f} ± "
+                         f"{half['se']:.5f} ({half['p'] / h['p'] - 1:+.2%})")
+        lines.append("")
+    (RESULTS / "low_damping.md").write_text("\n".join(lines))
+    (RESULTS / "low_damping.json").write_text(json.dumps(
+        dict(rows=rows, worst_goal_cases=worst, goal=GOAL), indent=1))
+    plot(rows)
+    print("\n".join(lines))
+
+
+def plot(rows):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    markers = dict(paper="o", vanmarcke="s", envelope="^", auto="*")
+    for m in METHODS:
+        for fam, fill in (("unit oscillator", True), ("Au & Beck", False)):
+            rs = [r for r in rows if r["case"]["family"] == fam and in_goal(r["mc"]["p"])]
+            z = np.array([r["case"]["zeta"] for r in rs])
+            jitter = 1.0 + 0.04 * (METHODS.index(m) - 1.5)
+            e = np.array([r["rel_err"][m] for r in rs])
+            ax.scatter(z * jitter, 100 * e, marker=markers[m], s=40,
+                       facecolors=None if fill else "none",
+                       edgecolors=f"C{METHODS.index(m)}", color=f"C{METHODS.index(m)}",
+                       label=f"{m} ({fam})")
+    ax.axhspan(-100 * GOAL, 100 * GOAL, color="0.9", zorder=-1)
+    ax.set_xscale("log")
+    ax.set_xlabel("damping ratio ζ")
+    ax.set_ylabel("relative error of P(T) vs MC [%]")
+    ax.set_title("First-excursion probability, cases with 1e-3 ≤ P ≤ 0.3")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(RESULTS / "low_damping.png", dpi=120)
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--mc-only", action="store_true")
+    parser.add_argument("--target-se", type=float, default=0.03)
+    parser.add_argument("--max-paths", type=int, default=1_500_000)
+    args = parser.parse_args()
+    cache = fill_mc(args.target_se, args.max_paths)
+    if args.mc_only:
+        return
+    rows = []
+    for case in cases():
+        mc = cache[case["name"]]
+        p = run_methods(case)
+        rel = {m: p[m] / mc["p"] - 1.0 for m in METHODS}
+        rows.append(dict(case=case, mc=mc, p=p, rel_err=rel))
+    write_outputs(rows, cache)
+
+
+if __name__ == "__main__":
+    main()

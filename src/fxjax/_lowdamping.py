@@ -1,0 +1,373 @@
+"""Clumping-aware hazards for lightly damped plants (ζ < 0.2), where Eq. (1) counts every
+crossing of a clump as a new excursion (paper, Remark 2). See `docs/low_damping.md`.
+
+- `"vanmarcke"` (`VanmarckeHazard`): Vanmarcke's (1975) correction of the Rice rate by the
+  fraction of crossings that start a new clump, made nonstationary.
+- `"envelope"` (`EnvelopeHazard`): count a crossing only if the energy envelope half a mean
+  period earlier was inside the barrier, from the exact joint Gaussian of the state now and
+  then; no empirical constant.
+- `"auto"`: documented choice between them (see `AutoHazard`).
+
+All are pure functions of `(HazardInputs, WallState)` plus plant constants computed once in
+`prepare`, so the joint and the batched solves use them unchanged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._corridor import WallState
+from ._gaussian import expected_positive_part, log_prob_inside, variance_floor
+from ._hazard import AbstractHazard, HazardInputs, RiceHazard, register_hazard
+from ._spectral import SpectralMoments, spectral_moments
+from ._system import LinearSystem, covariance_rhs
+
+_SQRT_2PI = float(np.sqrt(2.0 * np.pi))
+
+
+def _safe_div(a, b, floor):
+    ok = jnp.abs(b) > floor
+    return jnp.where(ok, a / jnp.where(ok, b, 1.0), 0.0)
+
+
+class _PlantConstants(eqx.Module):
+    """What a clumping hazard needs from the plant: the stationary spectral moments (frozen at
+    `t` for a time-varying plant) and `G(t)`."""
+
+    moments: SpectralMoments | None
+    G: Callable | None
+
+    def at(self, inputs: HazardInputs, C) -> tuple[SpectralMoments, Array]:
+        G = self.G(inputs.t)
+        if self.moments is not None:
+            return self.moments, G
+        return spectral_moments(inputs.A, G, C), G  # frozen-time moments
+
+
+def _plant_constants(system: LinearSystem) -> _PlantConstants:
+    if system.time_invariant:
+        A = system.A.value
+        G = system.G.value
+        return _PlantConstants(spectral_moments(A, G, system.C), system.G)
+    return _PlantConstants(None, system.G)
+
+
+def _envelope_growth(inputs: HazardInputs, G, mean_frequency):
+    """`g = σ̇_E / σ_E` of the energy-envelope scale `σ_E² = (Σ_y + Σ_ẏ / ω̄²) / 2`, from
+    `Σ' = AΣ + ΣAᵀ + GGᵀ` (0 at stationarity; free of the `2ω` ripple of `Σ_y` alone)."""
+    dcov = covariance_rhs(inputs.A, G, inputs.cov)
+    CA = inputs.C @ inputs.A
+    w2 = mean_frequency**2
+    var_e = inputs.cov_y + inputs.cov_ydot / w2
+    dvar_e = inputs.C @ dcov @ inputs.C + CA @ dcov @ CA / w2
+    return 0.5 * _safe_div(dvar_e, var_e, variance_floor(var_e.dtype)), var_e
+
+
+class VanmarckeHazard(AbstractHazard):
+    r"""Vanmarcke's (1975) clumping correction of the Rice rate, made nonstationary.
+
+    For each wall `w` at distance `r_w = |d_w| / σ_y(t)` (in standard deviations):
+
+    $h = \sum_w \nu_w \min(F_w, 1/n)$, $F_w = [1 - e^{-x_w}] / [1 - e^{-r_w^2/2}]$,
+
+    where `ν_w` is the exact (moving-wall) Rice out-crossing rate of wall `w`, `n` the
+    probability of being inside (Eq. 5), and `x_w = ν_{a,w} / Σ_v ν_v` the number of envelope
+    upcrossings of level `|d_w|` per crossing of the barrier (the inverse mean clump size),
+    with the envelope rate of a Rayleigh envelope with bandwidth `q_e = q^{1.2}`:
+
+    $\nu_{a,w} = r_w e^{-r_w^2/2} E[(q_e ω̄ Z + r_w g)^+]$, `Z ~ N(0, 1)`.
+
+    `g = σ̇_E/σ_E` is the relative growth rate of the energy envelope (`growth=True`), which
+    counts the new clumps made by a growing variance (the build-up from rest); with
+    `growth=False` (`g = 0`) and symmetric fixed walls in stationarity this is exactly
+    Vanmarcke's two-sided `x = √(π/2) q_e r`, and his one-sided `√(2π) q_e r` for one wall.
+    The cap `1/n` keeps `h` at or below `"rice"` (it binds only for `r ≲ 2.5 q_e`).
+
+    `q` and `ω̄ = sqrt(λ₂/λ₀)` are the stationary ones of a time-invariant plant (computed once
+    in `prepare`), frozen-time ones of a time-varying plant; where the (frozen) plant has no
+    stationary covariance (unstable), `q = 1` is used: the correction is then mild.
+    """
+
+    exponent: float = eqx.field(static=True, default=1.2)
+    growth: bool = eqx.field(static=True, default=True)
+    plant: _PlantConstants | None = None
+
+    def prepare(self, system: LinearSystem) -> VanmarckeHazard:
+        return eqx.tree_at(lambda h: h.plant, self, _plant_constants(system),
+                           is_leaf=lambda x: x is None)
+
+    def __call__(self, inputs: HazardInputs, walls: WallState) -> Float[Array, ""]:
+        if self.plant is None:
+            raise ValueError("call `hazard.prepare(system)` first (first_excursion does)")
+        moments, G = self.plant.at(inputs, inputs.C)
+        dtype = inputs.cov_y.dtype
+        floor = variance_floor(dtype)
+        rice_l, rice_u = RiceHazard().wall_terms(inputs, walls)  # ν_w / n
+        n = jnp.exp(log_prob_inside(walls.lower, walls.upper, inputs.cov_y))
+        q_e = moments.bandwidth ** self.exponent
+        w_bar = moments.mean_frequency
+        if self.growth:
+            g, _ = _envelope_growth(inputs, G, w_bar)
+        else:
+            g = jnp.zeros((), dtype)
+        cov_y = jnp.where(inputs.degenerate, 1.0, inputs.cov_y)
+        sd_y = jnp.sqrt(cov_y)
+
+        def wall(d, velocity, sign):
+            present = jnp.isfinite(d) & ~inputs.degenerate
+            d = jnp.where(present, d, 1.0)
+            r = jnp.abs(d) / sd_y
+            h = d * inputs.cov_rho / cov_y  # Eq. (8), (9)
+            flux = RiceHazard().flux(sign * h, -sign * velocity, inputs.cov_c)
+            return present, r, flux
+
+        sides = (wall(walls.lower, walls.lower_velocity, -1.0),
+                 wall(walls.upper, walls.upper_velocity, 1.0))
+
+        def factor(side, rice):
+            present, r, _ = side
+            # x_w = ν_a,w / Σ_v ν_v with ν_v = e^{-r_v²/2} flux_v / (√(2π) σ_y): the Gaussian
+            # factors are taken relative to wall w's, so nothing underflows at the start.
+            nu_a = r * expected_positive_part(r * g, (q_e * w_bar) ** 2) * _SQRT_2PI * sd_y
+            den_total = sum(
+                jnp.where(p_v, jnp.exp(jnp.minimum(0.5 * (r * r - r_v * r_v), 700.0)) * f_v,
+                          0.0)
+                for p_v, r_v, f_v in sides)
+            x = _safe_div(nu_a, den_total, floor)
+            den = -jnp.expm1(-0.5 * r * r)
+            nF = n * -jnp.expm1(-x) / jnp.maximum(den, floor)
+            return jnp.where(present, rice * jnp.minimum(nF, 1.0), 0.0)
+
+        return factor(sides[0], rice_l) + factor(sides[1], rice_u)
+
+
+register_hazard("vanmarcke", VanmarckeHazard)
+
+
+def _gauss_legendre(num: int):
+    x, w = np.polynomial.legendre.leggauss(num)
+    return x, w
+
+
+def _van_loan(A, G, tau):
+    """`(Φ(τ), Q(τ))`: `Φ = e^{Aτ}`, `Q = ∫₀^τ e^{As} G Gᵀ e^{Aᵀs} ds` (Van Loan 1978)."""
+    q = A.shape[0]
+    GG = G @ G.T
+    block = jnp.block([[-A, GG], [jnp.zeros_like(A), A.T]]) * tau
+    E = jax.scipy.linalg.expm(block)
+    Phi = E[q:, q:].T
+    Q = Phi @ E[:q, q:]
+    return Phi, 0.5 * (Q + Q.T)
+
+
+class _LookBack(eqx.Module):
+    """Constants of the look-back `τ` for a time-invariant plant: `Φ(τ)⁻¹`, `Q(τ)`, `Φ(τ)`."""
+
+    moments: SpectralMoments
+    tau: Float[Array, ""]
+    Phi: Float[Array, "q q"]
+    Phi_inv: Float[Array, "q q"]
+    Q: Float[Array, "q q"]
+
+
+def _look_back(A, G, C, lag) -> _LookBack:
+    moments = spectral_moments(A, G, C)
+    tau = 2.0 * jnp.pi * lag / moments.mean_frequency
+    Phi, Q = _van_loan(A, G, tau)
+    return _LookBack(moments, tau, Phi, jnp.linalg.inv(Phi), Q)
+
+
+def _disk_probability(mean, cov, radius, nodes, weights, reg):
+    """`P(|z| < radius)` for `z ~ N(mean, cov)` in 2-D: Gauss-Legendre over `z₁` on
+    `[-radius, radius] ∩ mean₁ ± 6.5 sd₁`, exact normal cdf in `z₂ | z₁`. `reg` (a variance,
+    relative to `radius²`) regularises a (near-)deterministic `z`."""
+    from jax.scipy.special import ndtr
+
+    r2 = radius * radius
+    # Clamped so that an indefinite reconstruction (frozen-time plants) gives no NaN.
+    v11 = jnp.maximum(cov[0, 0], 0.0) + reg * r2
+    v22 = jnp.maximum(cov[1, 1], 0.0) + reg * r2
+    v12 = jnp.clip(cov[0, 1], -jnp.sqrt(v11 * v22), jnp.sqrt(v11 * v22))
+    s1 = jnp.sqrt(v11)
+    cond_var = jnp.maximum(v22 - v12 * v12 / v11, reg * r2)
+    s2 = jnp.sqrt(cond_var)
+    lo = jnp.clip(mean[0] - 6.5 * s1, -radius, radius)
+    hi = jnp.clip(mean[0] + 6.5 * s1, -radius, radius)
+    half = 0.5 * (hi - lo)
+    z1 = 0.5 * (hi + lo) + half * nodes
+    dens = jnp.exp(-0.5 * (z1 - mean[0]) ** 2 / v11) / (s1 * _SQRT_2PI)
+    m2 = mean[1] + v12 / v11 * (z1 - mean[0])
+    width = jnp.sqrt(jnp.maximum(r2 - z1 * z1, 0.0))
+    inner = ndtr((width - m2) / s2) - ndtr((-width - m2) / s2)
+    return jnp.clip(half * jnp.sum(weights * dens * inner), 0.0, 1.0)
+
+
+class EnvelopeHazard(AbstractHazard):
+    r"""Count a crossing only if it starts a new clump: the Rice flux through each wall,
+    restricted to paths whose energy envelope `a = sqrt(y² + ẏ²/ω̄²)` a look-back `τ` earlier
+    (half a mean period, `τ = π/ω̄`, by default) was below the wall's level `|d_w|`:
+
+    $h = \sum_w \frac{1}{n} E[(u_w)^+ ; y = d_w, a(t-τ) < |d_w|]\, p_y(d_w)$,
+
+    from the exact joint Gaussian of `x(t)` and `x(t-τ)`, `Cov(x(t), x(t-τ)) = Φ(τ) Σ(t-τ)`.
+    No empirical constant. Always `≤ "rice"`.
+
+    The past covariance comes from `Σ(t)` alone (a pure hazard): for a time-invariant plant
+    `Σ(t) = Φ Σ(t-τ) Φᵀ + Q(τ)` (Van Loan), so `M = Φ⁻¹ (Σ(t) - Q) Φ⁻ᵀ`. From rest, `M` is
+    positive semi-definite once `t - t0 ≥ τ` (then exact) and negative semi-definite before
+    (the look-back reaches before the start, where the plant was at rest: `Σ(t-τ) = 0`, every
+    crossing is new), so `Σ(t-τ) = M` if `ρ = tr M / |M|_F ≥ 1` (PSD), 0 if `ρ ≤ -1` (NSD),
+    and `M (ρ + 1)/2` in between (indefinite `M`, only for other starts: keeps the hazard
+    continuous). Exact also for a stationary start
+    (the plant ran before `t0`); other `cov0` are treated as if the plant had run before `t0`.
+
+    Needs a time-invariant plant (`prepare` raises otherwise: the backward reconstruction
+    with a frozen-time `Φ(τ)⁻¹` amplifies the mismatch, e.g. by ~30x in `Σ` at `ζ = 0.5`);
+    `"auto"` uses `"rice"` in its place there. A plant without a stationary spectrum
+    (unstable) gets no correction (`"rice"`).
+    """
+
+    lag: float = eqx.field(static=True, default=0.5)
+    num_velocity_nodes: int = eqx.field(static=True, default=24)
+    num_position_nodes: int = eqx.field(static=True, default=24)
+    look_back: _LookBack | None = None
+
+    def prepare(self, system: LinearSystem) -> EnvelopeHazard:
+        if not system.time_invariant:
+            raise ValueError(
+                "method='envelope' needs a time-invariant plant (constant A and G): it "
+                "reconstructs Σ(t-τ) from Σ(t) with Φ(τ), Q(τ); for a time-varying plant use "
+                "'vanmarcke' (frozen-time bandwidth) or 'auto'")
+        look = _look_back(system.A.value, system.G.value, system.C, self.lag)
+        return eqx.tree_at(lambda h: h.look_back, self, look, is_leaf=lambda x: x is None)
+
+    def __call__(self, inputs: HazardInputs, walls: WallState) -> Float[Array, ""]:
+        look = self.look_back
+        if look is None:
+            raise ValueError("call `hazard.prepare(system)` first (first_excursion does)")
+        dtype = inputs.cov_y.dtype
+        floor = variance_floor(dtype)
+        reg = float(np.sqrt(np.finfo(dtype).eps)) * 1e-2
+        rice_l, rice_u = RiceHazard().wall_terms(inputs, walls)
+
+        # Past covariance and its cross-covariance with the present (class docstring).
+        M = look.Phi_inv @ (inputs.cov - look.Q) @ look.Phi_inv.T
+        M = 0.5 * (M + M.T)
+        # M is PSD (ρ = tr M / |M| ≥ 1) or NSD (ρ ≤ -1) from rest; a ramp between keeps the
+        # hazard continuous for indefinite M (frozen-time plants, other starts).
+        norm2 = jnp.sum(M * M)
+        nonzero = norm2 > jnp.finfo(dtype).tiny
+        rho = jnp.trace(M) / jnp.sqrt(jnp.where(nonzero, norm2, 1.0))
+        past = M * jnp.where(nonzero, jnp.clip(0.5 * (rho + 1.0), 0.0, 1.0), 0.0)
+        C = inputs.C
+        CA = C @ inputs.A
+        w_bar = look.moments.mean_frequency
+        Mz = jnp.stack([C, CA / w_bar])  # z = (y, ẏ/ω̄) at t - τ
+        cov_z = Mz @ past @ Mz.T
+        cross = Mz @ past @ look.Phi.T  # Cov(z, x(t))
+        c_zy = cross @ C
+        c_zv = cross @ CA
+
+        cov_y = jnp.where(inputs.degenerate, 1.0, inputs.cov_y)
+        cov_c = inputs.cov_c
+        c_ok = cov_c > floor * cov_y
+        sd_c = jnp.sqrt(jnp.where(c_ok, cov_c, cov_y))
+        # Condition z on y = d (scalar), then on ẏ = h + sd_c ξ.
+        cov_z1 = cov_z - jnp.outer(c_zy, c_zy) / cov_y
+        c_zv1 = c_zv - c_zy * inputs.cov_rho / cov_y
+        k = jnp.where(c_ok, c_zv1 / sd_c, 0.0)
+        cov_z2 = cov_z1 - jnp.outer(k, k)
+
+        xv, wv = _gauss_legendre(self.num_velocity_nodes)
+        xp, wp = _gauss_legendre(self.num_position_nodes)
+        xv, wv, xp, wp = (jnp.asarray(a, dtype) for a in (xv, wv, xp, wp))
+
+        def fraction(d, velocity, sign):
+            present = jnp.isfinite(d) & ~inputs.degenerate
+            d = jnp.where(present, d, 1.0)  # a dummy wall at 1: no 0-radius disk
+            h = d * inputs.cov_rho / cov_y  # Eq. (8), (9)
+            # Outward speed u = sign (ẏ - ḋ) > 0  <=>  sign ξ > sign ξ0.
+            xi0 = jnp.where(c_ok, (velocity - h) / sd_c, 0.0)
+            t0 = jnp.maximum(sign * xi0, -8.5)
+            t1 = jnp.maximum(t0, 0.0) + 8.5
+            half = 0.5 * (t1 - t0)
+            t = 0.5 * (t1 + t0) + half * xv  # t = sign ξ
+            weight = wv * half * (t - sign * xi0) * jnp.exp(-0.5 * t * t)
+            xi = sign * t
+            mean1 = c_zy * d / cov_y
+            means = mean1[None, :] + xi[:, None] * k[None, :]
+            radius = jnp.maximum(jnp.abs(d), floor)
+            inside = jax.vmap(lambda m: _disk_probability(m, cov_z2, radius, xp, wp, reg))(means)
+            frac = _safe_div(jnp.sum(weight * inside), jnp.sum(weight), floor)
+            return jnp.where(present, jnp.clip(frac, 0.0, 1.0), 0.0)
+
+        f_l = fraction(walls.lower, walls.lower_velocity, -1.0)
+        f_u = fraction(walls.upper, walls.upper_velocity, 1.0)
+        ok = look.moments.valid
+        f_l = jnp.where(ok, f_l, 1.0)
+        f_u = jnp.where(ok, f_u, 1.0)
+        return rice_l * f_l + rice_u * f_u
+
+
+register_hazard("envelope", EnvelopeHazard)
+
+
+def _smoothstep(x):
+    x = jnp.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+class AutoHazard(AbstractHazard):
+    r"""`"auto"`: a blend of `"envelope"` and `"vanmarcke"` by the plant's bandwidth and the
+    progress of the build-up (measured against Monte Carlo in `docs/low_damping.md`):
+
+    $h = (1 - w) h_\mathrm{envelope} + w h_\mathrm{vanmarcke}$, $w = s \cdot u(q)$,
+
+    - `s = σ_E²(t) / λ₀ ∈ [0, 1]`, the energy-envelope variance `(Σ_y + Σ_ẏ/ω̄²)/2` relative to
+      its stationary value: 0 at a start from rest, 1 in stationarity. The one-look-back
+      envelope criterion is close to exact for the first clump after a start from rest and
+      counts too many new clumps once the survivors are depleted; Vanmarcke's empirical
+      formula is calibrated for the stationary (quasi-stationary decay) regime.
+    - `u(q)` = 1 for `q ≤ q_narrow` (0.2, `ζ ≲ 0.03` for a single oscillator), 0 for
+      `q ≥ q_broad` (0.3, `ζ ≳ 0.08`), smooth in between: for broader bands the envelope
+      criterion is accurate on its own and Vanmarcke's `q^1.2` correction over-corrects.
+
+    For a time-varying plant (frozen-time `q(t)`, `λ₀(t)`), `"rice"` replaces `"envelope"`:
+    the backward reconstruction of `Σ(t-τ)` from a frozen plant amplifies the mismatch by
+    `Φ(τ)⁻¹` and is not reliable (see `EnvelopeHazard`).
+    """
+
+    q_narrow: float = eqx.field(static=True, default=0.2)
+    q_broad: float = eqx.field(static=True, default=0.3)
+    envelope: AbstractHazard = EnvelopeHazard()
+    vanmarcke: VanmarckeHazard = VanmarckeHazard()
+
+    def prepare(self, system: LinearSystem) -> AutoHazard:
+        # The envelope look-back reconstructs Σ(t-τ) exactly only for a time-invariant plant;
+        # for a time-varying one "rice" takes its place (they agree where u(q) = 0).
+        envelope = self.envelope if system.time_invariant else RiceHazard()
+        return AutoHazard(self.q_narrow, self.q_broad, envelope.prepare(system),
+                          self.vanmarcke.prepare(system))
+
+    def weight(self, inputs: HazardInputs) -> Float[Array, ""]:
+        """`w = s u(q)` (class docstring)."""
+        if self.vanmarcke.plant is None:
+            raise ValueError("call `hazard.prepare(system)` first (first_excursion does)")
+        moments, _ = self.vanmarcke.plant.at(inputs, inputs.C)
+        w2 = moments.mean_frequency**2
+        s = jnp.clip(0.5 * (inputs.cov_y + inputs.cov_ydot / w2) / moments.lambda0, 0.0, 1.0)
+        u = _smoothstep((self.q_broad - moments.bandwidth) / (self.q_broad - self.q_narrow))
+        return jnp.where(moments.valid, s * u, 0.0)
+
+    def __call__(self, inputs: HazardInputs, walls: WallState) -> Float[Array, ""]:
+        w = self.weight(inputs)
+        return (1.0 - w) * self.envelope(inputs, walls) + w * self.vanmarcke(inputs, walls)
+
+
+register_hazard("auto", AutoHazard)
