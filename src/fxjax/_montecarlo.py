@@ -264,6 +264,9 @@ def _make_grid(system, corridor, grid, num_steps, rtol, atol) -> _Grid:
     upper = jnp.where(jnp.concatenate([jnp.zeros(1, bool), pad]), jnp.inf, upper)
     lower_on = jnp.isfinite(lower[:-1]) & jnp.isfinite(d_l[1:]) & ~pad
     upper_on = jnp.isfinite(upper[:-1]) & jnp.isfinite(d_u[1:]) & ~pad
+    # Absent walls (±inf) are masked by `*_on`; zero them so no inf - inf is ever formed.
+    d_l, v_l = (jnp.where(jnp.isfinite(d_l), x, 0.0) for x in (d_l, v_l))
+    d_u, v_u = (jnp.where(jnp.isfinite(d_u), x, 0.0) for x in (d_u, v_u))
     return _Grid(phi.astype(dtype), noise.astype(dtype), CA, (grid[1:] - grid[:-1]),
                  lower, upper, d_l.astype(dtype), d_u.astype(dtype), v_l.astype(dtype),
                  v_u.astype(dtype), lower_on, upper_on)
