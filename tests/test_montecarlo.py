@@ -169,6 +169,19 @@ def test_matches_first_excursion_on_paper_examples(name):
     assert float(mc.p_hit[-1]) > 0.03  # a non-trivial probability is being compared
 
 
+def test_halving_dt_on_time_varying_plant_changes_p_hit_within_noise():
+    # Example 2 (time-varying A): the grid states are exact for any step, so halving dt may
+    # only change how many excursions between grid points are found. At 2e5 paths the
+    # change was -6e-4 with a combined SE of 1.35e-3 (README); here it must stay within
+    # K combined standard errors of two independent 20,000-path runs.
+    ex, _, coarse = example_runs("example2")
+    fine = fxjax.monte_carlo(ex.system, ex.corridor, ex.t0, ex.t1, ts=coarse.ts, num_paths=N,
+                             chunk_size=CHUNK, key=jax.random.key(8), dt=coarse.dt / 2)
+    assert fine.num_steps >= 2 * coarse.num_steps
+    se = np.sqrt(coarse.stderr**2 + fine.stderr**2)
+    assert np.all(np.abs(fine.p_hit - coarse.p_hit) <= K * se)
+
+
 @pytest.mark.parametrize("name", ["example1", "example2"])
 def test_output_std_matches_covariance_ode(name):
     # The sample std of y (all paths) against sqrt(Σ_y) from the Riccati ODE: the relative
