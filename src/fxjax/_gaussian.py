@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import log_ndtr, ndtr
+from jax.scipy.special import erfc
+
+_SQRT_HALF = 0.7071067811865476
+_INV_SQRT_2PI = 0.3989422804014327
 
 
 def variance_floor(dtype) -> float:
@@ -39,14 +42,17 @@ def log_normal_pdf(x, var):
 
 def log_prob_inside(lower, upper, var):
     """`log n`, `n = P(d_L < y < d_U)` for `y ~ N(0, var)` (Eq. 5), accurate when `n` is
-    close to 1 (far walls: `log n ≈ -tails`) and when it is tiny (narrow corridors).
+    close to 1 (far walls: `log n = log1p(-tails)`) and when the corridor lies to one side
+    of 0 (a difference of two upper tails, each from `erfc`).
 
     `lower` may be `-inf` and `upper` `+inf`. For `var = 0`, `n` is 1 when `0` is inside
-    the corridor and 0 otherwise. The result is clamped below at `log(tiny)`.
+    the corridor and 0 otherwise. The result is clamped below at `log(tiny)`. Two `erfc`
+    calls in all: this sits in the innermost loop of every solve.
     """
     dtype = jnp.result_type(lower, upper, var)
     floor = variance_floor(dtype)
-    tiny_log = float(np.log(np.finfo(dtype).tiny))
+    tiny = float(np.finfo(dtype).tiny)
+    tiny_log = float(np.log(tiny))
     degenerate = var <= floor
     s = jnp.sqrt(jnp.where(degenerate, 1.0, var))
     # A missing wall (±inf) sits at ∓10⁴σ: its tail is far below anything representable, and
@@ -55,22 +61,25 @@ def log_prob_inside(lower, upper, var):
     upper_finite = jnp.isfinite(upper)
     a = jnp.where(lower_finite, jnp.where(lower_finite, lower, 0.0) / s, -1e4)
     b = jnp.where(upper_finite, jnp.where(upper_finite, upper, 0.0) / s, 1e4)
-    # Three regimes: corridor straddles 0, lies above 0, lies below 0.
+    # Upper-tail masses beyond |a| and |b|: P(z > |a|), P(z > |b|).
+    tail_a = 0.5 * erfc(jnp.abs(a) * _SQRT_HALF)
+    tail_b = 0.5 * erfc(jnp.abs(b) * _SQRT_HALF)
     straddle = (a <= 0) & (b >= 0)
-    above = a > 0
-    # straddle: n = 1 - Phi(a) - Phi(-b).
-    tails = ndtr(jnp.where(straddle, a, -1.0)) + ndtr(-jnp.where(straddle, b, 1.0))
-    log_straddle = jnp.log1p(-jnp.minimum(tails, 1.0 - jnp.finfo(dtype).eps))
-    # above: n = Phi(-a) - Phi(-b); below: n = Phi(b) - Phi(a).
-    hi = jnp.where(above, -jnp.where(straddle, 1.0, a), jnp.where(straddle, -1.0, b))
-    lo = jnp.where(above, -jnp.where(straddle, 2.0, b), jnp.where(straddle, -2.0, a))
-    log_hi = log_ndtr(hi)
-    log_lo = log_ndtr(lo)
-    log_side = log_hi + log1mexp(jnp.minimum(log_lo - log_hi, 0.0))
-    log_n = jnp.where(straddle, log_straddle, log_side)
+    # Straddling 0: n = 1 - tail_a - tail_b. To one side: n = |tail_a - tail_b|.
+    tails = jnp.minimum(tail_a + tail_b, 1.0 - float(np.finfo(dtype).eps))
+    log_straddle = jnp.log1p(-jnp.where(straddle, tails, 0.0))
+    side = jnp.abs(tail_a - tail_b)
+    side_ok = ~straddle & (side > tiny)
+    log_side = jnp.log(jnp.where(side_ok, side, 1.0))
+    log_n = jnp.where(straddle, log_straddle, jnp.where(side_ok, log_side, tiny_log))
     log_n_degenerate = jnp.where((lower < 0) & (upper > 0), 0.0, tiny_log)
     log_n = jnp.where(degenerate, log_n_degenerate, log_n)
     return jnp.maximum(log_n, tiny_log)
+
+
+def _std_normal_cdf(z):
+    """`Φ(z)` from one `erfc` call (accurate in both tails)."""
+    return 0.5 * erfc(-z * _SQRT_HALF)
 
 
 def expected_positive_part(mean, var):
@@ -81,8 +90,22 @@ def expected_positive_part(mean, var):
     var_safe = jnp.where(degenerate, 1.0, var)
     s = jnp.sqrt(var_safe)
     z = mean / s
-    smooth = s * jnp.exp(-0.5 * z * z) / jnp.sqrt(2 * jnp.pi) + mean * ndtr(z)
+    smooth = s * jnp.exp(-0.5 * z * z) * _INV_SQRT_2PI + mean * _std_normal_cdf(z)
     return jnp.where(degenerate, jnp.maximum(mean, 0.0), smooth)
+
+
+def expected_positive_part_and_cdf(mean, var):
+    """`(E[u⁺], P(u > 0))` for `u ~ N(mean, var)`, sharing one `erfc` call."""
+    dtype = jnp.result_type(mean, var)
+    degenerate = var <= variance_floor(dtype)
+    var_safe = jnp.where(degenerate, 1.0, var)
+    s = jnp.sqrt(var_safe)
+    z = mean / s
+    cdf = _std_normal_cdf(z)
+    smooth = s * jnp.exp(-0.5 * z * z) * _INV_SQRT_2PI + mean * cdf
+    positive = jnp.where(degenerate, jnp.maximum(mean, 0.0), smooth)
+    prob = jnp.where(degenerate, (mean > 0).astype(dtype), cdf)
+    return positive, prob
 
 
 def normal_cdf(mean, var):
@@ -90,4 +113,4 @@ def normal_cdf(mean, var):
     dtype = jnp.result_type(mean, var)
     degenerate = var <= variance_floor(dtype)
     s = jnp.sqrt(jnp.where(degenerate, 1.0, var))
-    return jnp.where(degenerate, (mean > 0).astype(dtype), ndtr(mean / s))
+    return jnp.where(degenerate, (mean > 0).astype(dtype), _std_normal_cdf(mean / s))

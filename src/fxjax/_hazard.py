@@ -27,16 +27,16 @@ import abc
 from collections.abc import Callable
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._corridor import Corridor, WallState
 from ._gaussian import (
     expected_positive_part,
-    log_normal_pdf,
+    expected_positive_part_and_cdf,
     log_prob_inside,
     max_exponent,
-    normal_cdf,
     variance_floor,
 )
 from ._system import LinearSystem, output_moments
@@ -96,6 +96,8 @@ class AbstractWallFluxHazard(AbstractHazard):
         cov_y_safe = jnp.where(inputs.degenerate, 1.0, inputs.cov_y)
         log_n = log_prob_inside(walls.lower, walls.upper, inputs.cov_y)  # Eq. (5)
         limit = max_exponent(dtype)
+        # N(d : 0, Σ_y) / n = exp(-d²/2Σ_y - log n) / sqrt(2π Σ_y)  (Eq. 2)
+        inv_norm = jax.lax.rsqrt(2 * jnp.pi * cov_y_safe)
 
         def one_wall(d, velocity, sign):
             # sign = -1 for the lower wall, +1 for the upper wall.
@@ -106,8 +108,8 @@ class AbstractWallFluxHazard(AbstractHazard):
             h = d_safe * inputs.cov_rho / cov_y_safe  # Eq. (8), (9)
             mu0 = sign * h
             w = -sign * velocity
-            log_density = log_normal_pdf(d_safe, cov_y_safe) - log_n
-            term = jnp.exp(log_density) * self.flux(mu0, w, inputs.cov_c)
+            density = jnp.exp(-0.5 * d_safe * d_safe / cov_y_safe - log_n) * inv_norm
+            term = density * self.flux(mu0, w, inputs.cov_c)
             return jnp.where(present, term, 0.0)
 
         lower = one_wall(walls.lower, walls.lower_velocity, -1.0)
@@ -126,7 +128,8 @@ class PaperHazard(AbstractWallFluxHazard):
 
     def flux(self, mu0, w, cov_c):
         # C3/C4: Σ_c N(h : 0, Σ_c) ∓ h E(h : 0, Σ_c) = E[u₀⁺]; C1/C2: ḋ-terms = w P(u₀ > 0).
-        return expected_positive_part(mu0, cov_c) + w * normal_cdf(mu0, cov_c)
+        positive, prob = expected_positive_part_and_cdf(mu0, cov_c)
+        return positive + w * prob
 
 
 class RiceHazard(AbstractWallFluxHazard):
