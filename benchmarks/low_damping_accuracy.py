@@ -41,6 +41,9 @@ import fxjax  # noqa: E402
 RESULTS = pathlib.Path(__file__).parent / "results"
 MC_CACHE = RESULTS / "low_damping_mc.json"
 METHODS = ("paper", "vanmarcke", "envelope", "auto")
+# Also reported: Vanmarcke without the envelope-growth term (the stationary formula).
+COLUMNS = METHODS + ("vanmarcke_g0",)
+METHOD_ARG = {m: m for m in METHODS} | {"vanmarcke_g0": fxjax.VanmarckeHazard(growth=False)}
 GOAL = 0.15
 PILOT_PATHS = 20_000
 
@@ -120,11 +123,30 @@ def run_methods(case):
     system = sdof(case["omega"], case["zeta"], case["g"])
     corridor = fxjax.Corridor(-case["level"], case["level"])
     out = {}
-    for method in METHODS:
+    for name in COLUMNS:
         sol = fxjax.first_excursion(system, corridor, 0.0, case["T"],
-                                    ts=jnp.array([case["T"]]), method=method, rtol=1e-8,
-                                    atol=1e-12, max_steps=100_000)
-        out[method] = float(sol.p_hit[-1])
+                                    ts=jnp.array([case["T"]]), method=METHOD_ARG[name],
+                                    rtol=1e-8, atol=1e-12, max_steps=100_000)
+        out[name] = float(sol.p_hit[-1])
+    return out
+
+
+def time_methods(case, repeats=3):
+    """Seconds per solve (compiled; min over repeats) and solver steps, per method."""
+    import timeit
+
+    system = sdof(case["omega"], case["zeta"], case["g"])
+    corridor = fxjax.Corridor(-case["level"], case["level"])
+    ts = jnp.array([case["T"]])
+    out = {}
+    for name in COLUMNS:
+        solve = jax.jit(lambda s, c, name=name: fxjax.first_excursion(
+            s, c, 0.0, case["T"], ts=ts, method=METHOD_ARG[name], rtol=1e-8, atol=1e-12,
+            max_steps=100_000))
+        sol = jax.block_until_ready(solve(system, corridor))
+        sec = min(timeit.repeat(lambda: jax.block_until_ready(solve(system, corridor)),
+                                number=1, repeat=repeats))
+        out[name] = dict(seconds=sec, num_steps=int(sol.stats["num_steps"]))
     return out
 
 
@@ -132,9 +154,9 @@ def in_goal(p):
     return 1e-3 <= p <= 0.3
 
 
-def write_outputs(rows, cache):
+def write_outputs(rows, cache, timing):
     worst = {}
-    for m in METHODS:
+    for m in COLUMNS:
         errs = [abs(r["rel_err"][m]) for r in rows if in_goal(r["mc"]["p"])]
         worst[m] = max(errs)
     lines = [
@@ -144,18 +166,20 @@ def write_outputs(rows, cache):
         "discretisation, Hermite crossing test), `P ± 1 SE`. Relative error `P/P_MC - 1`. "
         f"Goal: |error| ≤ {GOAL:.0%} on every case with 1e-3 ≤ P ≤ 0.3 (marked *).",
         "",
-        "| case | ζ | level | T | MC P ± SE | paths | " + " | ".join(METHODS) + " |",
-        "|---|---|---|---|---|---|" + "---|" * len(METHODS),
+        "| case | ζ | level | T | MC P ± SE | paths | " + " | ".join(COLUMNS) + " |",
+        "|---|---|---|---|---|---|" + "---|" * len(COLUMNS),
     ]
     for r in rows:
         c, mc = r["case"], r["mc"]
         star = "*" if in_goal(mc["p"]) else ""
-        cells = [f"{r['p'][m]:.4g} ({r['rel_err'][m]:+.0%})" for m in METHODS]
+        cells = [f"{r['p'][m]:.4g} ({r['rel_err'][m]:+.0%})" for m in COLUMNS]
         lines.append(f"| {c['family']}{star} | {c['zeta']} | {c['level']} | {c['T']:g} | "
                      f"{mc['p']:.4g} ± {mc['se']:.2g} | {mc['num_paths']} | "
                      + " | ".join(cells) + " |")
     lines += ["", "Worst |relative error| over the goal cases: "
-              + ", ".join(f"`{m}` {worst[m]:.1%}" for m in METHODS), ""]
+              + ", ".join(f"`{m}` {worst[m]:.1%}" for m in COLUMNS),
+              "(`vanmarcke_g0`: `VanmarckeHazard(growth=False)`, Vanmarcke's stationary formula "
+              "with the nonstationary Rice rate.)", ""]
     checks = cache.get("_grid_bias", {})
     if checks:
         lines += ["Grid bias of the MC (same paths monitored only at grid points bound the "
@@ -167,9 +191,14 @@ def write_outputs(rows, cache):
                          f"({g['p'] / h['p'] - 1:+.2%}); Hermite at dt/2 {half['p']:.5f} ± "
                          f"{half['se']:.5f} ({half['p'] / h['p'] - 1:+.2%})")
         lines.append("")
+    lines += ["Speed on the Au & Beck case b = 1.6 (compiled, rtol 1e-8, CPU shared with other "
+              "jobs, min of 3):", ""]
+    lines += [f"- `{m}`: {t['seconds'] * 1e3:.1f} ms, {t['num_steps']} steps"
+              for m, t in timing.items()]
+    lines.append("")
     (RESULTS / "low_damping.md").write_text("\n".join(lines))
     (RESULTS / "low_damping.json").write_text(json.dumps(
-        dict(rows=rows, worst_goal_cases=worst, goal=GOAL), indent=1))
+        dict(rows=rows, worst_goal_cases=worst, goal=GOAL, timing=timing), indent=1))
     plot(rows)
     print("\n".join(lines))
 
@@ -215,9 +244,10 @@ def main():
     for case in cases():
         mc = cache[case["name"]]
         p = run_methods(case)
-        rel = {m: p[m] / mc["p"] - 1.0 for m in METHODS}
+        rel = {m: p[m] / mc["p"] - 1.0 for m in COLUMNS}
         rows.append(dict(case=case, mc=mc, p=p, rel_err=rel))
-    write_outputs(rows, cache)
+    timing = time_methods(next(c for c in cases() if c["name"] == "aubeck_b1.6"))
+    write_outputs(rows, cache, timing)
 
 
 if __name__ == "__main__":
