@@ -141,6 +141,13 @@ def gradients(res, quick):
 
     fwd = jax.jit(log_j)
     grad = jax.jit(jax.grad(log_j))
+
+    def log_j_forward_mode(p):
+        sol = fxjax.first_excursion(EX.system, corridor_of(p), 0.0, T1, ts=jnp.array([T1]),
+                                    adjoint=diffrax.ForwardMode())
+        return fxjax.risk_cost(sol, log=True)
+
+    jac_fwd = jax.jit(jax.jacfwd(log_j_forward_mode))
     n = 3 if quick else 1000
     params = random_params(n, seed=7)
 
@@ -151,9 +158,10 @@ def gradients(res, quick):
 
     fwd_b = jax.jit(log_j_batch)
     grad_b = jax.jit(jax.grad(log_j_batch))
-    for f, x in ((fwd, p0), (grad, p0), (fwd_b, params), (grad_b, params)):
+    for f, x in ((fwd, p0), (grad, p0), (jac_fwd, p0), (fwd_b, params), (grad_b, params)):
         compile_time(lambda f=f, x=x: f(x))
     t = alternating({"fwd": lambda: fwd(p0), "grad": lambda: grad(p0),
+                     "jac_fwd": lambda: jac_fwd(p0),
                      "fwd_b": lambda: fwd_b(params), "grad_b": lambda: grad_b(params)},
                     repeats=3 if quick else 7)
     # Gradient error against central differences of a tight solve (single candidate).
@@ -165,6 +173,9 @@ def gradients(res, quick):
     res["gradient"] = {
         "single_forward_s": t["fwd"], "single_grad_s": t["grad"],
         "single_ratio": t["grad"] / t["fwd"],
+        "single_forward_mode_s": t["jac_fwd"], "single_forward_mode_ratio": t["jac_fwd"] / t["fwd"],
+        "forward_mode_error_vs_fd": float(np.max(np.abs(np.asarray(jac_fwd(p0)) - fd)
+                                                 / np.abs(fd))),
         "batch_n": n, "batch_forward_s": t["fwd_b"], "batch_grad_s": t["grad_b"],
         "batch_ratio": t["grad_b"] / t["fwd_b"],
         "grad_error_vs_fd": float(np.max(np.abs(np.asarray(grad(p0)) - fd) / np.abs(fd))),
@@ -321,13 +332,17 @@ def markdown(res):
         "",
         "| | forward | gradient | gradient / forward |",
         "|---|---|---|---|",
-        f"| single (joint solve) | {fmt_s(g['single_forward_s'])} | "
-        f"{fmt_s(g['single_grad_s'])} | {g['single_ratio']:.2f}× |",
+        f"| single (joint solve), reverse mode (`jax.grad`, default adjoint) | "
+        f"{fmt_s(g['single_forward_s'])} | {fmt_s(g['single_grad_s'])} | "
+        f"{g['single_ratio']:.2f}× |",
+        f"| single (joint solve), forward mode (`jax.jacfwd`, `diffrax.ForwardMode()`) | "
+        f"{fmt_s(g['single_forward_s'])} | {fmt_s(g['single_forward_mode_s'])} | "
+        f"{g['single_forward_mode_ratio']:.2f}× |",
         f"| batch of {g['batch_n']} (shared Σ) | {fmt_s(g['batch_forward_s'])} | "
         f"{fmt_s(g['batch_grad_s'])} | {g['batch_ratio']:.2f}× |",
         "",
         f"Gradient vs central differences of a tight solve: max relative error "
-        f"{g['grad_error_vs_fd']:.1e}.",
+        f"{g['grad_error_vs_fd']:.1e} (reverse), {g['forward_mode_error_vs_fd']:.1e} (forward).",
         "",
         "## 4. Equal accuracy against Monte Carlo",
         "",
