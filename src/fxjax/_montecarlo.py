@@ -13,8 +13,9 @@ The state is advanced on a time grid by its exact Gaussian transition
 So the states on the grid have exactly the law of the continuous-time SDE (no zero-order
 hold of the noise, unlike the paper's Monte Carlo). Excursions are detected on the grid and,
 by default, inside each step on the cubic Hermite interpolant of `y` built from `y` and
-`ẏ = C A x` at both ends (`y` is C¹ because `C G = 0`), which removes most of the bias of
-monitoring `y` only at grid points.
+`ẏ = C A x` at both ends (`y` is C¹ because `C G = 0`), which also finds excursions that
+end between grid points (the interpolant's error is then the only time-step bias; halving
+`dt` changes `P_hit` within noise on the paper's examples, see the README).
 
 The grid contains `t0`, `t1`, every report time in `ts`, the switch-on time and the removal
 times exactly, so switch-on (hit if outside at `t_on`, right-continuous) and removal (a wall
@@ -398,19 +399,22 @@ def monte_carlo(
     - `num_paths`: the number of simulated paths.
     - `key`: a JAX PRNG key. Path `i` uses `fold_in(key, i)`-derived noise only, so results
       are reproducible from `key` and do not depend on `chunk_size`.
-    - `dt`: the largest grid step; default `default_dt`: `0.05 / max|λ(A)|`, at most
-      `(t1 - t0) / 200` (the transitions are exact for any step; `dt` only sets how finely
-      excursions are looked for).
+    - `dt`: the largest grid step; default `0.05 / max|λ(A(t))|` (`default_dt`), at most
+      `(t1 - t0) / 200`. The transitions are exact for any step; `dt` only sets how finely
+      excursions are looked for.
     - `cov0`: `(q, q)` initial covariance (default zero).
     - `chunk_size`: paths simulated together; memory is `O(chunk_size · q + steps · q²)`.
     - `num_trajectories`: also return the outputs of this many paths on the grid.
     - `crossing`: `"hermite"` (default) also looks for excursions inside each step on the
       cubic Hermite interpolant of `y` (from `y`, `ẏ` at both ends); `"grid"` only at grid
-      points (biased low by `O(dt)`).
+      points (biased low: it misses excursions that end between two grid points).
     - `progress`: show a tqdm progress bar over chunks.
     - `rtol`, `atol`: tolerances of the per-step transition ODEs (time-varying plants).
 
     **Returns:** a `MonteCarloSolution`.
+
+    A validator, not a differentiable solver: the grid is built in Python from the times,
+    and each chunk of paths runs as one jit-compiled `lax.scan` over the grid.
     """
     dtype, t0, t1, ts, cov0 = prepare_inputs(system, corridor, t0, t1, ts, cov0)
     if not isinstance(corridor, Corridor):
