@@ -7,7 +7,7 @@ import argparse
 import sys
 from collections.abc import Callable
 
-SUBCOMMANDS: dict[str, tuple[Callable, Callable]] = {}
+SUBCOMMANDS: dict[str, tuple[Callable, Callable, str]] = {}
 
 
 def register_subcommand(name: str, add_arguments: Callable, run: Callable, help: str = ""):
@@ -66,6 +66,17 @@ def _reproduce_arguments(parser):
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
+QUICK = {"paths": 2000, "times": 101, "trajectories": 20}
+
+
+def apply_quick(args):
+    """`--quick` replaces the sizes by those of `QUICK`."""
+    if args.quick:
+        for name, value in QUICK.items():
+            setattr(args, name, value)
+    return args
+
+
 def _reproduce(args) -> int:
     import jax
 
@@ -73,8 +84,7 @@ def _reproduce(args) -> int:
         jax.config.update("jax_enable_x64", True)
     from ._reproduce import reproduce
 
-    if args.quick:
-        args.paths, args.times, args.trajectories = 2000, 101, 20
+    apply_quick(args)
     data = reproduce(args.out, num_paths=args.paths, seed=args.seed, num_times=args.times,
                      num_trajectories=min(args.trajectories, args.paths), dt=args.dt,
                      chunk_size=args.chunk_size, progress=not args.no_progress,

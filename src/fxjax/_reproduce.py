@@ -19,9 +19,18 @@ from ._montecarlo import monte_carlo
 
 __all__ = ["ExampleReport", "reproduce", "run_example", "write_markdown"]
 
-# Times at which the table reports P_hit (the figures use `num_times` points).
-TABLE_TIMES = {"example1": (5.0, 10.0, 20.0, 30.0, 40.0),
+# Times at which the table reports P_hit (the figures use `num_times` points; these lie on
+# the default grids of 11, 101 and 401 report times, which then need no extra points).
+TABLE_TIMES = {"example1": (8.0, 16.0, 24.0, 32.0, 40.0),
                "example2": (20.0, 40.0, 60.0, 80.0, 100.0)}
+
+
+def report_times(example, num_times, table_times):
+    """`num_times` evenly spaced times on `[t0, t1]`, plus any table time not among them."""
+    ts = np.asarray(example.ts(num_times), dtype=np.float64)
+    tol = 1e-9 * (example.t1 - example.t0)
+    extra = [t for t in table_times if np.min(np.abs(ts - t)) > tol]
+    return np.sort(np.concatenate([ts, np.asarray(extra, dtype=np.float64)]))
 
 
 @dataclass
@@ -93,7 +102,7 @@ def run_example(name: str, *, num_paths=50_000, key=None, num_times=401, num_tra
     ex = getattr(_examples, name)()
     key = jax.random.key(0) if key is None else key
     table_times = [t for t in TABLE_TIMES[name] if ex.t0 <= t <= ex.t1]
-    ts = jnp.unique(jnp.concatenate([ex.ts(num_times), jnp.asarray(table_times)]))
+    ts = jnp.asarray(report_times(ex, num_times, table_times))
 
     def ode():
         return first_excursion(ex.system, ex.corridor, ex.t0, ex.t1, ts=ts)
