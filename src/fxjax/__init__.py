@@ -7,7 +7,7 @@ Eq. (1) as one jit-compiled, differentiable, batchable diffrax solve.
 
 import importlib.metadata
 
-from . import examples as examples
+from . import examples as examples, planar as planar
 from ._batch import first_excursion_batch as first_excursion_batch
 from ._corridor import Corridor as Corridor, WallState as WallState
 from ._cost import risk_cost as risk_cost

@@ -1,0 +1,174 @@
+"""Obstacles in the plane: channel banks (open polylines), polygons and discs.
+
+Each obstacle answers two vectorised questions: the distance along a ray to its boundary
+(`ray_distance`, `+inf` when the ray misses), and whether points are inside it (`contains`).
+"""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from .._walls import _float_array
+
+
+def _cross(a, b):
+    return a[..., 0] * b[...,1] - a[..., 1] * b[...,0]
+
+
+def ray_segment_distance(origins, directions, starts, ends):
+    """Distance `λ > 0` along rays `origins + λ directions` (`(N, 2)`, unit directions) to the
+    segments `starts → ends` (`(M, 2)`): `(N, M)`, `+inf` where a ray misses a segment.
+    Gradient-safe (double-where on the parallel case)."""
+    p = origins[:, None, :]
+    n = directions[:, None, :]
+    e = (ends - starts)[None, :, :]
+    ap = starts[None, :, :] - p
+    denom = _cross(n, e)
+    parallel = jnp.abs(denom) <= 1e3 * jnp.finfo(denom.dtype).eps * jnp.linalg.norm(e, axis=-1)
+    denom_safe = jnp.where(parallel, 1.0, denom)
+    lam = _cross(ap, e) / denom_safe  # along the ray
+    mu = _cross(ap, n) / denom_safe  # along the segment
+    hit = ~parallel & (lam > 0) & (mu >= 0) & (mu <= 1)
+    return jnp.where(hit, lam, jnp.inf)
+
+
+def _segments_intersect(a0, a1, b0, b1) -> np.ndarray:
+    """Proper or touching intersection of segment pairs (numpy, broadcast)."""
+    def orient(p, q, r):
+        return np.sign(_cross(q - p, r - p))
+
+    o1, o2 = orient(a0, a1, b0), orient(a0, a1, b1)
+    o3, o4 = orient(b0, b1, a0), orient(b0, b1, a1)
+    return (o1 * o2 <= 0) & (o3 * o4 <= 0) & ~((o1 == 0) & (o2 == 0))
+
+
+def _check_simple(vertices, closed: bool, what: str):
+    v = np.asarray(vertices, dtype=np.float64)
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"the {what}'s vertices contain NaN or inf")
+    seg = np.stack([v, np.roll(v, -1, axis=0)], axis=1) if closed else np.stack([v[:-1], v[1:]],
+                                                                               axis=1)
+    m = seg.shape[0]
+    if np.any(np.linalg.norm(seg[:, 1] - seg[:, 0], axis=-1) == 0):
+        raise ValueError(f"the {what} has repeated consecutive vertices")
+    for i in range(m):
+        for j in range(i + 2, m):
+            if closed and i == 0 and j == m - 1:
+                continue  # first and last edges of a closed ring share a vertex
+            if _segments_intersect(seg[i, 0], seg[i, 1], seg[j, 0], seg[j, 1]):
+                raise ValueError(f"the {what} intersects itself (edges {i} and {j})")
+
+
+class AbstractObstacle(eqx.Module):
+    """An obstacle: `ray_distance(origins, directions) -> (N,)` and `contains(points)`."""
+
+    @abc.abstractmethod
+    def ray_distance(self, origins: Float[Array, "N 2"],
+                     directions: Float[Array, "N 2"]) -> Float[Array, " N"]:
+        """Distance to the first boundary crossing along each unit ray, `+inf` if none."""
+
+    @abc.abstractmethod
+    def contains(self, points: Float[Array, "N 2"]) -> Bool[Array, " N"]:
+        """Whether each point is inside (never for an open polyline)."""
+
+    def segments(self):
+        """`(starts, ends)` `(M, 2)` of the boundary, or `None` (a disc)."""
+        return None
+
+
+class Polyline(AbstractObstacle):
+    """An open polyline, e.g. a channel bank: `vertices (m, 2)`, `m ≥ 2`, not self-intersecting."""
+
+    vertices: Float[Array, "m 2"]
+
+    def __init__(self, vertices):
+        self.vertices = _float_array(vertices)
+
+    def __check_init__(self):
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 2 or self.vertices.shape[0] < 2:
+            raise ValueError(f"a polyline needs vertices of shape (m, 2), m >= 2, got "
+                             f"{self.vertices.shape}")
+        if not isinstance(self.vertices, jax.core.Tracer):
+            _check_simple(self.vertices, closed=False, what="polyline")
+
+    def segments(self):
+        return self.vertices[:-1], self.vertices[1:]
+
+    def ray_distance(self, origins, directions):
+        return jnp.min(ray_segment_distance(origins, directions, *self.segments()), axis=-1)
+
+    def contains(self, points):
+        return jnp.zeros(points.shape[:1], dtype=bool)
+
+
+class Polygon(AbstractObstacle):
+    """A simple polygon `vertices (m, 2)`, `m ≥ 3` (closed implicitly, either orientation)."""
+
+    vertices: Float[Array, "m 2"]
+
+    def __init__(self, vertices):
+        self.vertices = _float_array(vertices)
+
+    def __check_init__(self):
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 2 or self.vertices.shape[0] < 3:
+            raise ValueError(f"a polygon needs vertices of shape (m, 2), m >= 3, got "
+                             f"{self.vertices.shape}")
+        if not isinstance(self.vertices, jax.core.Tracer):
+            _check_simple(self.vertices, closed=True, what="polygon")
+
+    def segments(self):
+        return self.vertices, jnp.roll(self.vertices, -1, axis=0)
+
+    def ray_distance(self, origins, directions):
+        return jnp.min(ray_segment_distance(origins, directions, *self.segments()), axis=-1)
+
+    def contains(self, points):
+        # Even-odd rule: count crossings of a ray in +x.
+        a, b = self.segments()
+        px, py = points[:, None, 0], points[:, None, 1]
+        ax, ay, bx, by = a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1]
+        straddles = (ay > py) != (by > py)
+        dy = jnp.where(straddles, by - ay, 1.0)
+        x_cross = ax + (py - ay) * (bx - ax) / dy
+        crossings = jnp.sum(straddles & (px < x_cross), axis=-1)
+        return crossings % 2 == 1
+
+
+class Disc(AbstractObstacle):
+    """A disc of `radius > 0` about `centre (2,)`."""
+
+    centre: Float[Array, " 2"]
+    radius: Float[Array, ""]
+
+    def __init__(self, centre, radius):
+        self.centre = _float_array(centre)
+        self.radius = _float_array(radius)
+
+    def __check_init__(self):
+        if self.centre.shape != (2,) or self.radius.ndim != 0:
+            raise ValueError("a disc needs a centre of shape (2,) and a scalar radius")
+        if not isinstance(self.radius, jax.core.Tracer) and not float(self.radius) > 0:
+            raise ValueError(f"a disc needs a positive radius, got {float(self.radius)}")
+
+    def ray_distance(self, origins, directions):
+        # |o + λ n - c|² = r²  ⇔  λ² + 2 b λ + c0 = 0, b = n·(o - c), c0 = |o - c|² - r².
+        oc = origins - self.centre
+        b = jnp.sum(directions * oc, axis=-1)
+        c0 = jnp.sum(oc * oc, axis=-1) - self.radius**2
+        disc = b * b - c0
+        hit = disc > 0
+        root = jnp.sqrt(jnp.where(hit, disc, 1.0))
+        near = -b - root  # first crossing from outside
+        far = -b + root  # from inside, the exit
+        lam = jnp.where(near > 0, near, far)
+        return jnp.where(hit & (lam > 0), lam, jnp.inf)
+
+    def contains(self, points):
+        d = points - self.centre
+        return jnp.sum(d * d, axis=-1) < self.radius**2

@@ -1,0 +1,117 @@
+"""A planar reference path: a clamped cubic B-spline through differentiable control points,
+travelled at a constant speed `U`, so `t = s / U` and the manoeuvre time is `T = L / U`."""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .._walls import _float_array
+
+DEGREE = 3
+
+
+@functools.cache
+def _design_matrices(num_control: int, num_samples: int):
+    """`(B, dB)`: `(num_samples, num_control)` values and parameter-derivatives of the clamped
+    cubic B-spline basis at `u = linspace(0, 1, num_samples)` (Cox-de Boor in numpy, once).
+
+    The curve is linear in its control points, so `B @ P` is differentiable in `P` and only
+    these constant matrices need the recursion (hand-written: no runtime scipy dependency)."""
+    k = DEGREE
+    inner = np.linspace(0.0, 1.0, num_control - k + 1)
+    knots = np.concatenate([np.zeros(k), inner, np.ones(k)])
+    u = np.linspace(0.0, 1.0, num_samples)
+
+    def basis(degree, knots, u):
+        # Degree-0 basis, right-closed at the last non-empty span so u = 1 is covered.
+        n = len(knots) - 1
+        b = np.zeros((u.shape[0], n))
+        last = np.max(np.nonzero(knots[1:] > knots[:-1])[0])
+        for i in range(n):
+            if knots[i + 1] > knots[i]:
+                b[:, i] = (u >= knots[i]) & ((u < knots[i + 1]) | ((i == last) & (u == 1.0)))
+        for d in range(1, degree + 1):
+            nb = np.zeros((u.shape[0], n - d))
+            for i in range(n - d):
+                left = knots[i + d] - knots[i]
+                right = knots[i + d + 1] - knots[i + 1]
+                if left > 0:
+                    nb[:, i] += (u - knots[i]) / left * b[:, i]
+                if right > 0:
+                    nb[:, i] += (knots[i + d + 1] - u) / right * b[:, i + 1]
+            b = nb
+        return b
+
+    B = basis(k, knots, u)
+    # d/du of a degree-k spline: degree-(k-1) basis on the inner knots, times scaled differences.
+    Bk1 = basis(k - 1, knots[1:-1], u)
+    scale = k / (knots[k + 1:k + num_control] - knots[1:num_control])
+    D = np.zeros((num_control - 1, num_control))
+    idx = np.arange(num_control - 1)
+    D[idx, idx + 1] = scale
+    D[idx, idx] = -scale
+    dB = Bk1 @ D
+    return B, dB
+
+
+class BSplinePath(eqx.Module):
+    """A clamped cubic B-spline `p(u)`, `u ∈ [0, 1]`, through `control_points[0]` and
+    `control_points[-1]`, travelled at constant speed `speed` (`U`).
+
+    **Arguments:**
+
+    - `control_points`: `(n, 2)`, `n ≥ 4`; differentiable leaves.
+    - `speed`: `U > 0`; a differentiable leaf. Time along the path is `t = s / U`.
+    """
+
+    control_points: Float[Array, "n 2"]
+    speed: Float[Array, ""]
+
+    def __init__(self, control_points, speed):
+        self.control_points = _float_array(control_points)
+        self.speed = _float_array(speed)
+
+    def __check_init__(self):
+        cp = self.control_points
+        if cp.ndim != 2 or cp.shape[1] != 2:
+            raise ValueError(f"`control_points` must have shape (n, 2), got {cp.shape}")
+        if cp.shape[0] < DEGREE + 1:
+            raise ValueError(f"a cubic B-spline needs at least 4 control points, got "
+                             f"{cp.shape[0]}")
+        if self.speed.ndim != 0:
+            raise ValueError(f"`speed` must be a scalar, got shape {self.speed.shape}")
+        if not isinstance(self.speed, jax.core.Tracer) and not float(self.speed) > 0:
+            raise ValueError(f"the speed U must be positive, got U = {float(self.speed)}")
+        if not isinstance(cp, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(cp))):
+            raise ValueError("`control_points` contain NaN or inf")
+
+    def sample(self, num_samples: int = 512):
+        """`(points, tangents, arclength)` at `num_samples` equal steps of `u`: `(N, 2)`,
+        unit tangents `(N, 2)`, and `s (N,)` by the trapezoidal rule on `|p'(u)|`."""
+        B, dB = _design_matrices(self.control_points.shape[0], num_samples)
+        dtype = self.control_points.dtype
+        points = jnp.asarray(B, dtype) @ self.control_points
+        deriv = jnp.asarray(dB, dtype) @ self.control_points
+        norm2 = jnp.sum(deriv * deriv, axis=-1)
+        ok = norm2 > jnp.finfo(dtype).tiny
+        norm = jnp.sqrt(jnp.where(ok, norm2, 1.0))
+        tangents = jnp.where(ok[:, None], deriv / norm[:, None], jnp.array([1.0, 0.0], dtype))
+        speed_u = jnp.where(ok, norm, 0.0)
+        du = 1.0 / (num_samples - 1)
+        s = jnp.concatenate([jnp.zeros((1,), dtype),
+                             jnp.cumsum(0.5 * du * (speed_u[1:] + speed_u[:-1]))])
+        return points, tangents, s
+
+    def length(self, num_samples: int = 512):
+        """`L`, the arclength."""
+        return self.sample(num_samples)[2][-1]
+
+    def duration(self, num_samples: int = 512):
+        """`T = L / U`, the manoeuvre time."""
+        return self.length(num_samples) / self.speed
