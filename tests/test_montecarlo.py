@@ -112,6 +112,22 @@ def test_random_initial_velocity_matches_exact_first_passage_law():
     assert np.all(np.abs(mc.p_hit - exact) <= K * se + 1e-12)
 
 
+def test_removing_one_wall_matches_exact_first_passage_law():
+    # As above with the lower wall removed at t = 3 (between report times): the lower wall
+    # only catches v < -1/3, the upper one v >= 1/t, so
+    # P_hit(t) = Φ(-1 / (s t)) + Φ(-1 / (s min(t, 3))).
+    s = 0.5
+    ts = jnp.linspace(0.0, 10.0, 6)
+    corridor = fxjax.Corridor(-1.0, 1.0, t_off_lower=3.0)
+    mc = fxjax.monte_carlo(double_integrator(0.0), corridor, 0.0, 10.0, ts=ts, num_paths=N,
+                           chunk_size=CHUNK, key=jax.random.key(6),
+                           cov0=jnp.diag(jnp.array([0.0, s**2])))
+    t = np.maximum(np.asarray(ts), 1e-300)
+    exact = np.where(ts > 0, norm.cdf(-1 / (s * t)) + norm.cdf(-1 / (s * np.minimum(t, 3))), 0)
+    se = np.sqrt(exact * (1 - exact) / N)
+    assert np.all(np.abs(mc.p_hit - exact) <= K * se + 1e-12)
+
+
 @pytest.mark.parametrize("crossing", ["hermite", "grid"])
 def test_random_phase_oscillator_hits_iff_amplitude_exceeds_wall(crossing):
     # ÿ = -y from x(0) ~ N(0, I): y = R cos(t - θ) with R Rayleigh. Over a full period the
