@@ -181,7 +181,7 @@ def test_envelope_equals_rice_before_the_look_back_reaches_the_start():
         cov = jnp.asarray(from_rest_cov(system, t))
         env = _hazard_fn("envelope")(system, cov, -0.2, 0.2, t)
         rice = _hazard_fn("rice")(system, cov, -0.2, 0.2, t)
-        # Gauss-Legendre on ±6.5 sd of the regularised point mass: ~1e-9.
+        # Gauss-Legendre in the probability coordinate is exact for the point mass.
         np.testing.assert_allclose(env, rice, rtol=1e-8)
 
 

@@ -184,28 +184,31 @@ def _look_back(A, G, C, lag) -> _LookBack:
 
 
 def _disk_probability(mean, cov, radius, nodes, weights, reg):
-    """`P(|z| < radius)` for `z ~ N(mean, cov)` in 2-D: Gauss-Legendre over `z₁` on
-    `[-radius, radius] ∩ mean₁ ± 6.5 sd₁`, exact normal cdf in `z₂ | z₁`. `reg` (a variance,
-    relative to `radius²`) regularises a (near-)deterministic `z`."""
-    from jax.scipy.special import ndtr
+    """`P(|z| < radius)` for `z ~ N(mean, cov)` in 2-D: `P = ∫ P(|z₂| < √(ρ² - z₁²) | z₁)
+    dΦ(z₁)`, Gauss-Legendre in the probability coordinate `u = Φ((z₁ - mean₁)/sd₁)` over the
+    disk's range (so the Gaussian weight needs no resolving: exact for a point mass), exact
+    normal cdf in `z₂ | z₁`. `reg` (a variance, relative to `radius²`) regularises a
+    (near-)deterministic `z`."""
+    from jax.scipy.special import ndtr, ndtri
 
+    dtype = mean.dtype
     r2 = radius * radius
-    # Clamped so that an indefinite reconstruction (frozen-time plants) gives no NaN.
+    # Clamped so that an indefinite reconstruction (other starts) gives no NaN.
     v11 = jnp.maximum(cov[0, 0], 0.0) + reg * r2
     v22 = jnp.maximum(cov[1, 1], 0.0) + reg * r2
     v12 = jnp.clip(cov[0, 1], -jnp.sqrt(v11 * v22), jnp.sqrt(v11 * v22))
     s1 = jnp.sqrt(v11)
     cond_var = jnp.maximum(v22 - v12 * v12 / v11, reg * r2)
     s2 = jnp.sqrt(cond_var)
-    lo = jnp.clip(mean[0] - 6.5 * s1, -radius, radius)
-    hi = jnp.clip(mean[0] + 6.5 * s1, -radius, radius)
-    half = 0.5 * (hi - lo)
-    z1 = 0.5 * (hi + lo) + half * nodes
-    dens = jnp.exp(-0.5 * (z1 - mean[0]) ** 2 / v11) / (s1 * _SQRT_2PI)
+    u_lo = ndtr((-radius - mean[0]) / s1)
+    u_hi = ndtr((radius - mean[0]) / s1)
+    eps = jnp.finfo(dtype).eps
+    u = jnp.clip(0.5 * (u_hi + u_lo) + 0.5 * (u_hi - u_lo) * nodes, eps, 1.0 - eps)
+    z1 = mean[0] + s1 * ndtri(u)
     m2 = mean[1] + v12 / v11 * (z1 - mean[0])
     width = jnp.sqrt(jnp.maximum(r2 - z1 * z1, 0.0))
     inner = ndtr((width - m2) / s2) - ndtr((-width - m2) / s2)
-    return jnp.clip(half * jnp.sum(weights * dens * inner), 0.0, 1.0)
+    return jnp.clip(0.5 * (u_hi - u_lo) * jnp.sum(weights * inner), 0.0, 1.0)
 
 
 class EnvelopeHazard(AbstractHazard):
@@ -234,8 +237,8 @@ class EnvelopeHazard(AbstractHazard):
     """
 
     lag: float = eqx.field(static=True, default=0.5)
-    num_velocity_nodes: int = eqx.field(static=True, default=24)
-    num_position_nodes: int = eqx.field(static=True, default=24)
+    num_velocity_nodes: int = eqx.field(static=True, default=16)
+    num_position_nodes: int = eqx.field(static=True, default=16)
     look_back: _LookBack | None = None
 
     def prepare(self, system: LinearSystem) -> EnvelopeHazard:
