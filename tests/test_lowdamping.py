@@ -173,6 +173,31 @@ def test_clumping_hazards_not_above_rice_for_symmetric_walls(zeta):
                 assert 0.0 <= h <= ref * (1 + 1e-12), (m, t, k, h, ref)
 
 
+def test_moving_asymmetric_walls_stay_between_zero_and_rice():
+    # Moving walls enter through the exact Rice flux (with the wall velocity); the clump
+    # factors use the current positions. Both hazards must stay in [0, "rice"] for approaching
+    # and receding, near and far, symmetric and asymmetric walls.
+    system = sdof(0.02)
+    hazards = [h.prepare(system) for h in (VanmarckeHazard(), EnvelopeHazard())]
+
+    @jax.jit
+    def rates(cov, d, v):
+        inp = inputs_at(system, cov, 5.0)
+        w = fxjax.WallState(d[0], d[1], v[0], v[1])
+        return jnp.stack([fxjax.RiceHazard()(inp, w)] + [h(inp, w) for h in hazards])
+
+    for t in [2.0, 10.0, 60.0]:
+        cov = jnp.asarray(from_rest_cov(system, t))
+        for d in [(-2.0, 2.0), (-3.5, 2.0), (-1.0, 4.0)]:
+            for v in [(0.0, 0.0), (0.5, -0.5), (-0.5, 0.5), (0.3, 0.3)]:
+                r = np.asarray(rates(cov, jnp.array(d), jnp.array(v)))
+                assert np.all(np.isfinite(r)) and np.all(r >= 0), (t, d, v, r)
+                assert np.all(r[1:] <= r[0] * (1 + 1e-12)), (t, d, v, r)
+    g = jax.grad(lambda v: rates(jnp.asarray(from_rest_cov(system, 10.0)),
+                                 jnp.array([-2.0, 2.0]), v).sum())(jnp.array([0.2, -0.2]))
+    assert np.all(np.isfinite(g))
+
+
 def test_envelope_equals_rice_before_the_look_back_reaches_the_start():
     # From rest, for t - t0 < τ = π the past state is the (deterministic, zero) initial one:
     # every crossing starts a clump.
