@@ -288,21 +288,16 @@ def test_auto_hazard_gradients_finite_at_singular_start_and_along_build_up():
     system = sdof(0.03)  # w = s u(q) strictly between 0 and 1 once Σ ≠ 0
     hz = AutoHazard().prepare(system)
 
-    @jax.jit
     def rate(level, cov, t):
         return hazard_rate(hz, system, fxjax.Corridor(-level, level), t, cov)
 
-    grad = jax.jit(jax.grad(rate, argnums=(0, 1)))
+    value_and_grad = jax.jit(jax.value_and_grad(rate, argnums=(0, 1)))
     for t in [0.0, 1e-3, 1.0, 5.0, 30.0]:  # t = 0: Σ = 0, the singular start
         cov = jnp.asarray(from_rest_cov(system, t))
-        g_level, g_cov = grad(2.5, cov, t)
+        h, (g_level, g_cov) = value_and_grad(2.5, cov, t)
+        assert np.isfinite(h) and h >= 0
         assert np.isfinite(g_level) and np.all(np.isfinite(g_cov)), t
-        assert np.isfinite(rate(2.5, cov, t))
-    # vmap over walls at one covariance matches a loop.
-    cov = jnp.asarray(from_rest_cov(system, 30.0))
-    levels = jnp.array([2.0, 3.0])
-    batched = jax.vmap(rate, in_axes=(0, None, None))(levels, cov, 30.0)
-    np.testing.assert_allclose(batched, [rate(k, cov, 30.0) for k in levels], rtol=1e-12)
+    # (vmap: the batched solve below evaluates the hazard vmapped over candidates and nodes.)
 
 
 def test_solve_gradients_from_singular_start_match_central_difference():
