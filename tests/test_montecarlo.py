@@ -280,3 +280,16 @@ def test_results_keep_the_dtype_of_the_system():
     _, _, mc = example_runs("example1")
     assert mc.p_hit.dtype == mc.std_y.dtype == mc.stderr.dtype == jnp.float64
     np.testing.assert_allclose(mc.p_hit, np.asarray(mc.num_hits) / N, rtol=1e-15)
+
+
+def test_float32_time_varying_plant_runs_in_float32_and_agrees_with_float64():
+    # The per-step transition ODEs need dtype-aware tolerances (1e-10 is not reachable in
+    # float32). Independent noise streams: agreement within K combined standard errors.
+    ex32 = fxjax.examples.example2(jnp.float32)
+    _, _, mc64 = example_runs("example2")
+    mc32 = fxjax.monte_carlo(ex32.system, ex32.corridor, ex32.t0, ex32.t1,
+                             ts=jnp.asarray(mc64.ts, jnp.float32), num_paths=N,
+                             chunk_size=CHUNK, key=jax.random.key(3))
+    assert mc32.p_hit.dtype == mc32.std_y.dtype == jnp.float32
+    se = np.sqrt(np.asarray(mc64.stderr) ** 2 + np.asarray(mc32.stderr, np.float64) ** 2)
+    assert np.all(np.abs(np.asarray(mc32.p_hit, np.float64) - mc64.p_hit) <= K * se + 1e-6)

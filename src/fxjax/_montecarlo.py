@@ -382,8 +382,8 @@ def monte_carlo(
     num_trajectories: int = 0,
     crossing: str = "hermite",
     progress: bool = False,
-    rtol: float = 1e-10,
-    atol: float = 1e-13,
+    rtol: float | None = None,
+    atol: float | None = None,
 ) -> MonteCarloSolution:
     """Monte Carlo estimate of `P_hit(t)`, the probability that `y = C x` has left
     `d_L(t) < y < d_U(t)` by each time in `ts` (the quantity `first_excursion` approximates).
@@ -409,7 +409,8 @@ def monte_carlo(
       cubic Hermite interpolant of `y` (from `y`, `ẏ` at both ends); `"grid"` only at grid
       points (biased low: it misses excursions that end between two grid points).
     - `progress`: show a tqdm progress bar over chunks.
-    - `rtol`, `atol`: tolerances of the per-step transition ODEs (time-varying plants).
+    - `rtol`, `atol`: tolerances of the per-step transition ODEs (time-varying plants);
+      default `rtol = max(1e-10, 100 eps)`, `atol = 1e-3 rtol` for the dtype's `eps`.
 
     **Returns:** a `MonteCarloSolution`.
 
@@ -428,6 +429,10 @@ def monte_carlo(
     if crossing not in ("hermite", "grid"):
         raise ValueError(f"`crossing` must be 'hermite' or 'grid', got {crossing!r}")
     key = _check_key(key)
+    if rtol is None:
+        rtol = max(1e-10, 100 * float(jnp.finfo(dtype).eps))
+    if atol is None:
+        atol = 1e-3 * rtol
     t0f = float(_concrete_float(t0, "t0"))
     t1f = float(_concrete_float(t1, "t1"))
     if dt is None:
