@@ -206,14 +206,13 @@ def _candidate(p, *, corridor_fn, per_candidate, system, hazard, grid, ts, t0, t
         nodes.reshape(-1), cov.reshape((-1,) + cov.shape[-2:]))
     rate = rate.reshape(num_panels, num_nodes).astype(dtype)
 
-    # ---- Λ at panel starts (Gauss-Legendre), then at the report times (interpolant) ----
-    half = 0.5 * widths
-    panel_integrals = half * (rate @ w)
-    cum = jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(panel_integrals)])
-    idx = jnp.clip(jnp.searchsorted(breaks, ts, side="right") - 1, 0, num_panels - 1)
-    u_ts = _local_coordinate(ts, breaks[idx], widths[idx])
-    partial = half[idx] * jnp.sum(_basis_integral(u_ts, coef) * rate[idx], axis=-1)
-    cum_hazard = cum[idx] + partial
+    # ---- Λ at the report times: Gauss-Legendre on whole panels, the integrated interpolant
+    # on the panel containing the report time ----
+    if per_candidate:
+        cum_hazard = jnp.einsum("tpk,pk->t", _report_weights(breaks, ts, w, coef), rate)
+    else:
+        # Shared weights: one (times, nodes) matrix for all candidates (a matmul under vmap).
+        cum_hazard = grid["report_weights"].reshape(ts.shape[0], -1) @ rate.reshape(-1)
 
     # ---- switch-on: P_a(t_on) = n(t_on) (paper, Remark 1) ----
     if corridor.t_on is None:
@@ -225,6 +224,22 @@ def _candidate(p, *, corridor_fn, per_candidate, system, hazard, grid, ts, t0, t
                             log_n_at(system, corridor, t_on, cov_on) - cum_hazard, 0.0)
     log_rel = jnp.minimum(log_rel, 0.0)
     return _check_corridor(corridor, samples, t0, t1, log_rel)
+
+
+def _report_weights(breaks, ts, w, coef):
+    """`(times, P, K)` quadrature weights with `Λ(ts_i) = Σ_pk W[i, p, k] C(t_pk)`: full
+    Gauss-Legendre weights on the panels before `ts_i`, `∫_{-1}^{u} ℓ_k` on its own panel."""
+    widths = jnp.diff(breaks)
+    num_panels = widths.shape[0]
+    half = 0.5 * widths
+    idx = jnp.clip(jnp.searchsorted(breaks, ts, side="right") - 1, 0, num_panels - 1)
+    u_ts = _local_coordinate(ts, breaks[idx], widths[idx])
+    panel = jnp.arange(num_panels)
+    full = jnp.where((panel[None, :] < idx[:, None])[..., None], (half[:, None] * w)[None],
+                     0.0)
+    partial = half[idx][:, None] * _basis_integral(u_ts, coef)  # (times, K)
+    own = (panel[None, :] == idx[:, None])[..., None]
+    return full + jnp.where(own, partial[:, None, :], 0.0)
 
 
 def _interpolate_shared(grid, t):
@@ -386,7 +401,8 @@ def _solve_batch(system, corridor_fn, params, hazard, t0, t1, ts, cov0, num_pane
         cov, result, stats = _covariance_ode(system, t0, t1, nodes.reshape(-1), cov0, solver,
                                              rtol, atol, max_steps, throw)
         cov = cov.reshape(nodes.shape + cov.shape[-2:])
-    grid = dict(rule=rule, breaks=breaks, nodes=nodes, cov=cov, cov0=cov0)
+    grid = dict(rule=rule, breaks=breaks, nodes=nodes, cov=cov, cov0=cov0,
+                report_weights=_report_weights(breaks, ts, rule[1], rule[3]))
     samples = jnp.concatenate([jnp.linspace(t0, t1, 17, dtype=dtype), ts])
     one = functools.partial(_candidate, corridor_fn=corridor_fn, per_candidate=per_candidate,
                             system=system, hazard=hazard, grid=grid, ts=ts, t0=t0, t1=t1,
