@@ -64,6 +64,15 @@ def test_bandwidth_matches_sdof_closed_form(zeta):
     np.testing.assert_allclose(m.mean_frequency, 7.85, rtol=1e-12)
 
 
+def test_bandwidth_of_critically_damped_oscillator_is_the_closed_form_limit():
+    # ζ = 1: a defective (repeated) eigenvalue, where an eigendecomposition would fail; the
+    # resolvent quadrature does not care. Closed form at ζ = 1 - 1e-8 is within ~1e-8 of it.
+    system = sdof(1.0, omega=2.0)
+    m = _moments(system.A(0.0), system.G(0.0), system.C)
+    assert bool(m.valid)
+    np.testing.assert_allclose(m.bandwidth, sdof_bandwidth(1.0 - 1e-8), rtol=1e-6)
+
+
 def test_lambda1_matches_autocovariance_quadrature_for_three_state_plant():
     # An oscillator driven by first-order filtered noise (not white: no SDOF closed form).
     A = np.array([[0.0, 1.0, 0.0], [-4.0, -0.3, 1.0], [0.0, 0.0, -0.7]])

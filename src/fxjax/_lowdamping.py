@@ -231,7 +231,7 @@ class EnvelopeHazard(AbstractHazard):
     (the plant ran before `t0`); other `cov0` are treated as if the plant had run before `t0`.
 
     Needs a time-invariant plant (`prepare` raises otherwise: the backward reconstruction
-    with a frozen-time `Φ(τ)⁻¹` amplifies the mismatch, e.g. by ~30x in `Σ` at `ζ = 0.5`);
+    with a frozen-time `Φ(τ)⁻¹` amplifies the mismatch by `e^{2ζω̄τ}`, ~23x at `ζ = 0.5`);
     `"auto"` uses `"rice"` in its place there. A plant without a stationary spectrum
     (unstable) gets no correction (`"rice"`).
     """
@@ -263,7 +263,7 @@ class EnvelopeHazard(AbstractHazard):
         M = look.Phi_inv @ (inputs.cov - look.Q) @ look.Phi_inv.T
         M = 0.5 * (M + M.T)
         # M is PSD (ρ = tr M / |M| ≥ 1) or NSD (ρ ≤ -1) from rest; a ramp between keeps the
-        # hazard continuous for indefinite M (frozen-time plants, other starts).
+        # hazard continuous for an indefinite M (starts other than rest or stationarity).
         norm2 = jnp.sum(M * M)
         nonzero = norm2 > jnp.finfo(dtype).tiny
         rho = jnp.trace(M) / jnp.sqrt(jnp.where(nonzero, norm2, 1.0))
