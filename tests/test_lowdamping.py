@@ -169,41 +169,32 @@ def _hazard_fn(method):
     return fn
 
 
+@jax.jit
+def _three_rates(system, cov, d, v):
+    """("rice", "vanmarcke", "envelope") at walls `d` moving at `v`."""
+    inp = inputs_at(system, cov, 5.0)
+    w = fxjax.WallState(d[0], d[1], v[0], v[1])
+    hazards = [fxjax.RiceHazard(), VanmarckeHazard().prepare(system),
+               EnvelopeHazard().prepare(system)]
+    return jnp.stack([h(inp, w) for h in hazards])
+
+
 @pytest.mark.parametrize("zeta", [0.02, 0.2])
-def test_clumping_hazards_not_above_rice_for_symmetric_walls(zeta):
+def test_clumping_hazards_between_zero_and_rice_symmetric_asymmetric_moving_walls(zeta):
+    # "auto" is a convex combination of the two. Moving walls enter through the exact Rice
+    # flux (with the wall velocity); the clump factors use the current positions.
     system = sdof(zeta)
-    rice = _hazard_fn("rice")
-    for t in [0.3, 7.0, 80.0]:
+    walls_ = [(-0.5, 0.5), (-2.0, 2.0), (-4.0, 4.0), (-3.5, 2.0), (-1.0, 4.0)]
+    for t in [0.3, 7.0, 60.0]:
         cov = jnp.asarray(from_rest_cov(system, t))
-        for k in [0.5, 2.0, 4.0]:
-            ref = float(rice(system, cov, -k, k, t))
-            for m in ("vanmarcke", "envelope"):  # "auto" is a convex combination of them
-                h = float(_hazard_fn(m)(system, cov, -k, k, t))
-                assert 0.0 <= h <= ref * (1 + 1e-12), (m, t, k, h, ref)
-
-
-def test_moving_asymmetric_walls_stay_between_zero_and_rice():
-    # Moving walls enter through the exact Rice flux (with the wall velocity); the clump
-    # factors use the current positions. Both hazards must stay in [0, "rice"] for approaching
-    # and receding, near and far, symmetric and asymmetric walls.
-    system = sdof(0.02)
-    hazards = [h.prepare(system) for h in (VanmarckeHazard(), EnvelopeHazard())]
-
-    @jax.jit
-    def rates(cov, d, v):
-        inp = inputs_at(system, cov, 5.0)
-        w = fxjax.WallState(d[0], d[1], v[0], v[1])
-        return jnp.stack([fxjax.RiceHazard()(inp, w)] + [h(inp, w) for h in hazards])
-
-    for t in [2.0, 10.0, 60.0]:
-        cov = jnp.asarray(from_rest_cov(system, t))
-        for d in [(-2.0, 2.0), (-3.5, 2.0), (-1.0, 4.0)]:
+        for d in walls_:
             for v in [(0.0, 0.0), (0.5, -0.5), (-0.5, 0.5), (0.3, 0.3)]:
-                r = np.asarray(rates(cov, jnp.array(d), jnp.array(v)))
+                r = np.asarray(_three_rates(system, cov, jnp.array(d), jnp.array(v)))
                 assert np.all(np.isfinite(r)) and np.all(r >= 0), (t, d, v, r)
                 assert np.all(r[1:] <= r[0] * (1 + 1e-12)), (t, d, v, r)
-    g = jax.grad(lambda v: rates(jnp.asarray(from_rest_cov(system, 10.0)),
-                                 jnp.array([-2.0, 2.0]), v).sum())(jnp.array([0.2, -0.2]))
+    cov = jnp.asarray(from_rest_cov(system, 10.0))
+    g = jax.grad(lambda v: _three_rates(system, cov, jnp.array([-2.0, 2.0]), v).sum())(
+        jnp.array([0.2, -0.2]))
     assert np.all(np.isfinite(g))
 
 
@@ -348,14 +339,26 @@ def test_time_varying_plant_uses_frozen_time_moments():
         fxjax.first_excursion(tv, corridor, 0.0, 50.0, ts=ts, method="envelope")
 
 
-def test_auto_on_well_damped_time_varying_example2_equals_paper():
-    # ζ ≈ 0.46-0.91, q > 0.3: no clumping correction (u(q) = 0), "rice" = "paper" for fixed
-    # walls.
+def test_auto_on_well_damped_time_varying_example2_equals_rice():
+    # Example 2: ζ ≈ 0.46-0.91, frozen-time q(t) > 0.3, so u(q) = 0: no clumping correction
+    # ("rice" takes the envelope's place for a time-varying plant; "rice" = "paper" for fixed
+    # walls).
     ex = fxjax.examples.example2()
-    auto = fxjax.first_excursion(ex.system, ex.corridor, ex.t0, ex.t1, ts=ex.ts(5),
-                                 method="auto")
-    paper = fxjax.first_excursion(ex.system, ex.corridor, ex.t0, ex.t1, ts=ex.ts(5))
-    np.testing.assert_allclose(auto.p_hit, paper.p_hit, rtol=1e-6, atol=1e-12)
+    auto = AutoHazard().prepare(ex.system)
+    rice = fxjax.RiceHazard()
+
+    @jax.jit
+    def rates(t, cov):
+        return (hazard_rate(auto, ex.system, ex.corridor, t, cov),
+                hazard_rate(rice, ex.system, ex.corridor, t, cov),
+                auto.weight(inputs_at(ex.system, cov, t)))
+
+    cov = jnp.array([[0.02, 0.0], [0.0, 2e-4]])  # any covariance: the weight is what matters
+    for t in [5.0, 40.0, 75.0]:
+        h_auto, h_rice, w = rates(t, cov)
+        assert float(w) == 0.0
+        np.testing.assert_allclose(h_auto, h_rice, rtol=1e-12)
+        assert float(h_rice) > 0
 
 
 # --------------------------------------------------------------------------------------
