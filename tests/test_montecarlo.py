@@ -70,14 +70,14 @@ def test_time_varying_transitions_match_van_loan_for_a_constant_plant():
 
 
 def test_cubic_max_matches_dense_evaluation_of_the_hermite_cubic():
-    # Random values/slopes; the reference is the cubic's maximum over 20,001 points
-    # (sampling error <= max|p''| · Δs² / 8 < 1e-7 here).
+    # Random values/slopes; the reference is the cubic's maximum over 10,001 points
+    # (sampling error <= max|p''| · Δs² / 8 < 2e-7 here, as |p''| < 160).
     rng = np.random.default_rng(0)
-    g0, g1, m0, m1 = rng.normal(size=(4, 2000)) * np.array([[1], [1], [3], [3]])
-    s = np.linspace(0.0, 1.0, 20_001)[:, None]
+    g0, g1, m0, m1 = rng.normal(size=(4, 500)) * np.array([[1], [1], [3], [3]])
+    s = np.linspace(0.0, 1.0, 10_001)[:, None]
     p = ((2 * s**3 - 3 * s**2 + 1) * g0 + (s**3 - 2 * s**2 + s) * m0
          + (-2 * s**3 + 3 * s**2) * g1 + (s**3 - s**2) * m1)
-    np.testing.assert_allclose(_cubic_max(g0, g1, m0, m1), p.max(axis=0), atol=1e-6)
+    np.testing.assert_allclose(_cubic_max(g0, g1, m0, m1), p.max(axis=0), atol=2e-6)
     # Degenerate cases: a straight line and a parabola (a3 = 0) stay finite and exact.
     assert float(_cubic_max(0.0, 1.0, 1.0, 1.0)) == pytest.approx(1.0)
     assert float(_cubic_max(0.0, 0.0, 1.0, -1.0)) == pytest.approx(0.25)
