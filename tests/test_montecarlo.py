@@ -293,3 +293,18 @@ def test_float32_time_varying_plant_runs_in_float32_and_agrees_with_float64():
     assert mc32.p_hit.dtype == mc32.std_y.dtype == jnp.float32
     se = np.sqrt(np.asarray(mc64.stderr) ** 2 + np.asarray(mc32.stderr, np.float64) ** 2)
     assert np.all(np.abs(np.asarray(mc32.p_hit, np.float64) - mc64.p_hit) <= K * se + 1e-6)
+
+
+def test_switch_on_at_a_time_not_representable_in_the_dtype_still_counts_at_t_on():
+    # A float32 plant with t_on = 0.7 given in float64 (float32(0.7) < 0.7): the grid point
+    # at t_on must see the corridor on, so P_hit(t_on) = P(|y| >= 1) for y ~ N(0, 1) (the
+    # zero-noise double integrator from x(0) ~ N(0, I) has y(0.7) = y0 + 0.7 v0, var 1.49).
+    system = fxjax.LinearSystem(jnp.array([[0.0, 1.0], [0.0, 0.0]], jnp.float32),
+                                jnp.zeros((2, 1), jnp.float32), jnp.array([1.0, 0.0], jnp.float32))
+    corridor = fxjax.Corridor(-1.0, 1.0, t_on=jnp.asarray(0.7, jnp.float64))
+    mc = fxjax.monte_carlo(system, corridor, 0.0, 2.0, ts=jnp.array([0.7, 2.0]), num_paths=N,
+                           chunk_size=CHUNK, key=jax.random.key(9),
+                           cov0=jnp.eye(2, dtype=jnp.float32))
+    assert mc.p_hit.dtype == jnp.float32
+    exact = 2 * norm.cdf(-1 / np.sqrt(1.49))
+    assert abs(float(mc.p_hit[0]) - exact) <= K * np.sqrt(exact * (1 - exact) / N)

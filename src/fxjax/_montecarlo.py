@@ -367,6 +367,17 @@ def _positive_int(x, name, minimum=1):
 _STEP_BLOCK = 32  # grids are padded to a multiple of this many steps
 
 
+def _times_in_dtype(corridor: Corridor, dtype) -> Corridor:
+    """The corridor with `t_on` and removal times cast to `dtype`, so that the grid points
+    made from them compare equal (`t >= t_off`) even when they are not representable."""
+    for name in ("t_on", "t_off_lower", "t_off_upper"):
+        x = getattr(corridor, name)
+        if x is not None:
+            corridor = eqx.tree_at(lambda c, name=name: getattr(c, name), corridor,
+                                   jnp.asarray(x, dtype))
+    return corridor
+
+
 def monte_carlo(
     system: LinearSystem,
     corridor: Corridor,
@@ -429,6 +440,7 @@ def monte_carlo(
     if crossing not in ("hermite", "grid"):
         raise ValueError(f"`crossing` must be 'hermite' or 'grid', got {crossing!r}")
     key = _check_key(key)
+    corridor = _times_in_dtype(corridor, dtype)
     if rtol is None:
         rtol = max(1e-10, 100 * float(jnp.finfo(dtype).eps))
     if atol is None:
