@@ -63,13 +63,14 @@ def path_risk_cost(path: BSplinePath, obstacles, system, *, num_samples: int = 2
 
 
 class PathOptimisation(eqx.Module):
-    """The result of `optimise_path`: the final path, and `J` and `P_hit(T)` per iteration
-    (`(steps + 1,)`, entry 0 for the initial path)."""
+    """The result of `optimise_path`: the best path found (iterate `best_step`), and `J`,
+    `P_hit(T)` and `T` per iteration (`(steps + 1,)`, entry 0 for the initial path)."""
 
     path: BSplinePath
     cost: jax.Array
     p_hit: jax.Array
     duration: jax.Array
+    best_step: int = eqx.field(static=True)
 
 
 def optimise_path(path: BSplinePath, obstacles, system, *, steps: int = 60,
@@ -119,16 +120,16 @@ def optimise_path(path: BSplinePath, obstacles, system, *, steps: int = 60,
 
     cp = path.control_points
     state = opt.init(cp)
-    costs, hits, durations = [], [], []
-    for _ in range(steps):
+    costs, hits, durations, iterates = [], [], [], []
+    for i in range(steps + 1):
         j, ph, T = evaluate(cp)
         costs.append(j)
         hits.append(ph)
         durations.append(T)
-        cp, state, _ = step(cp, state)
-    j, ph, T = evaluate(cp)
-    costs.append(j)
-    hits.append(ph)
-    durations.append(T)
-    return PathOptimisation(BSplinePath(cp, path.speed), jnp.stack(costs), jnp.stack(hits),
-                            jnp.stack(durations))
+        iterates.append(cp)
+        if i < steps:
+            cp, state, _ = step(cp, state)
+    costs = jnp.stack(costs)
+    best = int(jnp.argmin(costs))
+    return PathOptimisation(BSplinePath(iterates[best], path.speed), costs, jnp.stack(hits),
+                            jnp.stack(durations), best)
