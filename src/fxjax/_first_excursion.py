@@ -84,12 +84,15 @@ def prepare_inputs(system, corridor, t0, t1, ts, cov0):
     return dtype, t0, t1, ts, cov0
 
 
-def check_values(system, corridor, t0, t1, ts, cov0):
-    """Checks of traced values (`eqx.error_if`), returning `cov0` with them attached."""
+def check_values(system, corridor, t0, t1, ts, cov0, *, return_times=False):
+    """Checks of traced values (`eqx.error_if`), returning `cov0` with them attached (and,
+    with `return_times=True`, `(t1, ts, cov0)`: pass those on to the solver, so that these
+    messages come before any the solver itself would raise on the same bad values)."""
     dtype = cov0.dtype
-    cov0 = eqx.error_if(cov0, t1 <= t0, "need t1 > t0")
-    cov0 = eqx.error_if(cov0, jnp.any(jnp.diff(ts) < 0) | (ts[0] < t0) | (ts[-1] > t1),
-                        "`ts` must be non-decreasing and lie in [t0, t1]")
+    t1, ts, cov0 = eqx.error_if((t1, ts, cov0), t1 <= t0, "need t1 > t0")
+    t1, ts, cov0 = eqx.error_if((t1, ts, cov0),
+                                jnp.any(jnp.diff(ts) < 0) | (ts[0] < t0) | (ts[-1] > t1),
+                                "`ts` must be non-decreasing and lie in [t0, t1]")
     scale = jnp.maximum(jnp.max(jnp.abs(cov0)), jnp.finfo(dtype).tiny)
     sym = 0.5 * (cov0 + cov0.T)
     cov0 = eqx.error_if(cov0, ~jnp.all(jnp.isfinite(cov0)), "`cov0` contains NaN or inf")
@@ -113,6 +116,8 @@ def check_values(system, corridor, t0, t1, ts, cov0):
         if corridor.t_on is not None:
             cov0 = eqx.error_if(cov0, (corridor.t_on < t0) | (corridor.t_on > t1),
                                 "`t_on` must lie in [t0, t1]")
+    if return_times:
+        return t1, ts, cov0
     return cov0
 
 
@@ -210,7 +215,7 @@ def first_excursion(
 def _solve(system, corridor, hazard, t0, t1, ts, cov0, solver, rtol, atol,
            stepsize_controller, adjoint, max_steps, dt0, throw):
     dtype = cov0.dtype
-    cov0 = check_values(system, corridor, t0, t1, ts, cov0)
+    t1, ts, cov0 = check_values(system, corridor, t0, t1, ts, cov0, return_times=True)
     hazard = hazard.prepare(system)
     jumps = [jnp.clip(jnp.asarray(x, dtype), t0, t1) for x in corridor.jump_times()]
     if stepsize_controller is None:
