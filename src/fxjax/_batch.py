@@ -306,7 +306,8 @@ def first_excursion_batch(
     - `solver`, `rtol`, `atol`, `max_steps`, `throw`: for the covariance ODE (default
       `diffrax.Tsit5()`); unused by the closed form.
     - `chunk_size`: candidates evaluated together (memory is `O(chunk_size · nodes)`); chunks
-      run one after another with `lax.map`. Default: all at once up to 2048.
+      run one after another with `lax.map`. Default: all at once up to 2048, else even
+      chunks of at most 2048.
     - `devices`: the devices to shard the batch over (default `jax.devices()`); the batch axis
       is split over a one-axis `Mesh` with `NamedSharding`.
 
@@ -357,7 +358,9 @@ def first_excursion_batch(
         raise ValueError("`devices` is empty")
     num_devices = len(devices)
     if chunk_size is None:
-        chunk_size = min(batch, 2048)
+        # At most 2048 per chunk, spread evenly (2049 candidates: two chunks of 1025, not 2048
+        # and 1 padded to 2048).
+        chunk_size = -(-batch // -(-batch // 2048))
     if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
         raise ValueError(f"`chunk_size` must be a positive integer, got {chunk_size!r}")
     chunk_size = -(-int(chunk_size) // num_devices) * num_devices
