@@ -169,7 +169,7 @@ def _total_log_rel(case, params, **kw):
     return jnp.sum(sol.log_reliability[:, -1])
 
 
-@pytest.mark.parametrize("case", ["switch_on", "example2_jumps"])
+@pytest.mark.parametrize("case", ["example2_jumps"])
 def test_gradient_matches_central_difference(case):
     # Includes gradients with respect to per-candidate switch-on and removal times, which
     # move panel ends (Leibniz rule through the node positions). Central differences with

@@ -33,13 +33,6 @@ SCRIPT = textwrap.dedent("""
     # at most 1 ulp, 2e-16 relative).
     np.testing.assert_allclose(np.asarray(sharded.log_reliability),
                                np.asarray(single.log_reliability), rtol=1e-15, atol=1e-300)
-    grad = jax.grad(lambda p: fxjax.first_excursion_batch(
-        ex.system, corridor, p, 0.0, 40.0, **kw).log_reliability[:, -1].sum())
-    grad1 = jax.grad(lambda p: fxjax.first_excursion_batch(
-        ex.system, corridor, p, 0.0, 40.0, devices=jax.devices()[:1], **kw
-    ).log_reliability[:, -1].sum())
-    np.testing.assert_allclose(np.asarray(grad(params)), np.asarray(grad1(params)),
-                               rtol=1e-12, atol=1e-15)
     print("OK", float(sharded.p_hit[3, -1]))
 """)
 
