@@ -102,33 +102,27 @@ def optimise_path(path: BSplinePath, obstacles, system, *, steps: int = 60,
         mask = mask.at[0].set(0.0).at[-1].set(0.0)
 
     def loss(cp):
-        return path_risk_cost(BSplinePath(cp, path.speed), obstacles, system,
-                              num_samples=num_samples, cov0=cov0, method=method, log=True,
-                              engine=engine, num_panels=num_panels, **solve_kwargs)
+        log_rel, T = _solve_path(BSplinePath(cp, path.speed), obstacles, system, num_samples,
+                                 cov0, method, engine, num_panels, solve_kwargs)
+        return risk_cost(T, log_rel, log=True), (-jnp.expm1(log_rel), T)
 
     @eqx.filter_jit
     def step(cp, state):
-        value, grad = jax.value_and_grad(loss)(cp)
+        # One compiled function: the cost and P_hit, T of `cp`, and the updated iterate.
+        (log_j, (p_hit, T)), grad = jax.value_and_grad(loss, has_aux=True)(cp)
         updates, state = opt.update(grad * mask, state, cp)
-        return optax.apply_updates(cp, updates), state, value
-
-    @eqx.filter_jit
-    def evaluate(cp):
-        log_rel, T = _solve_path(BSplinePath(cp, path.speed), obstacles, system, num_samples,
-                                 cov0, method, engine, num_panels, solve_kwargs)
-        return risk_cost(T, log_rel), -jnp.expm1(log_rel), T
+        return optax.apply_updates(cp, updates), state, (jnp.exp(log_j), p_hit, T)
 
     cp = path.control_points
     state = opt.init(cp)
     costs, hits, durations, iterates = [], [], [], []
-    for i in range(steps + 1):
-        j, ph, T = evaluate(cp)
+    for _ in range(steps + 1):
+        new_cp, new_state, (j, ph, T) = step(cp, state)
         costs.append(j)
         hits.append(ph)
         durations.append(T)
         iterates.append(cp)
-        if i < steps:
-            cp, state, _ = step(cp, state)
+        cp, state = new_cp, new_state
     costs = jnp.stack(costs)
     best = int(jnp.argmin(costs))
     return PathOptimisation(BSplinePath(iterates[best], path.speed), costs, jnp.stack(hits),
