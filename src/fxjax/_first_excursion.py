@@ -31,6 +31,14 @@ def _system_dtype(system: LinearSystem, cov0):
     return dtype
 
 
+def _as_array(x, dtype):
+    """Python and numpy inputs stay numpy (cheap; the jitted solve takes them as arrays),
+    JAX arrays and tracers stay JAX."""
+    if isinstance(x, (jax.Array, jax.core.Tracer)):
+        return jnp.asarray(x, dtype)
+    return np.asarray(x, dtype)
+
+
 def prepare_inputs(system, corridor, t0, t1, ts, cov0):
     """Trace-time validation and conversion shared by every solver entry point.
 
@@ -41,35 +49,37 @@ def prepare_inputs(system, corridor, t0, t1, ts, cov0):
         raise TypeError(f"`corridor` must be a fxjax.Corridor, got {type(corridor).__name__}")
     dtype = _system_dtype(system, cov0)
     q = system.num_states
-    t0 = jnp.asarray(t0, dtype)
-    t1 = jnp.asarray(t1, dtype)
+    t0 = _as_array(t0, dtype)
+    t1 = _as_array(t1, dtype)
     if t0.ndim != 0 or t1.ndim != 0:
         raise ValueError("`t0` and `t1` must be scalars")
     if ts is None:
         raise TypeError("`ts` (the times at which to report P_hit) is required")
-    ts = jnp.asarray(ts, dtype)
+    ts = _as_array(ts, dtype)
     if ts.ndim == 0:
         ts = ts[None]
     if ts.ndim != 1 or ts.shape[0] == 0:
         raise ValueError(f"`ts` must be a non-empty 1-D array of times, got shape {ts.shape}")
-    if _concrete(t0, t1):
-        if not (np.isfinite(float(t0)) and np.isfinite(float(t1))):
-            raise ValueError("`t0` and `t1` must be finite")
-        if float(t1) <= float(t0):
-            raise ValueError(f"need t1 > t0, got t0 = {float(t0)}, t1 = {float(t1)}")
-    if _concrete(ts, t0, t1):
+    if _concrete(t0, t1, ts):
+        # One host transfer for all the concrete checks.
+        t0_, t1_ = float(np.asarray(t0)), float(np.asarray(t1))
         ts_np = np.asarray(ts)
+        if not (np.isfinite(t0_) and np.isfinite(t1_)):
+            raise ValueError("`t0` and `t1` must be finite")
+        if t1_ <= t0_:
+            raise ValueError(f"need t1 > t0, got t0 = {t0_}, t1 = {t1_}")
         if np.any(np.diff(ts_np) < 0):
             raise ValueError("`ts` must be non-decreasing")
-        if ts_np[0] < float(t0) or ts_np[-1] > float(t1):
-            raise ValueError(f"`ts` must lie in [t0, t1] = [{float(t0)}, {float(t1)}]")
-    if corridor is not None and corridor.t_on is not None and _concrete(corridor.t_on, t0, t1):
-        if not float(t0) <= float(corridor.t_on) <= float(t1):
-            raise ValueError(f"`t_on` = {float(corridor.t_on)} must lie in [t0, t1]")
+        if ts_np[0] < t0_ or ts_np[-1] > t1_:
+            raise ValueError(f"`ts` must lie in [t0, t1] = [{t0_}, {t1_}]")
+        if corridor is not None and corridor.t_on is not None and _concrete(corridor.t_on):
+            t_on = float(np.asarray(corridor.t_on))
+            if not t0_ <= t_on <= t1_:
+                raise ValueError(f"`t_on` = {t_on} must lie in [t0, t1]")
     if cov0 is None:
-        cov0 = jnp.zeros((q, q), dtype)
+        cov0 = np.zeros((q, q), dtype)
     else:
-        cov0 = jnp.asarray(cov0, dtype)
+        cov0 = _as_array(cov0, dtype)
         if cov0.shape != (q, q):
             raise ValueError(f"`cov0` must have shape ({q}, {q}), got {cov0.shape}")
         if _concrete(cov0):
