@@ -10,8 +10,9 @@ from jaxtyping import Array, Float
 class FirstExcursionSolution(eqx.Module):
     """First-excursion probabilities at the requested times.
 
-    Batched solves (`first_excursion_batch`, or `vmap` of `first_excursion`) carry a leading
-    batch axis on every field.
+    `vmap` of `first_excursion` carries a leading batch axis on every field;
+    `first_excursion_batch` on every field but `cov`, which all candidates share (it does not
+    depend on the walls) and which is kept once, without a batch axis, to save memory.
 
     **Fields:**
 
