@@ -16,7 +16,8 @@ import scipy.linalg
 from scipy.stats import norm
 
 import fxjax
-from fxjax._montecarlo import _cubic_max, _transitions, _van_loan
+from fxjax._montecarlo import _cubic_max, _transitions
+from fxjax._system import van_loan
 
 K = 4.5
 # Statistical tests share one chunk shape (and, where they can, one grid length) so that
@@ -49,7 +50,7 @@ def example_runs(name):
 def test_van_loan_matches_closed_form_of_integrated_noise():
     # ẏ = v, v̇ = w: Φ = [[1, h], [0, 1]], Q = [[h³/3, h²/2], [h²/2, h]].
     h = 0.7
-    phi, Q = _van_loan(jnp.array([[0.0, 1.0], [0.0, 0.0]]), jnp.array([[0.0], [1.0]]), h)
+    phi, Q = van_loan(jnp.array([[0.0, 1.0], [0.0, 0.0]]), jnp.array([[0.0], [1.0]]), h)
     np.testing.assert_allclose(phi, [[1, h], [0, 1]], atol=1e-14)
     np.testing.assert_allclose(Q, [[h**3 / 3, h**2 / 2], [h**2 / 2, h]], rtol=1e-12)
 

@@ -32,7 +32,7 @@ from ._corridor import Corridor
 from ._first_excursion import check_values, prepare_inputs
 from ._hazard import AbstractHazard, hazard_rate, log_n_at, resolve_hazard
 from ._solution import FirstExcursionSolution
-from ._system import LinearSystem, covariance_rhs
+from ._system import LinearSystem, covariance_rhs, van_loan
 
 _JUMP_NAMES = ("t_on", "t_off_lower", "t_off_upper")
 
@@ -83,19 +83,6 @@ def _local_coordinate(t, start, width):
 # ---------------------------------------------------------------------------------------------
 
 
-def _van_loan(A, G, s):
-    """`(Φ(s), W(s))` with `Φ = e^{As}` and `W = ∫_0^s Φ(u) G Gᵀ Φ(u)ᵀ du` from one block
-    exponential (Van Loan 1978): `expm([[A, GGᵀ], [0, -Aᵀ]] s) = [[Φ, W Φ^{-ᵀ}], [0, Φ^{-ᵀ}]]`."""
-    q = A.shape[0]
-    GG = G @ G.T
-    GG = 0.5 * (GG + GG.T)
-    M = jnp.block([[A, GG], [jnp.zeros_like(A), -A.T]])
-    E = jax.scipy.linalg.expm(M * s)
-    phi = E[:q, :q]
-    W = E[:q, q:] @ phi.T
-    return phi, 0.5 * (W + W.T)
-
-
 def _covariance_closed_form(system, breaks, offsets, cov0):
     """`Σ` at the nodes `breaks[p] + offsets[p, k]` of a time-invariant plant: `(P, K, q, q)`.
     Panel ends are chained `Σ_{p+1} = Φ(h_p) Σ_p Φ(h_p)ᵀ + W(h_p)`, so each exponential is
@@ -103,7 +90,7 @@ def _covariance_closed_form(system, breaks, offsets, cov0):
     A = system.A(breaks[0])
     G = system.G(breaks[0])
     widths = jnp.diff(breaks)
-    phi_h, W_h = jax.vmap(lambda s: _van_loan(A, G, s))(widths)
+    phi_h, W_h = jax.vmap(lambda s: van_loan(A, G, s))(widths)
 
     def step(cov, xs):
         phi, W = xs
@@ -111,7 +98,7 @@ def _covariance_closed_form(system, breaks, offsets, cov0):
         return 0.5 * (nxt + nxt.T), cov
 
     _, starts = jax.lax.scan(step, cov0, (phi_h, W_h))
-    phi_s, W_s = jax.vmap(jax.vmap(lambda s: _van_loan(A, G, s)))(offsets)
+    phi_s, W_s = jax.vmap(jax.vmap(lambda s: van_loan(A, G, s)))(offsets)
     cov = jnp.einsum("pkij,pjl,pkml->pkim", phi_s, starts, phi_s) + W_s
     return 0.5 * (cov + jnp.swapaxes(cov, -1, -2)), diffrax.RESULTS.successful, {}
 

@@ -26,7 +26,7 @@ from ._corridor import WallState
 from ._gaussian import expected_positive_part, log_prob_inside, variance_floor
 from ._hazard import AbstractHazard, HazardInputs, RiceHazard, register_hazard
 from ._spectral import SpectralMoments, spectral_moments
-from ._system import LinearSystem, covariance_rhs
+from ._system import LinearSystem, covariance_rhs, van_loan
 
 _SQRT_2PI = float(np.sqrt(2.0 * np.pi))
 
@@ -155,17 +155,6 @@ def _gauss_legendre(num: int):
     return x, w
 
 
-def _van_loan(A, G, tau):
-    """`(Φ(τ), Q(τ))`: `Φ = e^{Aτ}`, `Q = ∫₀^τ e^{As} G Gᵀ e^{Aᵀs} ds` (Van Loan 1978)."""
-    q = A.shape[0]
-    GG = G @ G.T
-    block = jnp.block([[-A, GG], [jnp.zeros_like(A), A.T]]) * tau
-    E = jax.scipy.linalg.expm(block)
-    Phi = E[q:, q:].T
-    Q = Phi @ E[:q, q:]
-    return Phi, 0.5 * (Q + Q.T)
-
-
 class _LookBack(eqx.Module):
     """Constants of the look-back `τ` for a time-invariant plant: `Φ(τ)⁻¹`, `Q(τ)`, `Φ(τ)`."""
 
@@ -179,7 +168,7 @@ class _LookBack(eqx.Module):
 def _look_back(A, G, C, lag) -> _LookBack:
     moments = spectral_moments(A, G, C)
     tau = 2.0 * jnp.pi * lag / moments.mean_frequency
-    Phi, Q = _van_loan(A, G, tau)
+    Phi, Q = van_loan(A, G, tau)
     return _LookBack(moments, tau, Phi, jnp.linalg.inv(Phi), Q)
 
 

@@ -35,7 +35,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._corridor import Corridor
 from ._first_excursion import check_values, prepare_inputs
-from ._system import LinearSystem, covariance_rhs
+from ._system import LinearSystem, covariance_rhs, van_loan
 
 __all__ = ["MonteCarloSolution", "monte_carlo"]
 
@@ -134,18 +134,6 @@ def _build_grid(t0, t1, ts, corridor, dt, dtype):
 # --------------------------------------------------------------------------------------
 
 
-def _van_loan(A, G, h):
-    """`(Φ, Q)` over a step `h` of a constant plant: `Φ = expm(A h)`,
-    `Q = ∫_0^h expm(A s) G Gᵀ expm(Aᵀ s) ds` (Van Loan 1978)."""
-    q = A.shape[0]
-    GG = G @ G.T
-    M = jnp.block([[-A, GG], [jnp.zeros_like(A), A.T]]) * h
-    E = jax.scipy.linalg.expm(M)
-    phi = E[q:, q:].T
-    Q = phi @ E[:q, q:]
-    return phi, Q
-
-
 def _ode_transition(system, ta, tb, rtol, atol):
     """`(Φ, Q)` over `[ta, tb]` of a time-varying plant from `Φ' = A Φ`, `Q' = A Q + Q Aᵀ +
     G Gᵀ` (the covariance equation of `first_excursion`), `Φ(ta) = I`, `Q(ta) = 0`."""
@@ -180,7 +168,7 @@ def _transitions(system, grid, rtol, atol):
     h = grid[1:] - grid[:-1]
     if system.time_invariant:
         A, G = system.A(grid[0]), system.G(grid[0])
-        phi, Q = jax.vmap(_van_loan, in_axes=(None, None, 0))(A, G, h)
+        phi, Q = jax.vmap(van_loan, in_axes=(None, None, 0))(A, G, h)
     else:
         # Zero-length (padding) steps are solved over a unit step and discarded later.
         tb = jnp.where(h > 0, grid[1:], grid[:-1] + 1)
