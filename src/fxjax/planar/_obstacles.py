@@ -48,7 +48,15 @@ def _segments_intersect(a0, a1, b0, b1) -> np.ndarray:
     return (o1 * o2 <= 0) & (o3 * o4 <= 0) & ~((o1 == 0) & (o2 == 0))
 
 
-def _check_simple(vertices, closed: bool, what: str):
+def _check_vertices(vertices, closed: bool, what: str):
+    """Shape `(m, 2)` with `m ≥ 2` (open) or `m ≥ 3` (closed); when concrete, finite, no
+    repeated consecutive vertices and no self-intersection."""
+    minimum = 3 if closed else 2
+    if vertices.ndim != 2 or vertices.shape[1] != 2 or vertices.shape[0] < minimum:
+        raise ValueError(f"a {what} needs vertices of shape (m, 2), m >= {minimum}, got "
+                         f"{vertices.shape}")
+    if isinstance(vertices, jax.core.Tracer):
+        return
     v = np.asarray(vertices, dtype=np.float64)
     if not np.all(np.isfinite(v)):
         raise ValueError(f"the {what}'s vertices contain NaN or inf")
@@ -91,11 +99,7 @@ class Polyline(AbstractObstacle):
         self.vertices = _float_array(vertices)
 
     def __check_init__(self):
-        if self.vertices.ndim != 2 or self.vertices.shape[1] != 2 or self.vertices.shape[0] < 2:
-            raise ValueError(f"a polyline needs vertices of shape (m, 2), m >= 2, got "
-                             f"{self.vertices.shape}")
-        if not isinstance(self.vertices, jax.core.Tracer):
-            _check_simple(self.vertices, closed=False, what="polyline")
+        _check_vertices(self.vertices, closed=False, what="polyline")
 
     def segments(self):
         return self.vertices[:-1], self.vertices[1:]
@@ -116,11 +120,7 @@ class Polygon(AbstractObstacle):
         self.vertices = _float_array(vertices)
 
     def __check_init__(self):
-        if self.vertices.ndim != 2 or self.vertices.shape[1] != 2 or self.vertices.shape[0] < 3:
-            raise ValueError(f"a polygon needs vertices of shape (m, 2), m >= 3, got "
-                             f"{self.vertices.shape}")
-        if not isinstance(self.vertices, jax.core.Tracer):
-            _check_simple(self.vertices, closed=True, what="polygon")
+        _check_vertices(self.vertices, closed=True, what="polygon")
 
     def segments(self):
         return self.vertices, jnp.roll(self.vertices, -1, axis=0)
