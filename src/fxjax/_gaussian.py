@@ -25,21 +25,6 @@ def max_exponent(dtype) -> float:
     return -2.0 * float(np.log(np.finfo(dtype).tiny)) * 0.98
 
 
-def log1mexp(x):
-    """`log(1 - exp(x))` for `x ≤ 0`, accurate at both ends (Mächler 2012)."""
-    x = jnp.minimum(x, 0.0)
-    near = x > -0.6931471805599453
-    x_near = jnp.where(near, x, -1.0)
-    x_far = jnp.where(near, -1.0, x)
-    x_near = jnp.minimum(x_near, -jnp.finfo(jnp.result_type(x)).tiny)
-    return jnp.where(near, jnp.log(-jnp.expm1(x_near)), jnp.log1p(-jnp.exp(x_far)))
-
-
-def log_normal_pdf(x, var):
-    """`log N(x : 0, var)` (Eq. 2); `var` must be positive."""
-    return -0.5 * (x * x / var + jnp.log(2 * jnp.pi * var))
-
-
 def log_prob_inside(lower, upper, var):
     """`log n`, `n = P(d_L < y < d_U)` for `y ~ N(0, var)` (Eq. 5), accurate when `n` is
     close to 1 (far walls: `log n = log1p(-tails)`) and when the corridor lies to one side
@@ -85,13 +70,7 @@ def _std_normal_cdf(z):
 def expected_positive_part(mean, var):
     """`E[u⁺]` for `u ~ N(mean, var)`: `var N(mean : 0, var) + mean E_1(mean : 0, var)`,
     which is `max(mean, 0)` at `var = 0`."""
-    dtype = jnp.result_type(mean, var)
-    degenerate = var <= variance_floor(dtype)
-    var_safe = jnp.where(degenerate, 1.0, var)
-    s = jnp.sqrt(var_safe)
-    z = mean / s
-    smooth = s * jnp.exp(-0.5 * z * z) * _INV_SQRT_2PI + mean * _std_normal_cdf(z)
-    return jnp.where(degenerate, jnp.maximum(mean, 0.0), smooth)
+    return expected_positive_part_and_cdf(mean, var)[0]
 
 
 def expected_positive_part_and_cdf(mean, var):
@@ -106,11 +85,3 @@ def expected_positive_part_and_cdf(mean, var):
     positive = jnp.where(degenerate, jnp.maximum(mean, 0.0), smooth)
     prob = jnp.where(degenerate, (mean > 0).astype(dtype), cdf)
     return positive, prob
-
-
-def normal_cdf(mean, var):
-    """`E_1(mean : 0, var) = P(u < mean)` for `u ~ N(0, var)`, a step at `var = 0`."""
-    dtype = jnp.result_type(mean, var)
-    degenerate = var <= variance_floor(dtype)
-    s = jnp.sqrt(jnp.where(degenerate, 1.0, var))
-    return jnp.where(degenerate, (mean > 0).astype(dtype), _std_normal_cdf(mean / s))
