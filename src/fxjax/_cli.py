@@ -5,39 +5,41 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
-SUBCOMMANDS: dict[str, tuple[Callable, Callable, str]] = {}
+SUBCOMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None],
+                             Callable[[argparse.Namespace], int], str]] = {}
 
 
-def register_subcommand(name: str, add_arguments: Callable, run: Callable, help: str = ""):
+def register_subcommand(name: str, add_arguments: Callable[[argparse.ArgumentParser], None],
+                        run: Callable[[argparse.Namespace], int], help: str = "") -> None:
     """Adds `fxjax <name>`: `add_arguments(parser)` declares its options, `run(args)` runs
     it and returns an exit code."""
     SUBCOMMANDS[name] = (add_arguments, run, help)
 
 
-def _positive_int(text):
+def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
     return value
 
 
-def _nonnegative_int(text):
+def _nonnegative_int(text: str) -> int:
     value = int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
     return value
 
 
-def _positive_float(text):
+def _positive_float(text: str) -> float:
     value = float(text)
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
     return value
 
 
-def _reproduce_arguments(parser):
+def _reproduce_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--paths", type=_positive_int, default=50_000, metavar="N",
                         help="Monte Carlo paths per example (default: 50,000, as in the "
                              "paper; standard error about 1e-3)")
@@ -69,7 +71,7 @@ def _reproduce_arguments(parser):
 QUICK = {"paths": 2000, "times": 101, "trajectories": 20}
 
 
-def apply_quick(args):
+def apply_quick(args: argparse.Namespace) -> argparse.Namespace:
     """`--quick` replaces the sizes by those of `QUICK`."""
     if args.quick:
         for name, value in QUICK.items():
@@ -77,7 +79,7 @@ def apply_quick(args):
     return args
 
 
-def _reproduce(args) -> int:
+def _reproduce(args: argparse.Namespace) -> int:
     import jax
 
     if not args.float32:
@@ -113,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv=None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

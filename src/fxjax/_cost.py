@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
 
 from ._solution import FirstExcursionSolution
 
 
-def risk_cost(T, log_reliability=None, *, p_hit=None, log: bool = False):
+def risk_cost(
+    T: Float[ArrayLike, "*batch"] | FirstExcursionSolution,
+    log_reliability: Float[ArrayLike, "*batch"] | None = None,
+    *,
+    p_hit: Float[ArrayLike, "*batch"] | None = None,
+    log: bool = False,
+) -> Float[Array, "*batch"]:
     """The risk cost `J = T / (1 - P_hit(T)) = T / P_a(T)`, computed as
     `log J = log T - log P_a(T)`, so it is exact and finite for tiny and for large `P_hit`.
 
@@ -16,7 +23,13 @@ def risk_cost(T, log_reliability=None, *, p_hit=None, log: bool = False):
     - `T`: the manoeuvre time, or a `FirstExcursionSolution` (then `T = ts[-1]` and its
       last `log_reliability` is used; with a leading batch axis, one cost per candidate).
     - `log_reliability`: `log P_a(T)`; alternatively give `p_hit=`.
+    - `p_hit`: `P_hit(T)`, instead of `log_reliability`.
     - `log`: return `log J` instead of `J` (better conditioned for optimisers).
+
+    **Returns:** `J` (or `log J`): a scalar, or `(batch,)` for a batched solution.
+
+    **Raises:** `TypeError` for a solution together with `log_reliability` or `p_hit`, for
+    `T` without either of them, or with both.
     """
     if isinstance(T, FirstExcursionSolution):
         if log_reliability is not None or p_hit is not None:

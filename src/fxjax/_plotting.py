@@ -7,7 +7,16 @@ directly (no pyplot state), so it works under any backend, Agg included.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from ._montecarlo import MonteCarloSolution
+    from ._solution import FirstExcursionSolution
+    from .examples import Example
 
 
 def _walls_on(corridor, ts):
@@ -26,7 +35,14 @@ def _walls_on(corridor, ts):
     return lower, upper
 
 
-def plot_first_excursion(example, ode, mc, *, fig=None, title=None):
+def plot_first_excursion(
+    example: Example,
+    ode: FirstExcursionSolution,
+    mc: MonteCarloSolution,
+    *,
+    fig: Figure | None = None,
+    title: str | None = None,
+) -> Figure:
     """A two-panel figure like the paper's Fig. 2/3.
 
     **Arguments:**
@@ -35,6 +51,7 @@ def plot_first_excursion(example, ode, mc, *, fig=None, title=None):
     - `ode`: the `FirstExcursionSolution` at report times `ts`.
     - `mc`: the `MonteCarloSolution` at the same `ts`, with sample trajectories.
     - `fig`: a matplotlib `Figure` to draw into (default: a new one).
+    - `title`: the title of the top panel (default: the example's name and path counts).
 
     Top: the sample trajectories (paths that leave the corridor dark, the others light), the
     walls, and the Monte Carlo mean ± standard deviation of `y` (red; dashed blue:

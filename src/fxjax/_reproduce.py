@@ -7,15 +7,20 @@ import json
 import os
 import platform
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import PRNGKeyArray
 
 from . import examples as _examples
 from ._first_excursion import first_excursion
-from ._montecarlo import monte_carlo
+from ._montecarlo import MonteCarloSolution, monte_carlo
+from ._solution import FirstExcursionSolution
+from .examples import Example
 
 __all__ = ["ExampleReport", "reproduce", "run_example", "write_markdown"]
 
@@ -25,7 +30,8 @@ TABLE_TIMES = {"example1": (8.0, 16.0, 24.0, 32.0, 40.0),
                "example2": (20.0, 40.0, 60.0, 80.0, 100.0)}
 
 
-def report_times(example, num_times, table_times):
+def report_times(example: Example, num_times: int,
+                 table_times: Sequence[float]) -> np.ndarray:
     """`num_times` evenly spaced times on `[t0, t1]`, plus any table time not among them."""
     ts = np.asarray(example.ts(num_times), dtype=np.float64)
     tol = 1e-9 * (example.t1 - example.t0)
@@ -38,25 +44,25 @@ class ExampleReport:
     """Everything `reproduce` measured on one example (numpy / Python values)."""
 
     name: str
-    example: object
-    ode: object
-    mc: object
-    table_times: list
-    p_hit_ode: list
-    p_hit_mc: list
-    stderr: list
+    example: Example
+    ode: FirstExcursionSolution
+    mc: MonteCarloSolution
+    table_times: list[float]
+    p_hit_ode: list[float]
+    p_hit_mc: list[float]
+    stderr: list[float]
     ode_seconds: float
     mc_seconds: float
     compile_seconds: float
     max_abs_diff: float = 0.0
     max_diff_over_se: float = 0.0
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def mc_seconds_per_path(self) -> float:
         return self.mc_seconds / self.mc.num_paths
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return {
             "name": self.name,
             "t0": self.example.t0,
@@ -92,8 +98,10 @@ def _best_time(fn, repeats):
     return best
 
 
-def run_example(name: str, *, num_paths=50_000, key=None, num_times=401, num_trajectories=100,
-                dt=None, chunk_size=8192, progress=False, repeats=5) -> ExampleReport:
+def run_example(name: str, *, num_paths: int = 50_000, key: PRNGKeyArray | None = None,
+                num_times: int = 401, num_trajectories: int = 100, dt: float | None = None,
+                chunk_size: int = 8192, progress: bool = False,
+                repeats: int = 5) -> ExampleReport:
     """Solves example `name` (`"example1"` or `"example2"`) both ways and times them.
 
     The ODE time is the best of `repeats` solves after compilation; the Monte Carlo time
@@ -138,7 +146,8 @@ def run_example(name: str, *, num_paths=50_000, key=None, num_times=401, num_tra
         max_diff_over_se=float(over.max()))
 
 
-def write_markdown(reports, path, *, header="") -> str:
+def write_markdown(reports: Sequence[ExampleReport], path: str | os.PathLike, *,
+                   header: str = "") -> str:
     """A Table-1-like Markdown table (accuracy and timings) of `reports`; returns the text."""
     lines = [header] if header else []
     lines += ["| example | t | P_hit ODE | P_hit MC | MC std. error | ODE - MC | "
@@ -165,9 +174,11 @@ def write_markdown(reports, path, *, header="") -> str:
     return text
 
 
-def reproduce(out_dir, *, num_paths=50_000, seed=0, num_times=401, num_trajectories=100,
-              dt=None, chunk_size=8192, progress=False, names=("example1", "example2"),
-              repeats=5) -> dict:
+def reproduce(out_dir: str | os.PathLike, *, num_paths: int = 50_000, seed: int = 0,
+              num_times: int = 401, num_trajectories: int = 100, dt: float | None = None,
+              chunk_size: int = 8192, progress: bool = False,
+              names: Sequence[str] = ("example1", "example2"),
+              repeats: int = 5) -> dict[str, Any]:
     """Runs the paper's examples and writes to `out_dir`: `<name>.png` (like Fig. 2/3),
     `table.md` (like Table 1, plus accuracy) and `results.json`. Returns the JSON data."""
     from ._plotting import plot_first_excursion

@@ -8,7 +8,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, DTypeLike, Float
 
 from ._corridor import Corridor
 from ._system import AbstractTimeFunction, LinearSystem
@@ -31,9 +31,17 @@ class Example(eqx.Module):
         return jnp.linspace(self.t0, self.t1, num)
 
 
-def example1(dtype=None) -> Example:
+def example1(dtype: DTypeLike | None = None) -> Example:
     """Example 1 (Eq. 10-11): a holonomic marine vehicle's closed-loop sway/yaw dynamics,
-    state `[v, r, y, ψ]`, between two sinusoidal walls, `t ∈ [0, 40]`, from rest."""
+    state `[v, r, y, ψ]`, between two sinusoidal walls, `t ∈ [0, 40]`, from rest.
+
+    **Arguments:**
+
+    - `dtype`: the floating dtype of every array (default: JAX's default float, float64
+      when x64 is on).
+
+    **Returns:** the `Example` (`P_hit(40) = 0.0522127` in float64 at the defaults).
+    """
     dtype = jnp.result_type(float) if dtype is None else dtype
     A = np.array([
         [-0.175, 0.125, 0.05, 0.1],
@@ -63,16 +71,23 @@ class MassVaryingOscillator(AbstractTimeFunction):
     b: Float[Array, ""]
     k: Float[Array, ""]
 
-    def __call__(self, t):
+    def __call__(self, t: Float[ArrayLike, ""]) -> Float[Array, "2 2"]:
         m = self.m0 - self.m_rate * t
         zero = jnp.zeros_like(m)
         one = jnp.ones_like(m)
         return jnp.stack([jnp.stack([zero, one]), jnp.stack([-self.k / m, -self.b / m])])
 
 
-def example2(dtype=None) -> Example:
+def example2(dtype: DTypeLike | None = None) -> Example:
     """Example 2 (Eq. 12): lateral dynamics of a rocket burning fuel, `m(t) = 120 - 0.9 t`,
-    `b = 10`, `k = 1`, `f = 0.0125`; fixed walls `±0.5` removed at `t = 80`; `t ∈ [0, 100]`."""
+    `b = 10`, `k = 1`, `f = 0.0125`; fixed walls `±0.5` removed at `t = 80`; `t ∈ [0, 100]`.
+
+    **Arguments:**
+
+    - `dtype`: the floating dtype of every array (default: JAX's default float).
+
+    **Returns:** the `Example` (`P_hit(100) = 0.238330` in float64 at the defaults).
+    """
     dtype = jnp.result_type(float) if dtype is None else dtype
     c = lambda x: jnp.asarray(x, dtype)
     A = MassVaryingOscillator(c(120.0), c(0.9), c(10.0), c(1.0))

@@ -9,10 +9,10 @@ from __future__ import annotations
 import abc
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jax.core import Tracer
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from .._walls import _float_array
 
@@ -21,10 +21,22 @@ def _cross(a, b):
     return a[..., 0] * b[...,1] - a[..., 1] * b[...,0]
 
 
-def ray_segment_distance(origins, directions, starts, ends):
-    """Distance `λ > 0` along rays `origins + λ directions` (`(N, 2)`, unit directions) to the
-    segments `starts → ends` (`(M, 2)`): `(N, M)`, `+inf` where a ray misses a segment.
-    Gradient-safe (double-where on the parallel case)."""
+def ray_segment_distance(
+    origins: Float[Array, "N 2"],
+    directions: Float[Array, "N 2"],
+    starts: Float[Array, "M 2"],
+    ends: Float[Array, "M 2"],
+) -> Float[Array, "N M"]:
+    """Distance `λ > 0` along rays `origins + λ directions` to the segments `starts → ends`.
+    Gradient-safe (double-where on the parallel case).
+
+    **Arguments:**
+
+    - `origins`, `directions`: `(N, 2)` ray origins and unit directions.
+    - `starts`, `ends`: `(M, 2)` segment end points.
+
+    **Returns:** `(N, M)` distances, `+inf` where a ray misses a segment.
+    """
     p = origins[:, None, :]
     n = directions[:, None, :]
     e = (ends - starts)[None, :, :]
@@ -55,7 +67,7 @@ def _check_vertices(vertices, closed: bool, what: str):
     if vertices.ndim != 2 or vertices.shape[1] != 2 or vertices.shape[0] < minimum:
         raise ValueError(f"a {what} needs vertices of shape (m, 2), m >= {minimum}, got "
                          f"{vertices.shape}")
-    if isinstance(vertices, jax.core.Tracer):
+    if isinstance(vertices, Tracer):
         return
     v = np.asarray(vertices, dtype=np.float64)
     if not np.all(np.isfinite(v)):
@@ -85,50 +97,59 @@ class AbstractObstacle(eqx.Module):
     def contains(self, points: Float[Array, "N 2"]) -> Bool[Array, " N"]:
         """Whether each point is inside (never for an open polyline)."""
 
-    def segments(self):
+    def segments(self) -> tuple[Float[Array, "M 2"], Float[Array, "M 2"]] | None:
         """`(starts, ends)` `(M, 2)` of the boundary, or `None` (a disc)."""
         return None
 
 
 class Polyline(AbstractObstacle):
-    """An open polyline, e.g. a channel bank: `vertices (m, 2)`, `m ≥ 2`, not self-intersecting."""
+    """An open polyline, e.g. a channel bank: `vertices (m, 2)`, `m ≥ 2`, not self-intersecting.
+
+    **Raises:** `ValueError` for a wrong shape, non-finite or repeated consecutive vertices, or
+    a self-intersection (checked when the vertices are concrete).
+    """
 
     vertices: Float[Array, "m 2"]
 
-    def __init__(self, vertices):
+    def __init__(self, vertices: Float[ArrayLike, "m 2"]):
         self.vertices = _float_array(vertices)
 
     def __check_init__(self):
         _check_vertices(self.vertices, closed=False, what="polyline")
 
-    def segments(self):
+    def segments(self) -> tuple[Float[Array, "M 2"], Float[Array, "M 2"]]:
         return self.vertices[:-1], self.vertices[1:]
 
-    def ray_distance(self, origins, directions):
+    def ray_distance(self, origins: Float[Array, "N 2"],
+                     directions: Float[Array, "N 2"]) -> Float[Array, " N"]:
         return jnp.min(ray_segment_distance(origins, directions, *self.segments()), axis=-1)
 
-    def contains(self, points):
+    def contains(self, points: Float[Array, "N 2"]) -> Bool[Array, " N"]:
         return jnp.zeros(points.shape[:1], dtype=bool)
 
 
 class Polygon(AbstractObstacle):
-    """A simple polygon `vertices (m, 2)`, `m ≥ 3` (closed implicitly, either orientation)."""
+    """A simple polygon `vertices (m, 2)`, `m ≥ 3` (closed implicitly, either orientation).
+
+    **Raises:** `ValueError` as `Polyline` does.
+    """
 
     vertices: Float[Array, "m 2"]
 
-    def __init__(self, vertices):
+    def __init__(self, vertices: Float[ArrayLike, "m 2"]):
         self.vertices = _float_array(vertices)
 
     def __check_init__(self):
         _check_vertices(self.vertices, closed=True, what="polygon")
 
-    def segments(self):
+    def segments(self) -> tuple[Float[Array, "M 2"], Float[Array, "M 2"]]:
         return self.vertices, jnp.roll(self.vertices, -1, axis=0)
 
-    def ray_distance(self, origins, directions):
+    def ray_distance(self, origins: Float[Array, "N 2"],
+                     directions: Float[Array, "N 2"]) -> Float[Array, " N"]:
         return jnp.min(ray_segment_distance(origins, directions, *self.segments()), axis=-1)
 
-    def contains(self, points):
+    def contains(self, points: Float[Array, "N 2"]) -> Bool[Array, " N"]:
         # Even-odd rule: count crossings of a ray in +x.
         a, b = self.segments()
         px, py = points[:, None, 0], points[:, None, 1]
@@ -141,22 +162,26 @@ class Polygon(AbstractObstacle):
 
 
 class Disc(AbstractObstacle):
-    """A disc of `radius > 0` about `centre (2,)`."""
+    """A disc of `radius > 0` about `centre (2,)`.
+
+    **Raises:** `ValueError` for a wrong shape or a radius `≤ 0` (when concrete).
+    """
 
     centre: Float[Array, " 2"]
     radius: Float[Array, ""]
 
-    def __init__(self, centre, radius):
+    def __init__(self, centre: Float[ArrayLike, " 2"], radius: Float[ArrayLike, ""]):
         self.centre = _float_array(centre)
         self.radius = _float_array(radius)
 
     def __check_init__(self):
         if self.centre.shape != (2,) or self.radius.ndim != 0:
             raise ValueError("a disc needs a centre of shape (2,) and a scalar radius")
-        if not isinstance(self.radius, jax.core.Tracer) and not float(self.radius) > 0:
+        if not isinstance(self.radius, Tracer) and not float(self.radius) > 0:
             raise ValueError(f"a disc needs a positive radius, got {float(self.radius)}")
 
-    def ray_distance(self, origins, directions):
+    def ray_distance(self, origins: Float[Array, "N 2"],
+                     directions: Float[Array, "N 2"]) -> Float[Array, " N"]:
         # |o + λ n - c|² = r²  ⇔  λ² + 2 b λ + c0 = 0, b = n·(o - c), c0 = |o - c|² - r².
         oc = origins - self.centre
         b = jnp.sum(directions * oc, axis=-1)
@@ -169,6 +194,6 @@ class Disc(AbstractObstacle):
         lam = jnp.where(near > 0, near, far)
         return jnp.where(hit & (lam > 0), lam, jnp.inf)
 
-    def contains(self, points):
+    def contains(self, points: Float[Array, "N 2"]) -> Bool[Array, " N"]:
         d = points - self.centre
         return jnp.sum(d * d, axis=-1) < self.radius**2

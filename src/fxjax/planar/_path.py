@@ -6,10 +6,10 @@ from __future__ import annotations
 import functools
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jax.core import Tracer
+from jaxtyping import Array, ArrayLike, Float
 
 from .._walls import _float_array
 
@@ -68,12 +68,15 @@ class BSplinePath(eqx.Module):
 
     - `control_points`: `(n, 2)`, `n ≥ 4`; differentiable leaves.
     - `speed`: `U > 0`; a differentiable leaf. Time along the path is `t = s / U`.
+
+    **Raises:** `ValueError` for a wrong shape, fewer than 4 control points, non-finite
+    control points or `U ≤ 0` (checked when the values are concrete).
     """
 
     control_points: Float[Array, "n 2"]
     speed: Float[Array, ""]
 
-    def __init__(self, control_points, speed):
+    def __init__(self, control_points: Float[ArrayLike, "n 2"], speed: Float[ArrayLike, ""]):
         self.control_points = _float_array(control_points)
         self.speed = _float_array(speed)
 
@@ -86,14 +89,19 @@ class BSplinePath(eqx.Module):
                              f"{cp.shape[0]}")
         if self.speed.ndim != 0:
             raise ValueError(f"`speed` must be a scalar, got shape {self.speed.shape}")
-        if not isinstance(self.speed, jax.core.Tracer) and not float(self.speed) > 0:
+        if not isinstance(self.speed, Tracer) and not float(self.speed) > 0:
             raise ValueError(f"the speed U must be positive, got U = {float(self.speed)}")
-        if not isinstance(cp, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(cp))):
+        if not isinstance(cp, Tracer) and not np.all(np.isfinite(np.asarray(cp))):
             raise ValueError("`control_points` contain NaN or inf")
 
-    def sample(self, num_samples: int = 512):
-        """`(points, tangents, arclength)` at `num_samples` equal steps of `u`: `(N, 2)`,
-        unit tangents `(N, 2)`, and `s (N,)` by the trapezoidal rule on `|p'(u)|`."""
+    def sample(
+        self, num_samples: int = 512
+    ) -> tuple[Float[Array, "N 2"], Float[Array, "N 2"], Float[Array, " N"]]:
+        """The path at `num_samples` (`N`) equal steps of `u`.
+
+        **Returns:** `(points, tangents, arclength)`: points `(N, 2)`, unit tangents `(N, 2)`,
+        and `s (N,)` by the trapezoidal rule on `|p'(u)|`.
+        """
         B, dB = _design_matrices(self.control_points.shape[0], num_samples)
         dtype = self.control_points.dtype
         points = jnp.asarray(B, dtype) @ self.control_points
@@ -108,10 +116,10 @@ class BSplinePath(eqx.Module):
                              jnp.cumsum(0.5 * du * (speed_u[1:] + speed_u[:-1]))])
         return points, tangents, s
 
-    def length(self, num_samples: int = 512):
+    def length(self, num_samples: int = 512) -> Float[Array, ""]:
         """`L`, the arclength."""
         return self.sample(num_samples)[2][-1]
 
-    def duration(self, num_samples: int = 512):
+    def duration(self, num_samples: int = 512) -> Float[Array, ""]:
         """`T = L / U`, the manoeuvre time."""
         return self.length(num_samples) / self.speed
