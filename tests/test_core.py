@@ -399,7 +399,7 @@ def test_float32_is_finite_and_close_to_float64():
     assert sol.p_hit.dtype == jnp.float32
     assert np.all(np.isfinite(np.asarray(sol.p_hit)))
     # At its default tolerances (1e-5, 1e-8) float32 gives P_hit to ~2e-8 absolute here
-    # (measured; README): allow 1e-6, float32's resolution of log P_a ~ 0.05 times a few eps.
+    # (docs/accuracy.md): allow 1e-6, float32's resolution of log P_a ~ 0.05 times a few eps.
     np.testing.assert_allclose(np.asarray(sol.p_hit, np.float64), ref_ex1(), atol=1e-6, rtol=0)
     assert int(sol.stats["num_steps"]) < 60
 

@@ -3,7 +3,7 @@
 
 Statistical tolerances are `K = 4.5` binomial standard errors (a false failure once in
 ~150,000 runs per comparison, with fixed keys: the tests are deterministic), plus, where
-`first_excursion` is the reference, its model error measured at 10^6 paths (README)."""
+`first_excursion` is the reference, its model error measured at 10^6 paths (docs/accuracy.md)."""
 
 import functools
 
@@ -177,7 +177,7 @@ def test_fraction_outside_at_switch_on_is_one_minus_n():
 
 @pytest.mark.parametrize("name", ["example1", "example2"])
 def test_matches_first_excursion_on_paper_examples(name):
-    # Model error of Eq. (1) measured at 10^6 paths (README): max over t of |ODE - MC| was
+    # Model error of Eq. (1) measured at 10^6 paths (docs/accuracy.md): max over t of |ODE - MC| was
     # 7.7e-4 (SE 2.2e-4) on Example 1 and 1.09e-3 (SE 4.0e-4) on Example 2; plus 3 of those
     # SEs: 1.5e-3 and 2.5e-3. 20,000 paths give SE <= 3.1e-3.
     ex, ode, mc = example_runs(name)
@@ -189,7 +189,7 @@ def test_matches_first_excursion_on_paper_examples(name):
 def test_halving_dt_on_time_varying_plant_changes_p_hit_within_noise():
     # Example 2 (time-varying A): the grid states are exact for any step, so halving dt may
     # only change how many excursions between grid points are found. At 2e5 paths the
-    # change was -6e-4 with a combined SE of 1.35e-3 (README); here it must stay within
+    # change was -6e-4 with a combined SE of 1.35e-3 (docs/accuracy.md); here it must stay within
     # K combined standard errors of two independent 20,000-path runs.
     ex, _, coarse = example_runs("example2")
     fine = fxjax.monte_carlo(ex.system, ex.corridor, ex.t0, ex.t1, ts=coarse.ts, num_paths=N,

@@ -76,7 +76,7 @@ def test_reproduce_json_agrees_within_statistical_error(out_dir):
     for ex in data["examples"]:
         for row in ex["table"]:
             # 4.5 binomial SE (SE floor from p = 1e-3 for empty counts) + the model error of
-            # Eq. (1) measured at 10^6 paths (< 2.5e-3, README).
+            # Eq. (1) measured at 10^6 paths (< 2.5e-3, docs/accuracy.md).
             se = max(row["mc_stderr"], np.sqrt(1e-3 / NUM_PATHS))
             assert abs(row["difference"]) <= 4.5 * se + 2.5e-3
             assert row["difference"] == pytest.approx(row["p_hit_ode"] - row["p_hit_mc"])

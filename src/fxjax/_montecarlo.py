@@ -15,7 +15,7 @@ hold of the noise, unlike the paper's Monte Carlo). Excursions are detected on t
 by default, inside each step on the cubic Hermite interpolant of `y` built from `y` and
 `ẏ = C A x` at both ends (`y` is C¹ because `C G = 0`), which also finds excursions that
 end between grid points (the interpolant's error is then the only time-step bias; halving
-`dt` changes `P_hit` within noise on the paper's examples, see the README).
+`dt` changes `P_hit` within noise on the paper's examples, see docs/accuracy.md).
 
 The grid contains `t0`, `t1`, every report time in `ts`, the switch-on time and the removal
 times exactly, so switch-on (hit if outside at `t_on`, right-continuous) and removal (a wall
