@@ -42,7 +42,7 @@ markdown_extensions:
       toc_depth: 3
 
 validation:
-  omitted_files: warn
+  omitted_files: info   # a page missing from the nav is still built; add it to `nav`
   absolute_links: warn
   unrecognized_links: warn
   anchors: warn
