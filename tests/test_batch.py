@@ -134,18 +134,16 @@ def test_every_registered_method_matches_joint_solve(method):
 
 
 class ScaledHazard(fxjax.AbstractHazard):
-    """A user hazard with a `prepare` hook: the paper's hazard times `|tr A|` of the plant."""
+    """A user hazard with plant constants from `init`: the paper's hazard times `|tr A|`."""
 
-    scale: jax.Array | None = None
+    def init(self, system):
+        return jnp.abs(jnp.trace(system.A(0.0)))
 
-    def prepare(self, system):
-        return ScaledHazard(jnp.abs(jnp.trace(system.A(0.0))))
-
-    def __call__(self, inputs, walls):
-        return self.scale * PaperHazard()(inputs, walls)
+    def __call__(self, inputs, walls, state):
+        return state * PaperHazard()(inputs, walls, None)
 
 
-def test_user_hazard_with_prepare_matches_joint_solve():
+def test_user_hazard_with_init_state_matches_joint_solve():
     sol = batch("example1", num_panels=32, method=ScaledHazard())
     ex, ts, fn, params = CASES["example1"]
     ref = fxjax.first_excursion(ex.system, fn(params[1]), ex.t0, ex.t1, ts=ts,

@@ -129,7 +129,7 @@ def test_bandwidth_gradient_matches_closed_form():
 
 
 def _prepared(hazard, system):
-    return hazard.prepare(system)
+    return functools.partial(hazard, state=hazard.init(system))
 
 
 @pytest.mark.parametrize("zeta", [0.02, 0.1])
@@ -164,8 +164,8 @@ def test_asymmetric_walls_far_wall_gives_one_sided_factor():
 def _hazard_fn(method):
     @jax.jit
     def fn(system, cov, lower, upper, t):
-        hz = fxjax._hazard.resolve_hazard(method).prepare(system)
-        return hazard_rate(hz, system, fxjax.Corridor(lower, upper), t, cov)
+        hz = fxjax._hazard.resolve_hazard(method)
+        return hazard_rate(hz, hz.init(system), system, fxjax.Corridor(lower, upper), t, cov)
     return fn
 
 
@@ -174,9 +174,8 @@ def _three_rates(system, cov, d, v):
     """("rice", "vanmarcke", "envelope") at walls `d` moving at `v`."""
     inp = inputs_at(system, cov, 5.0)
     w = fxjax.WallState(d[0], d[1], v[0], v[1])
-    hazards = [fxjax.RiceHazard(), VanmarckeHazard().prepare(system),
-               EnvelopeHazard().prepare(system)]
-    return jnp.stack([h(inp, w) for h in hazards])
+    hazards = [fxjax.RiceHazard(), VanmarckeHazard(), EnvelopeHazard()]
+    return jnp.stack([h(inp, w, h.init(system)) for h in hazards])
 
 
 @pytest.mark.parametrize("zeta", [0.02, 0.2])
@@ -245,7 +244,7 @@ def test_envelope_stationary_rate_matches_brute_force_integration():
     tau = np.pi  # half a mean period, ω̄ = 1
     Phi = scipy.linalg.expm(np.asarray(system.A(0.0)) * tau)
     ref = _envelope_brute_force(system, cov, cov, Phi, b, 1.0)
-    hz = EnvelopeHazard().prepare(system)
+    hz = _prepared(EnvelopeHazard(), system)
     inp = inputs_at(system, cov)
     w = walls(-jnp.inf, b)
     n = float(jnp.exp(fxjax._gaussian.log_prob_inside(-jnp.inf, b, inp.cov_y)))
@@ -253,13 +252,6 @@ def test_envelope_stationary_rate_matches_brute_force_integration():
     np.testing.assert_allclose(float(hz(inp, w)) * n, ref, rtol=0.02)
     rice = float(fxjax.RiceHazard()(inp, w))
     assert float(hz(inp, w)) < 0.8 * rice  # a real reduction at ζ = 0.05
-
-
-def test_unprepared_hazard_raises():
-    system = sdof(0.05)
-    for hz in (VanmarckeHazard(), EnvelopeHazard(), AutoHazard()):  # not prepared
-        with pytest.raises(ValueError, match="prepare"):
-            hz(inputs_at(system, np.eye(2)), walls(-3.0, 3.0))
 
 
 # --------------------------------------------------------------------------------------
@@ -284,12 +276,13 @@ def _solve_fn(method, forward=False):
 
 def test_auto_hazard_gradients_finite_at_singular_start_and_along_build_up():
     # "auto" evaluates both "envelope" and "vanmarcke" (and their gradients) at every time;
-    # gradients with respect to the plant through `prepare` are tested on the solve below.
+    # gradients with respect to the plant through `init` are tested on the solve below.
     system = sdof(0.03)  # w = s u(q) strictly between 0 and 1 once Σ ≠ 0
-    hz = AutoHazard().prepare(system)
+    hz = AutoHazard()
+    state = hz.init(system)
 
     def rate(level, cov, t):
-        return hazard_rate(hz, system, fxjax.Corridor(-level, level), t, cov)
+        return hazard_rate(hz, state, system, fxjax.Corridor(-level, level), t, cov)
 
     value_and_grad = jax.jit(jax.value_and_grad(rate, argnums=(0, 1)))
     for t in [0.0, 1e-3, 1.0, 5.0, 30.0]:  # t = 0: Σ = 0, the singular start
@@ -344,14 +337,15 @@ def test_auto_on_well_damped_time_varying_example2_equals_rice():
     # ("rice" takes the envelope's place for a time-varying plant; "rice" = "paper" for fixed
     # walls).
     ex = fxjax.examples.example2()
-    auto = AutoHazard().prepare(ex.system)
+    auto = AutoHazard()
     rice = fxjax.RiceHazard()
 
     @jax.jit
     def rates(t, cov):
-        return (hazard_rate(auto, ex.system, ex.corridor, t, cov),
-                hazard_rate(rice, ex.system, ex.corridor, t, cov),
-                auto.weight(inputs_at(ex.system, cov, t)))
+        state = auto.init(ex.system)
+        return (hazard_rate(auto, state, ex.system, ex.corridor, t, cov),
+                hazard_rate(rice, None, ex.system, ex.corridor, t, cov),
+                auto.weight(inputs_at(ex.system, cov, t), state))
 
     cov = jnp.array([[0.02, 0.0], [0.0, 2e-4]])  # any covariance: the weight is what matters
     for t in [5.0, 40.0, 75.0]:

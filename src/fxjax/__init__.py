@@ -41,10 +41,12 @@ from ._system import (
     LinearSystem as LinearSystem,
 )
 from ._walls import (
+    AbstractSmoothWall as AbstractSmoothWall,
     AbstractWall as AbstractWall,
     ConstantWall as ConstantWall,
     FunctionWall as FunctionWall,
     InterpolatedWall as InterpolatedWall,
+    PiecewiseWall as PiecewiseWall,
     SinusoidWall as SinusoidWall,
 )
 

@@ -10,11 +10,14 @@ the Riccati equation alone. The hazard of every candidate is then evaluated at t
 - panel integrals are Gauss-Legendre sums, `Λ` at panel ends their cumulative sum;
 - `Λ` at a report time inside a panel integrates the panel's Lagrange interpolant of the hazard
   (spectral integration), so report times never need to be panel ends;
-- switch-on and removal times (`t_on`, `t_off`) are panel ends, so no panel straddles a jump of
-  the hazard. Jump times that do not depend on the candidate's parameters go into the shared
-  grid; jump times that do (e.g. a per-candidate arrival time) split that candidate's panels,
-  and `Σ` at the moved nodes comes from the shared panel's degree-`K-1` interpolant of `Σ`
-  (exact to ~1e-12 for panels short against the plant's time scales).
+- jump times (switch-on `t_on`, removals `t_off`, `PiecewiseWall` breaks) are panel ends, so
+  no panel straddles a jump of the hazard, and at each the survival probability takes the
+  truncated-Gaussian jump factor (`fxjax._corridor.log_jump_factor`, as in the joint solve).
+  Jump times that do not depend on the candidate's parameters go into the shared grid; jump
+  times that do (e.g. a per-candidate arrival time) split that candidate's panels, and `Σ`
+  at the moved nodes comes from the shared panel's degree-`K-1` interpolant of `Σ` (exact to
+  ~1e-12 for panels short against the plant's time scales). Moving panel ends carry the
+  Leibniz terms of the gradient in the jump times.
 """
 
 from __future__ import annotations
@@ -27,15 +30,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jaxtyping import Array, Float
 
-from ._corridor import Corridor
-from ._first_excursion import check_values, prepare_inputs
-from ._hazard import AbstractHazard, hazard_rate, log_n_at, resolve_hazard
-from ._solution import FirstExcursionSolution
+from ._corridor import Corridor, log_jump_factor, log_prob_inside_walls
+from ._hazard import AbstractHazard, hazard_rate, resolve_hazard
+from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
 from ._system import LinearSystem, covariance_rhs, van_loan
-
-_JUMP_NAMES = ("t_on", "t_off_lower", "t_off_upper")
-
+from ._validation import (
+    Problem,
+    check_corridor,
+    check_problem,
+    check_samples,
+    default_tolerances,
+    make_problem,
+)
 
 # ---------------------------------------------------------------------------------------------
 # Quadrature rule on [-1, 1]: Gauss-Legendre nodes, weights, Lagrange basis and its integrals.
@@ -124,93 +132,84 @@ def _covariance_ode(system, t0, t1, times, cov0, solver, rtol, atol, max_steps, 
 # ---------------------------------------------------------------------------------------------
 
 
-def _shared_jump_times(corridor: Corridor):
-    """`(shared, per_candidate)`: jump times that are constants of the trace (they do not
-    depend on the parameters) and the names of those that do."""
-    shared, per_candidate, seen = [], [], []
-    for name in _JUMP_NAMES:
-        x = getattr(corridor, name)
-        if x is None or any(x is y for y in seen):
-            continue
-        seen.append(x)
-        if isinstance(x, jax.core.Tracer):
-            per_candidate.append(name)
-        else:
-            shared.append(x)
-    return shared, tuple(per_candidate)
+class _Rule(eqx.Module):
+    """The `K`-point Gauss-Legendre rule on `[-1, 1]` (see `_rule`)."""
+
+    nodes: Float[Array, " K"]
+    weights: Float[Array, " K"]
+    denominators: Float[Array, " K"]
+    integral_coefficients: Float[Array, "K+1 K"]
 
 
-def _check_corridor(corridor: Corridor, samples, t0, t1, token):
-    """The joint solve's corridor checks (`eqx.error_if`), for one candidate."""
-    walls = jax.vmap(corridor.walls_at)(samples)
-    active = jnp.ones_like(samples, dtype=bool)
-    if corridor.t_on is not None:
-        active = samples >= corridor.t_on
-    token = eqx.error_if(token, jnp.any(active & (walls.lower >= walls.upper)),
-                         "the corridor needs d_L(t) < d_U(t) while it is on; it fails for some "
-                         "candidate at some sampled time")
-    token = eqx.error_if(token, jnp.any(jnp.isnan(walls.lower) | jnp.isnan(walls.upper)),
-                         "a wall is NaN for some candidate at some sampled time")
-    if corridor.t_on is not None:
-        token = eqx.error_if(token, (corridor.t_on < t0) | (corridor.t_on > t1),
-                             "`t_on` must lie in [t0, t1] for every candidate")
-    return token
+class _SharedGrid(eqx.Module):
+    """The panels shared by every candidate, `Σ` at their nodes, and the report weights."""
+
+    rule: _Rule
+    breaks: Float[Array, " P+1"]
+    nodes: Float[Array, "P K"]
+    cov: Float[Array, "P K q q"]
+    report_weights: Float[Array, "times P K"]
 
 
-def _candidate(p, *, corridor_fn, per_candidate, system, hazard, grid, ts, t0, t1, samples,
-               dtype):
+def _traced_jump_groups(corridor: Corridor) -> tuple[int, ...]:
+    """Indices of the corridor's jump-time groups that depend on the parameters (traced);
+    the others are constants of the trace and go into the shared grid."""
+    return tuple(i for i, g in enumerate(corridor.jump_time_groups())
+                 if isinstance(g, jax.core.Tracer))
+
+
+def _candidate(p, *, corridor_fn, traced_groups, problem: Problem, hazard, state,
+               grid: _SharedGrid, samples):
     """`log P_a (times,)` for the candidate with parameters `p`."""
-    x, w, denom, coef = grid["rule"]
-    shared_breaks, shared_cov = grid["breaks"], grid["cov"]
+    system, t0, t1, ts, dtype = problem.system, problem.t0, problem.t1, problem.ts, problem.dtype
+    rule = grid.rule
+    x, w = rule.nodes, rule.weights
     corridor = corridor_fn(p)
     num_nodes = x.shape[0]
+    groups = corridor.jump_time_groups()
 
-    if per_candidate:
+    if traced_groups:
         # This candidate's jump times split the shared panels; Σ at the moved nodes from the
         # interpolant of Σ on the shared panel that contains them.
-        jumps = [jnp.clip(jnp.asarray(getattr(corridor, n), dtype), t0, t1)
-                 for n in per_candidate]
-        breaks = jnp.sort(jnp.concatenate([shared_breaks, jnp.stack(jumps)]))
+        own = jnp.concatenate([groups[i] for i in traced_groups]).astype(dtype)
+        breaks = jnp.sort(jnp.concatenate([grid.breaks, jnp.clip(own, t0, t1)]))
         widths = jnp.diff(breaks)
         nodes = breaks[:-1, None] + 0.5 * widths[:, None] * (x + 1.0)
-        mids = 0.5 * (breaks[:-1] + breaks[1:])
-        home = jnp.clip(jnp.searchsorted(shared_breaks, mids, side="right") - 1, 0,
-                        shared_breaks.shape[0] - 2)
-        home_start = shared_breaks[home]
-        home_width = shared_breaks[home + 1] - home_start
-        u = _local_coordinate(nodes, home_start[:, None], home_width[:, None])
-        basis = _lagrange_basis(u, x, denom)  # (P, K, K)
-        cov = jnp.einsum("pkj,pjab->pkab", basis, shared_cov[home])
+        cov = _interpolate_shared(grid, nodes)
     else:
-        breaks = shared_breaks
+        breaks = grid.breaks
         widths = jnp.diff(breaks)
-        nodes = grid["nodes"]
-        cov = shared_cov
+        nodes = grid.nodes
+        cov = grid.cov
 
     # ---- the hazard at every node: the one shared implementation ----
     num_panels = widths.shape[0]
-    rate = jax.vmap(lambda t, S: hazard_rate(hazard, system, corridor, t, S, dtype))(
+    rate = jax.vmap(lambda t, S: hazard_rate(hazard, state, system, corridor, t, S, dtype))(
         nodes.reshape(-1), cov.reshape((-1,) + cov.shape[-2:]))
     rate = rate.reshape(num_panels, num_nodes).astype(dtype)
 
     # ---- Λ at the report times: Gauss-Legendre on whole panels, the integrated interpolant
     # on the panel containing the report time ----
-    if per_candidate:
-        cum_hazard = jnp.einsum("tpk,pk->t", _report_weights(breaks, ts, w, coef), rate)
+    if traced_groups:
+        weights = _report_weights(breaks, ts, w, rule.integral_coefficients)
+        cum_hazard = jnp.einsum("tpk,pk->t", weights, rate)
     else:
         # Shared weights: one (times, nodes) matrix for all candidates (a matmul under vmap).
-        cum_hazard = grid["report_weights"].reshape(ts.shape[0], -1) @ rate.reshape(-1)
+        cum_hazard = grid.report_weights.reshape(ts.shape[0], -1) @ rate.reshape(-1)
 
-    # ---- switch-on: P_a(t_on) = n(t_on) (paper, Remark 1) ----
-    if corridor.t_on is None:
-        log_rel = log_n_at(system, corridor, t0, grid["cov0"]) - cum_hazard
+    # ---- start and jumps (switch-on, removal, wall jumps): the truncated-Gaussian law ----
+    C = system.C
+    log_n0 = log_prob_inside_walls(corridor.walls_at(t0), C @ problem.cov0 @ C)
+    jumps = corridor.jump_times().astype(dtype)
+    if jumps.shape[0]:
+        cov_jumps = _interpolate_shared(grid, jnp.clip(jumps, t0, t1))
+        cov_y = jnp.einsum("i,jik,k->j", C, cov_jumps, C)
+        log_factors = jax.vmap(lambda t, v: log_jump_factor(corridor, t, v))(
+            jnp.clip(jumps, t0, t1), cov_y).astype(dtype)
     else:
-        t_on = jnp.clip(jnp.asarray(corridor.t_on, dtype), t0, t1)
-        cov_on = _interpolate_shared(grid, t_on)
-        log_rel = jnp.where(ts >= corridor.t_on,
-                            log_n_at(system, corridor, t_on, cov_on) - cum_hazard, 0.0)
-    log_rel = jnp.minimum(log_rel, 0.0)
-    return _check_corridor(corridor, samples, t0, t1, log_rel)
+        log_factors = jnp.zeros((0,), dtype)
+    log_rel = log_reliability_from_parts(ts, t0, log_n0, jumps, log_factors, cum_hazard)
+    return check_corridor(corridor, samples, t0, t1, log_rel)
 
 
 def _report_weights(breaks, ts, w, coef):
@@ -229,10 +228,10 @@ def _report_weights(breaks, ts, w, coef):
     return full + jnp.where(own, partial[:, None, :], 0.0)
 
 
-def _interpolate_shared(grid, t):
-    """`Σ(t)` from the shared panels' interpolants (`t` scalar or `(n,)`)."""
-    x, _, denom, _ = grid["rule"]
-    breaks, cov = grid["breaks"], grid["cov"]
+def _interpolate_shared(grid: _SharedGrid, t):
+    """`Σ(t)` from the shared panels' interpolants (`t` of any shape)."""
+    x, denom = grid.rule.nodes, grid.rule.denominators
+    breaks, cov = grid.breaks, grid.cov
     # A time at a panel end belongs to the panel on its right (the switch-on convention).
     p = jnp.clip(jnp.searchsorted(breaks, t, side="right") - 1, 0, breaks.shape[0] - 2)
     u = _local_coordinate(t, breaks[p], breaks[p + 1] - breaks[p])
@@ -260,8 +259,8 @@ def first_excursion_batch(
     grading: float = 1.5,
     covariance: str = "auto",
     solver: diffrax.AbstractSolver | None = None,
-    rtol: float = 1e-10,
-    atol: float = 1e-14,
+    rtol: float | None = None,
+    atol: float | None = None,
     max_steps: int = 4096,
     chunk_size: int | None = None,
     devices=None,
@@ -291,7 +290,8 @@ def first_excursion_batch(
     - `covariance`: `"auto"` (closed form for a time-invariant plant, else ODE), `"closed_form"`
       or `"ode"`.
     - `solver`, `rtol`, `atol`, `max_steps`, `throw`: for the covariance ODE (default
-      `diffrax.Tsit5()`); unused by the closed form.
+      `diffrax.Tsit5()`, `rtol, atol` 1e-10, 1e-14 in float64 and 1e-6, 1e-9 in float32);
+      unused by the closed form.
     - `chunk_size`: candidates evaluated together (memory is `O(chunk_size · nodes)`); chunks
       run one after another with `lax.map`. Default: all at once up to 2048, else even
       chunks of at most 2048.
@@ -303,7 +303,7 @@ def first_excursion_batch(
     not depend on the walls, and a batch copy would cost `batch · times · q²`). `stats` are
     those of the covariance solve.
     """
-    dtype, t0, t1, ts, cov0 = prepare_inputs(system, None, t0, t1, ts, cov0)
+    problem = make_problem(system, None, t0, t1, ts, cov0)
     if not callable(corridor_fn):
         raise TypeError(f"`corridor_fn` must be a callable `params -> Corridor`, got "
                         f"{corridor_fn!r}")
@@ -325,7 +325,7 @@ def first_excursion_batch(
         if not isinstance(probe, Corridor):
             raise TypeError(f"`corridor_fn` must return a fxjax.Corridor, got "
                             f"{type(probe).__name__}")
-        prepare_inputs(system, probe, t0, t1, ts, cov0)
+        make_problem(system, probe, t0, t1, ts, cov0)
     for name, val, lo, hi in (("num_panels", num_panels, 1, 100_000),
                               ("nodes_per_panel", nodes_per_panel, 1, 32)):
         if not isinstance(val, (int, np.integer)) or not lo <= val <= hi:
@@ -354,18 +354,22 @@ def first_excursion_batch(
     mesh = Mesh(np.asarray(devices), ("batch",)) if num_devices > 1 else None
     hazard = resolve_hazard(method)
     solver = diffrax.Tsit5() if solver is None else solver
-    return _solve_batch(system, corridor_fn, params, hazard, t0, t1, ts, cov0,
-                        int(num_panels), int(nodes_per_panel), float(grading), covariance,
-                        solver, rtol, atol, max_steps, int(chunk_size), mesh, throw, batch)
+    rtol, atol = default_tolerances(problem.dtype, rtol, atol, kind="covariance")
+    return _solve_batch(problem, corridor_fn, params, hazard, num_panels=int(num_panels),
+                        nodes_per_panel=int(nodes_per_panel), grading=float(grading),
+                        covariance=covariance, solver=solver, rtol=rtol, atol=atol,
+                        max_steps=max_steps, chunk_size=int(chunk_size), mesh=mesh,
+                        throw=throw, batch=batch)
 
 
 @eqx.filter_jit
-def _solve_batch(system, corridor_fn, params, hazard, t0, t1, ts, cov0, num_panels,
+def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
                  nodes_per_panel, grading, covariance, solver, rtol, atol, max_steps,
                  chunk_size, mesh, throw, batch):
-    dtype = cov0.dtype
-    cov0 = check_values(system, None, t0, t1, ts, cov0)
-    hazard = hazard.prepare(system)
+    problem = check_problem(problem)
+    system, t0, t1, ts, cov0, dtype = (problem.system, problem.t0, problem.t1, problem.ts,
+                                       problem.cov0, problem.dtype)
+    state = hazard.init(system)
     params = jax.tree.map(jnp.asarray, params)
 
     # ---- probe one candidate: its type, and which jump times depend on the parameters ----
@@ -373,14 +377,16 @@ def _solve_batch(system, corridor_fn, params, hazard, t0, t1, ts, cov0, num_pane
     if not isinstance(probe, Corridor):
         raise TypeError(f"`corridor_fn` must return a fxjax.Corridor, got "
                         f"{type(probe).__name__}")
-    shared_jumps, per_candidate = _shared_jump_times(probe)
+    traced_groups = _traced_jump_groups(probe)
+    groups = probe.jump_time_groups()
+    shared_jumps = [groups[i] for i in range(len(groups)) if i not in traced_groups]
 
     # ---- the shared grid and Σ at its nodes ----
-    rule = tuple(jnp.asarray(a, dtype) for a in _rule(nodes_per_panel))
-    x = rule[0]
+    rule = _Rule(*(jnp.asarray(a, dtype) for a in _rule(nodes_per_panel)))
+    x = rule.nodes
     breaks = t0 + (t1 - t0) * jnp.linspace(0.0, 1.0, num_panels + 1, dtype=dtype) ** grading
     if shared_jumps:
-        jumps = jnp.stack([jnp.clip(jnp.asarray(j, dtype), t0, t1) for j in shared_jumps])
+        jumps = jnp.clip(jnp.concatenate(shared_jumps).astype(dtype), t0, t1)
         breaks = jnp.sort(jnp.concatenate([breaks, jumps]))
     widths = jnp.diff(breaks)
     offsets = 0.5 * widths[:, None] * (x + 1.0)
@@ -391,12 +397,11 @@ def _solve_batch(system, corridor_fn, params, hazard, t0, t1, ts, cov0, num_pane
         cov, result, stats = _covariance_ode(system, t0, t1, nodes.reshape(-1), cov0, solver,
                                              rtol, atol, max_steps, throw)
         cov = cov.reshape(nodes.shape + cov.shape[-2:])
-    grid = dict(rule=rule, breaks=breaks, nodes=nodes, cov=cov, cov0=cov0,
-                report_weights=_report_weights(breaks, ts, rule[1], rule[3]))
-    samples = jnp.concatenate([jnp.linspace(t0, t1, 17, dtype=dtype), ts])
-    one = functools.partial(_candidate, corridor_fn=corridor_fn, per_candidate=per_candidate,
-                            system=system, hazard=hazard, grid=grid, ts=ts, t0=t0, t1=t1,
-                            samples=samples, dtype=dtype)
+    grid = _SharedGrid(rule, breaks, nodes, cov,
+                       _report_weights(breaks, ts, rule.weights, rule.integral_coefficients))
+    one = functools.partial(_candidate, corridor_fn=corridor_fn, traced_groups=traced_groups,
+                            problem=problem, hazard=hazard, state=state, grid=grid,
+                            samples=check_samples(problem))
 
     # ---- chunks of candidates, each sharded over the devices ----
     num_chunks = -(-batch // chunk_size)
@@ -418,11 +423,4 @@ def _solve_batch(system, corridor_fn, params, hazard, t0, t1, ts, cov0, num_pane
     if mesh is not None:
         log_rel = jax.lax.with_sharding_constraint(log_rel, spec)
     log_rel = log_rel.reshape((padded,) + log_rel.shape[2:])[:batch]
-
-    # ---- shared outputs ----
-    cov_ts = _interpolate_shared(grid, ts)
-    cov_ts = 0.5 * (cov_ts + jnp.swapaxes(cov_ts, -1, -2))
-    cov_y = jnp.einsum("i,tij,j->t", system.C, cov_ts, system.C)
-    return FirstExcursionSolution(
-        ts=jnp.broadcast_to(ts, log_rel.shape), log_reliability=log_rel,
-        cov_y=jnp.broadcast_to(cov_y, log_rel.shape), cov=cov_ts, stats=stats, result=result)
+    return make_solution(system.C, ts, log_rel, _interpolate_shared(grid, ts), stats, result)

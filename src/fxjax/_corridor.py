@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._gaussian import log_prob_inside
 from ._walls import AbstractWall, ConstantWall, _float_array, as_wall
 
 
@@ -46,7 +47,9 @@ class Corridor(eqx.Module):
       are zero afterwards and the corridor is one-sided). Override `t_off` for that wall.
 
     A wall exists on `[t_on, t_off)`: switch-on is right-continuous, and at exactly `t_off`
-    the wall is gone.
+    the wall is gone. `walls_at` is the only place that says so; every engine calls it.
+    Switch-on, removal and the jumps of a `PiecewiseWall` are all jumps of the corridor, and
+    every engine applies the same jump law to them (`log_jump_factor`).
     """
 
     lower: AbstractWall
@@ -70,6 +73,13 @@ class Corridor(eqx.Module):
 
     def __check_init__(self):
         for name, wall in (("lower", self.lower), ("upper", self.upper)):
+            try:
+                shape = jax.eval_shape(wall, jnp.zeros(())).shape
+            except Exception:  # noqa: BLE001 - checked again when the solve traces it
+                shape = ()
+            if shape != ():
+                raise ValueError(f"the {name} wall must return a scalar `d(t)`, but it "
+                                 f"returns shape {shape}")
             if isinstance(wall, ConstantWall) and not isinstance(wall.value, jax.core.Tracer):
                 if np.isnan(np.asarray(wall.value)):
                     raise ValueError(f"the {name} wall is NaN")
@@ -92,20 +102,58 @@ class Corridor(eqx.Module):
                     if np.asarray(x) < np.asarray(self.t_on):
                         raise ValueError(f"`{name}` = {x} is before `t_on` = {self.t_on}")
 
-    def walls_at(self, t) -> WallState:
-        """The walls at time `t`, with removed walls replaced by `∓inf` (after `t_off`)."""
-        d_l, v_l = self.lower.value_and_velocity(t)
-        d_u, v_u = self.upper.value_and_velocity(t)
-        if self.t_off_lower is not None:
-            gone = t >= self.t_off_lower
-            d_l = jnp.where(gone, -jnp.inf, d_l)
-            v_l = jnp.where(gone, 0.0, v_l)
-        if self.t_off_upper is not None:
-            gone = t >= self.t_off_upper
-            d_u = jnp.where(gone, jnp.inf, d_u)
-            v_u = jnp.where(gone, 0.0, v_u)
-        return WallState(d_l, d_u, v_l, v_u)
+    def walls_at(self, t, side: str = "right") -> WallState:
+        """The walls at time `t` (`side="right"`: the value from `t` on; `"left"`: just
+        before `t`), `∓inf` with zero velocity where a wall does not exist: before `t_on`
+        and from its removal time on."""
+        d_l, v_l = self.lower.value_and_velocity(t, side)
+        d_u, v_u = self.upper.value_and_velocity(t, side)
+        on = jnp.ones(jnp.shape(t), bool) if self.t_on is None else _after(t, self.t_on, side)
+        lower_on = on if self.t_off_lower is None else on & ~_after(t, self.t_off_lower, side)
+        upper_on = on if self.t_off_upper is None else on & ~_after(t, self.t_off_upper, side)
+        return WallState(jnp.where(lower_on, d_l, -jnp.inf), jnp.where(upper_on, d_u, jnp.inf),
+                         jnp.where(lower_on, v_l, 0.0), jnp.where(upper_on, v_u, 0.0))
 
-    def jump_times(self) -> list[Array]:
-        """The times where the hazard is discontinuous (switch-on, removals)."""
-        return [x for x in (self.t_on, self.t_off_lower, self.t_off_upper) if x is not None]
+    def jump_time_groups(self) -> tuple[Array, ...]:
+        """The times where the walls may jump, as 1-D arrays: `t_on`, the removal times, and
+        the walls' own jump times (`PiecewiseWall` breaks). Grouped by where they come from,
+        so an engine can tell the groups that are constants from those that are traced."""
+        groups, seen = [], []
+        for x in (self.t_on, self.t_off_lower, self.t_off_upper):
+            if x is not None and not any(x is y for y in seen):
+                seen.append(x)
+                groups.append(jnp.reshape(x, (1,)))
+        for wall in (self.lower, self.upper):
+            jumps = wall.jump_times()
+            if jumps.shape[0]:
+                groups.append(jumps)
+        return tuple(groups)
+
+    def jump_times(self) -> Array:
+        """All the jump times (`jump_time_groups`, concatenated): `(jumps,)`, maybe empty."""
+        groups = self.jump_time_groups()
+        return jnp.concatenate(groups) if groups else jnp.zeros((0,))
+
+
+def _after(t, s, side):
+    """`t ≥ s` from the right, `t > s` from the left."""
+    return t >= s if side == "right" else t > s
+
+
+def log_prob_inside_walls(walls: WallState, cov_y):
+    """`log n` (Eq. 5) for the walls `walls`, in the dtype of `cov_y`."""
+    dtype = jnp.result_type(cov_y)
+    return log_prob_inside(walls.lower.astype(dtype), walls.upper.astype(dtype), cov_y)
+
+
+def log_jump_factor(corridor: Corridor, t, cov_y):
+    """The log of the fraction of survivors that a jump of the walls at `t` keeps, under the
+    truncated Gaussian of the survivors (paper, Remark 1 and 2): they lie inside the old walls,
+    and must lie inside the new ones too, so the factor is
+    `n(max(d_L−, d_L+), min(d_U−, d_U+)) / n(d_L−, d_U−)`. Switch-on is the jump from no
+    walls (`n(t_on)`), removal and outward jumps give exactly 0."""
+    left = corridor.walls_at(t, side="left")
+    right = corridor.walls_at(t, side="right")
+    both = WallState(jnp.maximum(left.lower, right.lower), jnp.minimum(left.upper, right.upper),
+                     right.lower_velocity, right.upper_velocity)
+    return log_prob_inside_walls(both, cov_y) - log_prob_inside_walls(left, cov_y)

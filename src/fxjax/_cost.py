@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from ._solution import FirstExcursionSolution
+from ._validation import require
 
 
 def risk_cost(T, log_reliability=None, *, p_hit=None, log: bool = False):
@@ -17,6 +18,9 @@ def risk_cost(T, log_reliability=None, *, p_hit=None, log: bool = False):
       last `log_reliability` is used; with a leading batch axis, one cost per candidate).
     - `log_reliability`: `log P_a(T)`; alternatively give `p_hit=`.
     - `log`: return `log J` instead of `J` (better conditioned for optimisers).
+
+    **Raises:** `ValueError` for `T ≤ 0`, `p_hit` outside `[0, 1]` or `log_reliability > 0`
+    (concrete inputs), or the same message from `eqx.error_if` inside `jit`.
     """
     if isinstance(T, FirstExcursionSolution):
         if log_reliability is not None or p_hit is not None:
@@ -27,9 +31,16 @@ def risk_cost(T, log_reliability=None, *, p_hit=None, log: bool = False):
     elif log_reliability is None:
         if p_hit is None:
             raise TypeError("give `log_reliability` or `p_hit` with `T`")
-        log_reliability = jnp.log1p(-jnp.asarray(p_hit))
+        p_hit = jnp.asarray(p_hit)
+        p_hit = require(p_hit, (p_hit >= 0) & (p_hit <= 1),
+                        "`p_hit` must lie in [0, 1] (a probability)")
+        log_reliability = jnp.log1p(-p_hit)
     elif p_hit is not None:
         raise TypeError("give only one of `log_reliability` and `p_hit`")
     T = jnp.asarray(T)
-    log_j = jnp.log(T) - jnp.asarray(log_reliability)
+    log_reliability = jnp.asarray(log_reliability)
+    T = require(T, T > 0, "the manoeuvre time `T` must be positive")
+    log_reliability = require(log_reliability, ~(log_reliability > 0),
+                              "`log_reliability` = log P_a must be <= 0")
+    log_j = jnp.log(T) - log_reliability
     return log_j if log else jnp.exp(log_j)

@@ -31,7 +31,8 @@ def log_prob_inside(lower, upper, var):
     of 0 (a difference of two upper tails, each from `erfc`).
 
     `lower` may be `-inf` and `upper` `+inf`. For `var = 0`, `n` is 1 when `0` is inside
-    the corridor and 0 otherwise. The result is clamped below at `log(tiny)`. Two `erfc`
+    the corridor and 0 otherwise; for `lower ≥ upper` it is 0. The result is clamped below at
+    `log(tiny)`. Two `erfc`
     calls in all: this sits in the innermost loop of every solve.
     """
     dtype = jnp.result_type(lower, upper, var)
@@ -59,6 +60,7 @@ def log_prob_inside(lower, upper, var):
     log_n = jnp.where(straddle, log_straddle, jnp.where(side_ok, log_side, tiny_log))
     log_n_degenerate = jnp.where((lower < 0) & (upper > 0), 0.0, tiny_log)
     log_n = jnp.where(degenerate, log_n_degenerate, log_n)
+    log_n = jnp.where(lower < upper, log_n, tiny_log)  # an empty corridor holds nothing
     return jnp.maximum(log_n, tiny_log)
 
 

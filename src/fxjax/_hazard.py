@@ -29,7 +29,7 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, PyTree
 
 from ._corridor import Corridor, WallState
 from ._gaussian import (
@@ -67,17 +67,21 @@ class HazardInputs(eqx.Module):
 
 
 class AbstractHazard(eqx.Module):
-    """The hazard `C(t) ≥ 0` of `P_a' = -C P_a`. Subclasses implement `__call__`.
+    """The hazard `C(t) ≥ 0` of `P_a' = -C P_a`.
 
-    `prepare(system)` is called once per solve, before integration, and may return a copy
-    holding plant-dependent constants (e.g. a spectral bandwidth for clumping corrections).
+    Subclasses implement `init(system) -> state` (plant-dependent constants, e.g. a spectral
+    bandwidth; `None` if there are none), which every engine calls once per solve inside jit,
+    and `__call__(inputs, walls, state)`, the hazard at one time (the shape of diffrax's
+    `solver.init` / `solver.step(state)`). Both are pure; a hazard holds only its options.
     """
 
-    def prepare(self, system: LinearSystem) -> AbstractHazard:
-        return self
+    @abc.abstractmethod
+    def init(self, system: LinearSystem) -> PyTree:
+        """Plant-dependent constants, computed once per solve and passed back to `__call__`."""
 
     @abc.abstractmethod
-    def __call__(self, inputs: HazardInputs, walls: WallState) -> Float[Array, ""]:
+    def __call__(self, inputs: HazardInputs, walls: WallState, state: PyTree
+                 ) -> Float[Array, ""]:
         """The hazard at one time, for walls `walls` (`∓inf` where there is none)."""
 
 
@@ -89,6 +93,9 @@ class AbstractWallFluxHazard(AbstractHazard):
     @abc.abstractmethod
     def flux(self, mu0, w, cov_c):
         """Mean outward flux per unit density at the wall."""
+
+    def init(self, system: LinearSystem) -> None:
+        return None
 
     def wall_terms(self, inputs: HazardInputs, walls: WallState):
         """`(lower, upper)`: the lower wall's `C1 + C3` and the upper wall's `C2 + C4`."""
@@ -116,7 +123,7 @@ class AbstractWallFluxHazard(AbstractHazard):
         upper = one_wall(walls.upper, walls.upper_velocity, 1.0)
         return lower, upper
 
-    def __call__(self, inputs, walls):
+    def __call__(self, inputs, walls, state=None):
         lower, upper = self.wall_terms(inputs, walls)
         return lower + upper
 
@@ -168,26 +175,16 @@ def resolve_hazard(method) -> AbstractHazard:
     raise TypeError(f"`method` must be a name or an AbstractHazard, got {method!r}")
 
 
-def hazard_rate(hazard: AbstractHazard, system: LinearSystem, corridor: Corridor, t, cov,
-                dtype=None):
-    """`C(t)` for the corridor (0 before `t_on`), given `Σ(t)`. The one place the joint
-    and the batched solves evaluate the hazard."""
+def hazard_rate(hazard: AbstractHazard, state, system: LinearSystem, corridor: Corridor, t,
+                cov, dtype=None, side: str = "right"):
+    """`C(t)` for the corridor given `Σ(t)` and the hazard's `state = hazard.init(system)`
+    (`side="left"`: with the walls just before `t`). The one place every engine evaluates
+    the hazard; where no wall exists (before `t_on`, after removal) it is 0."""
     A = system.A(t)
     cov = 0.5 * (cov + cov.T)
     inputs = HazardInputs.from_covariance(t, cov, A, system.C)
-    walls = corridor.walls_at(t)
+    walls = corridor.walls_at(t, side)
     if dtype is not None:
         walls = WallState(*(jnp.asarray(x, dtype) for x in (
             walls.lower, walls.upper, walls.lower_velocity, walls.upper_velocity)))
-    rate = hazard(inputs, walls)
-    if corridor.t_on is not None:
-        rate = jnp.where(t >= corridor.t_on, rate, 0.0)
-    return rate
-
-
-def log_n_at(system: LinearSystem, corridor: Corridor, t, cov):
-    """`log n(t)` (Eq. 5): the log-survival right after switching the corridor on at `t`."""
-    cov_y = system.C @ cov @ system.C
-    walls = corridor.walls_at(t)
-    return log_prob_inside(walls.lower.astype(cov_y.dtype), walls.upper.astype(cov_y.dtype),
-                           cov_y)
+    return hazard(inputs, walls, state)

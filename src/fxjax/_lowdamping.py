@@ -9,7 +9,7 @@ crossing of a clump as a new excursion (paper, Remark 2). See `docs/low_damping.
 - `"auto"`: documented choice between them (see `AutoHazard`).
 
 All are pure functions of `(HazardInputs, WallState)` plus plant constants computed once in
-`prepare`, so the joint and the batched solves use them unchanged.
+`init`, so the joint and the batched solves use them unchanged.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from jaxtyping import Array, Float
 from ._corridor import WallState
 from ._gaussian import expected_positive_part, log_prob_inside, variance_floor
 from ._hazard import AbstractHazard, HazardInputs, RiceHazard, register_hazard
+from ._linalg import expm
 from ._spectral import SpectralMoments, spectral_moments
 from ._system import LinearSystem, covariance_rhs, van_loan
 
@@ -90,22 +91,19 @@ class VanmarckeHazard(AbstractHazard):
     The cap `1/n` keeps `h` at or below `"rice"` (it binds only for `r ≲ 2.5 q_e`).
 
     `q` and `ω̄ = sqrt(λ₂/λ₀)` are the stationary ones of a time-invariant plant (computed once
-    in `prepare`), frozen-time ones of a time-varying plant; where the (frozen) plant has no
+    in `init`), frozen-time ones of a time-varying plant; where the (frozen) plant has no
     stationary covariance (unstable), `q = 1` is used: the correction is then mild.
     """
 
     exponent: float = eqx.field(static=True, default=1.2)
     growth: bool = eqx.field(static=True, default=True)
-    plant: _PlantConstants | None = None
 
-    def prepare(self, system: LinearSystem) -> VanmarckeHazard:
-        return eqx.tree_at(lambda h: h.plant, self, _plant_constants(system),
-                           is_leaf=lambda x: x is None)
+    def init(self, system: LinearSystem) -> _PlantConstants:
+        return _plant_constants(system)
 
-    def __call__(self, inputs: HazardInputs, walls: WallState) -> Float[Array, ""]:
-        if self.plant is None:
-            raise ValueError("call `hazard.prepare(system)` first (first_excursion does)")
-        moments, G = self.plant.at(inputs, inputs.C)
+    def __call__(self, inputs: HazardInputs, walls: WallState, state: _PlantConstants
+                 ) -> Float[Array, ""]:
+        moments, G = state.at(inputs, inputs.C)
         dtype = inputs.cov_y.dtype
         floor = variance_floor(dtype)
         rice_l, rice_u = RiceHazard().wall_terms(inputs, walls)  # ν_w / n
@@ -169,7 +167,7 @@ def _look_back(A, G, C, lag) -> _LookBack:
     moments = spectral_moments(A, G, C)
     tau = 2.0 * jnp.pi * lag / moments.mean_frequency
     Phi, Q = van_loan(A, G, tau)
-    return _LookBack(moments, tau, Phi, jnp.linalg.inv(Phi), Q)
+    return _LookBack(moments, tau, Phi, expm(-A * tau), Q)  # Φ(τ)⁻¹ = e^{-Aτ}
 
 
 def _disk_probability(mean, cov, radius, nodes, weights, reg):
@@ -219,7 +217,7 @@ class EnvelopeHazard(AbstractHazard):
     continuous). Exact also for a stationary start
     (the plant ran before `t0`); other `cov0` are treated as if the plant had run before `t0`.
 
-    Needs a time-invariant plant (`prepare` raises otherwise: the backward reconstruction
+    Needs a time-invariant plant (`init` raises otherwise: the backward reconstruction
     with a frozen-time `Φ(τ)⁻¹` amplifies the mismatch by `e^{2ζω̄τ}`, ~23x at `ζ = 0.5`);
     `"auto"` uses `"rice"` in its place there. A plant without a stationary spectrum
     (unstable) gets no correction (`"rice"`).
@@ -228,21 +226,18 @@ class EnvelopeHazard(AbstractHazard):
     lag: float = eqx.field(static=True, default=0.5)
     num_velocity_nodes: int = eqx.field(static=True, default=16)
     num_position_nodes: int = eqx.field(static=True, default=16)
-    look_back: _LookBack | None = None
 
-    def prepare(self, system: LinearSystem) -> EnvelopeHazard:
+    def init(self, system: LinearSystem) -> _LookBack:
         if not system.time_invariant:
             raise ValueError(
                 "method='envelope' needs a time-invariant plant (constant A and G): it "
                 "reconstructs Σ(t-τ) from Σ(t) with Φ(τ), Q(τ); for a time-varying plant use "
                 "'vanmarcke' (frozen-time bandwidth) or 'auto'")
-        look = _look_back(system.A.value, system.G.value, system.C, self.lag)
-        return eqx.tree_at(lambda h: h.look_back, self, look, is_leaf=lambda x: x is None)
+        return _look_back(system.A.value, system.G.value, system.C, self.lag)
 
-    def __call__(self, inputs: HazardInputs, walls: WallState) -> Float[Array, ""]:
-        look = self.look_back
-        if look is None:
-            raise ValueError("call `hazard.prepare(system)` first (first_excursion does)")
+    def __call__(self, inputs: HazardInputs, walls: WallState, state: _LookBack
+                 ) -> Float[Array, ""]:
+        look = state
         dtype = inputs.cov_y.dtype
         floor = variance_floor(dtype)
         reg = float(np.sqrt(np.finfo(dtype).eps)) * 1e-2
@@ -315,6 +310,12 @@ def _smoothstep(x):
     return x * x * (3.0 - 2.0 * x)
 
 
+class _AutoState(eqx.Module):
+    envelope_hazard: AbstractHazard
+    envelope: object
+    vanmarcke: _PlantConstants
+
+
 class AutoHazard(AbstractHazard):
     r"""`"auto"`: a blend of `"envelope"` and `"vanmarcke"` by the plant's bandwidth and the
     progress of the build-up (measured against Monte Carlo in `docs/low_damping.md`):
@@ -340,26 +341,25 @@ class AutoHazard(AbstractHazard):
     envelope: AbstractHazard = EnvelopeHazard()
     vanmarcke: VanmarckeHazard = VanmarckeHazard()
 
-    def prepare(self, system: LinearSystem) -> AutoHazard:
+    def init(self, system: LinearSystem) -> _AutoState:
         # The envelope look-back reconstructs Σ(t-τ) exactly only for a time-invariant plant;
         # for a time-varying one "rice" takes its place (they agree where u(q) = 0).
         envelope = self.envelope if system.time_invariant else RiceHazard()
-        return AutoHazard(self.q_narrow, self.q_broad, envelope.prepare(system),
-                          self.vanmarcke.prepare(system))
+        return _AutoState(envelope, envelope.init(system), self.vanmarcke.init(system))
 
-    def weight(self, inputs: HazardInputs) -> Float[Array, ""]:
+    def weight(self, inputs: HazardInputs, state: _AutoState) -> Float[Array, ""]:
         """`w = s u(q)` (class docstring)."""
-        if self.vanmarcke.plant is None:
-            raise ValueError("call `hazard.prepare(system)` first (first_excursion does)")
-        moments, _ = self.vanmarcke.plant.at(inputs, inputs.C)
+        moments, _ = state.vanmarcke.at(inputs, inputs.C)
         w2 = moments.mean_frequency**2
         s = jnp.clip(0.5 * (inputs.cov_y + inputs.cov_ydot / w2) / moments.lambda0, 0.0, 1.0)
         u = _smoothstep((self.q_broad - moments.bandwidth) / (self.q_broad - self.q_narrow))
         return jnp.where(moments.valid, s * u, 0.0)
 
-    def __call__(self, inputs: HazardInputs, walls: WallState) -> Float[Array, ""]:
-        w = self.weight(inputs)
-        return (1.0 - w) * self.envelope(inputs, walls) + w * self.vanmarcke(inputs, walls)
+    def __call__(self, inputs: HazardInputs, walls: WallState, state: _AutoState
+                 ) -> Float[Array, ""]:
+        w = self.weight(inputs, state)
+        envelope = state.envelope_hazard(inputs, walls, state.envelope)
+        return (1.0 - w) * envelope + w * self.vanmarcke(inputs, walls, state.vanmarcke)
 
 
 register_hazard("auto", AutoHazard)

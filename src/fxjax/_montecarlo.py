@@ -17,9 +17,11 @@ by default, inside each step on the cubic Hermite interpolant of `y` built from 
 end between grid points (the interpolant's error is then the only time-step bias; halving
 `dt` changes `P_hit` within noise on the paper's examples, see the README).
 
-The grid contains `t0`, `t1`, every report time in `ts`, the switch-on time and the removal
-times exactly, so switch-on (hit if outside at `t_on`, right-continuous) and removal (a wall
-exists on `[t_on, t_off)`) follow `Corridor.walls_at` with no rounding of times.
+The grid contains `t0`, `t1`, every report time in `ts` and every jump time of the corridor
+(switch-on, removals, `PiecewiseWall` breaks) exactly, so switch-on and inward jumps (a path
+outside the new walls at the jump time has hit, right-continuous) and removal (a wall exists
+on `[t_on, t_off)`) follow `Corridor.walls_at` with no rounding of times; inside a step the
+walls are their values from the step's start to the left limit at its end.
 """
 
 from __future__ import annotations
@@ -34,8 +36,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._corridor import Corridor
-from ._first_excursion import check_values, prepare_inputs
+from ._linalg import psd_factor
 from ._system import LinearSystem, covariance_rhs, van_loan
+from ._validation import Problem, check_problem, make_problem
 
 __all__ = ["MonteCarloSolution", "monte_carlo"]
 
@@ -109,12 +112,9 @@ def _build_grid(t0, t1, ts, corridor, dt, dtype):
     t0f, t1f = float(t0), float(t1)
     points = [np.asarray(t0, np.float64), np.asarray(t1, np.float64)]
     points += list(_concrete_float(ts, "ts"))
-    for name in ("t_on", "t_off_lower", "t_off_upper"):
-        x = getattr(corridor, name)
-        if x is not None:
-            x = float(_concrete_float(x, name))
-            if t0f < x < t1f:
-                points.append(np.asarray(jnp.asarray(x, dtype), np.float64))
+    for x in np.atleast_1d(_concrete_float(corridor.jump_times(), "the corridor's jump times")):
+        if t0f < x < t1f:
+            points.append(np.asarray(jnp.asarray(x, dtype), np.float64))
     # The breakpoints as they are in `dtype`, so that `t >= t_off` holds at the grid point.
     breaks = np.unique(np.asarray(jnp.asarray(np.asarray(points), dtype), np.float64))
     grid = [breaks[:1]]
@@ -156,11 +156,9 @@ def _ode_transition(system, ta, tb, rtol, atol):
 
 
 def _noise_factor(Q):
-    """A factor `L` with `L Lᵀ = Q` for a symmetric PSD `Q` (eigh: `Q` is often singular,
-    e.g. integrated noise over short steps, where Cholesky fails)."""
-    Q = 0.5 * (Q + Q.T)
-    w, V = jnp.linalg.eigh(Q)
-    return V * jnp.sqrt(jnp.maximum(w, 0.0))
+    """A factor `L` with `L Lᵀ = Q` for a symmetric PSD `Q` (often singular, e.g. integrated
+    noise over short steps): the semi-definite Cholesky factor, no LAPACK."""
+    return psd_factor(Q)
 
 
 def _transitions(system, grid, rtol, atol):
@@ -216,14 +214,14 @@ class _Grid(eqx.Module):
     noise: Float[Array, "steps q q"]
     CA: Float[Array, "grid q"]  # ẏ = C A(t) x, since C G = 0
     h: Float[Array, " steps"]
-    lower: Float[Array, " grid"]  # walls at the grid points, ∓inf where absent
+    lower: Float[Array, " grid"]  # walls at the grid points (from the right), ∓inf if absent
     upper: Float[Array, " grid"]
-    # The raw wall curves (as if never removed) and whether each wall is on during each
-    # step [t_k, t_{k+1}) (switch-on and removal times are grid points).
-    lower_raw: Float[Array, " grid"]
-    upper_raw: Float[Array, " grid"]
-    lower_raw_velocity: Float[Array, " grid"]
-    upper_raw_velocity: Float[Array, " grid"]
+    # The walls over each step [t_k, t_{k+1}): values and velocities at its start (from the
+    # right) and at its end (from the left), and whether each wall is there for the step.
+    lower_start: Float[Array, "steps 2"]  # (value, velocity)
+    upper_start: Float[Array, "steps 2"]
+    lower_end: Float[Array, "steps 2"]
+    upper_end: Float[Array, "steps 2"]
     lower_on: Bool[Array, " steps"]
     upper_on: Bool[Array, " steps"]
 
@@ -241,24 +239,23 @@ def _make_grid(system, corridor, grid, num_steps, rtol, atol) -> _Grid:
     A = jnp.broadcast_to(A, grid.shape + A.shape[-2:])
     CA = jnp.einsum("i,tij->tj", system.C, A).astype(dtype)
     walls = jax.vmap(corridor.walls_at)(grid)
-    lower = walls.lower.astype(dtype)
-    upper = walls.upper.astype(dtype)
-    if corridor.t_on is not None:
-        before = grid < corridor.t_on
-        lower = jnp.where(before, -jnp.inf, lower)
-        upper = jnp.where(before, jnp.inf, upper)
-    d_l, v_l = jax.vmap(corridor.lower.value_and_velocity)(grid)
-    d_u, v_u = jax.vmap(corridor.upper.value_and_velocity)(grid)
-    lower = jnp.where(jnp.concatenate([jnp.zeros(1, bool), pad]), -jnp.inf, lower)
-    upper = jnp.where(jnp.concatenate([jnp.zeros(1, bool), pad]), jnp.inf, upper)
-    lower_on = jnp.isfinite(lower[:-1]) & jnp.isfinite(d_l[1:]) & ~pad
-    upper_on = jnp.isfinite(upper[:-1]) & jnp.isfinite(d_u[1:]) & ~pad
-    # Absent walls (±inf) are masked by `*_on`; zero them so no inf - inf is ever formed.
-    d_l, v_l = (jnp.where(jnp.isfinite(d_l), x, 0.0) for x in (d_l, v_l))
-    d_u, v_u = (jnp.where(jnp.isfinite(d_u), x, 0.0) for x in (d_u, v_u))
+    end = jax.vmap(lambda t: corridor.walls_at(t, side="left"))(grid[1:])
+    point_pad = jnp.concatenate([jnp.zeros(1, bool), pad])
+    lower = jnp.where(point_pad, -jnp.inf, walls.lower).astype(dtype)
+    upper = jnp.where(point_pad, jnp.inf, walls.upper).astype(dtype)
+    lower_on = jnp.isfinite(walls.lower[:-1]) & jnp.isfinite(end.lower) & ~pad
+    upper_on = jnp.isfinite(walls.upper[:-1]) & jnp.isfinite(end.upper) & ~pad
+
+    def finite(d, v):
+        # Absent walls are masked by `*_on`; zero them so no inf - inf is ever formed.
+        ok = jnp.isfinite(d)
+        return jnp.stack([jnp.where(ok, d, 0.0), jnp.where(ok, v, 0.0)], -1).astype(dtype)
+
     return _Grid(phi.astype(dtype), noise.astype(dtype), CA, (grid[1:] - grid[:-1]),
-                 lower, upper, d_l.astype(dtype), d_u.astype(dtype), v_l.astype(dtype),
-                 v_u.astype(dtype), lower_on, upper_on)
+                 lower, upper, finite(walls.lower[:-1], walls.lower_velocity[:-1]),
+                 finite(walls.upper[:-1], walls.upper_velocity[:-1]),
+                 finite(end.lower, end.lower_velocity), finite(end.upper, end.upper_velocity),
+                 lower_on, upper_on)
 
 
 # --------------------------------------------------------------------------------------
@@ -300,12 +297,10 @@ def _simulate_chunk(g: _Grid, C, init_factor, key, path_ids, num_paths, hermite,
         v = x @ g.CA[k]
         v_new = x_new @ g.CA[k + 1]
         h = g.h[k]
-        up = _cubic_max(y - g.upper_raw[k], y_new - g.upper_raw[k + 1],
-                        h * (v - g.upper_raw_velocity[k]),
-                        h * (v_new - g.upper_raw_velocity[k + 1]))
-        lo = _cubic_max(g.lower_raw[k] - y, g.lower_raw[k + 1] - y_new,
-                        h * (g.lower_raw_velocity[k] - v),
-                        h * (g.lower_raw_velocity[k + 1] - v_new))
+        (du0, vu0), (du1, vu1) = g.upper_start[k], g.upper_end[k]
+        (dl0, vl0), (dl1, vl1) = g.lower_start[k], g.lower_end[k]
+        up = _cubic_max(y - du0, y_new - du1, h * (v - vu0), h * (v_new - vu1))
+        lo = _cubic_max(dl0 - y, dl1 - y_new, h * (vl0 - v), h * (vl1 - v_new))
         between = (g.upper_on[k] & (up >= 0)) | (g.lower_on[k] & (lo >= 0))
         outside = outside | (hermite & between)
         new = valid & ~hit & outside
@@ -318,9 +313,10 @@ def _simulate_chunk(g: _Grid, C, init_factor, key, path_ids, num_paths, hermite,
 
 
 @eqx.filter_jit
-def _prepare(system, corridor, t0, t1, ts, cov0, grid, num_steps, rtol, atol):
-    cov0 = check_values(system, corridor, t0, t1, ts, cov0)
-    return _make_grid(system, corridor, grid, num_steps, rtol, atol), _noise_factor(cov0)
+def _prepare(problem: Problem, grid, num_steps, rtol, atol):
+    problem = check_problem(problem)
+    grid_data = _make_grid(problem.system, problem.corridor, grid, num_steps, rtol, atol)
+    return grid_data, _noise_factor(problem.cov0)
 
 
 @eqx.filter_jit
@@ -356,14 +352,15 @@ _STEP_BLOCK = 32  # grids are padded to a multiple of this many steps
 
 
 def _times_in_dtype(corridor: Corridor, dtype) -> Corridor:
-    """The corridor with `t_on` and removal times cast to `dtype`, so that the grid points
-    made from them compare equal (`t >= t_off`) even when they are not representable."""
-    for name in ("t_on", "t_off_lower", "t_off_upper"):
-        x = getattr(corridor, name)
-        if x is not None:
-            corridor = eqx.tree_at(lambda c, name=name: getattr(c, name), corridor,
-                                   jnp.asarray(x, dtype))
-    return corridor
+    """The corridor with its floating-point leaves (jump times among them) cast to `dtype`,
+    so that the grid points made from them compare equal (`t >= t_off`) even when they are
+    not representable."""
+    def cast(x):
+        if eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.floating):
+            return jnp.asarray(x, dtype)
+        return x
+
+    return jax.tree.map(cast, corridor)
 
 
 def monte_carlo(
@@ -389,7 +386,8 @@ def monte_carlo(
 
     Same inputs and semantics as `first_excursion`: the plant starts at `t0` from
     `x(t0) ~ N(0, cov0)`; the corridor is on from `t_on` (a path outside at `t_on` has hit
-    at `t_on`), a wall exists on `[t_on, t_off)`, `∓inf` walls are absent.
+    at `t_on`), a wall exists on `[t_on, t_off)`, `∓inf` walls are absent; at a jump of a
+    `PiecewiseWall` a path outside the new walls has hit.
 
     **Arguments:**
 
@@ -416,9 +414,10 @@ def monte_carlo(
     A validator, not a differentiable solver: the grid is built in Python from the times,
     and each chunk of paths runs as one jit-compiled `lax.scan` over the grid.
     """
-    dtype, t0, t1, ts, cov0 = prepare_inputs(system, corridor, t0, t1, ts, cov0)
-    if not isinstance(corridor, Corridor):
-        raise TypeError("`corridor` must be a fxjax.Corridor")
+    if corridor is None:
+        raise TypeError("`corridor` must be a fxjax.Corridor, got None")
+    problem = make_problem(system, corridor, t0, t1, ts, cov0)
+    dtype, t0, t1, ts = problem.dtype, problem.t0, problem.t1, problem.ts
     num_paths = _positive_int(num_paths, "num_paths")
     chunk_size = _positive_int(chunk_size, "chunk_size")
     num_trajectories = _positive_int(num_trajectories, "num_trajectories", minimum=0)
@@ -429,6 +428,7 @@ def monte_carlo(
         raise ValueError(f"`crossing` must be 'hermite' or 'grid', got {crossing!r}")
     key = _check_key(key)
     corridor = _times_in_dtype(corridor, dtype)
+    problem = Problem(system, corridor, t0, t1, ts, problem.cov0)
     if rtol is None:
         rtol = max(1e-10, 100 * float(jnp.finfo(dtype).eps))
     if atol is None:
@@ -444,8 +444,8 @@ def monte_carlo(
     grid_np, ts_index = _build_grid(t0, t1, ts, corridor, dt, dtype)
     num_steps = grid_np.shape[0] - 1
     padded = np.pad(grid_np, (0, -num_steps % _STEP_BLOCK), mode="edge")
-    g, init_factor = _prepare(system, corridor, t0, t1, ts, cov0, jnp.asarray(padded, dtype),
-                              jnp.asarray(num_steps), rtol, atol)
+    g, init_factor = _prepare(problem, jnp.asarray(padded, dtype), jnp.asarray(num_steps),
+                              rtol, atol)
     hermite = jnp.asarray(crossing == "hermite")
     C = system.C.astype(dtype)
 

@@ -46,3 +46,31 @@ class FirstExcursionSolution(eqx.Module):
     def std_y(self) -> Float[Array, " times"]:
         """The unconstrained output standard deviation `sqrt(Σ_y)`."""
         return jnp.sqrt(jnp.maximum(self.cov_y, 0.0))
+
+
+def log_reliability_from_parts(ts, t0, log_n0, jump_times, log_jump_factors, cum_hazard):
+    """`log P_a(ts) = log n(t0) + Σ_{t0 < t_j ≤ t} log(jump factor_j) − Λ(t)`, clamped at 0
+    (paper, Eq. 1 and Remark 1; switch-on, removal and wall jumps are all jumps).
+
+    `jump_times (J,)`, `log_jump_factors (J,)` (see `fxjax._corridor.log_jump_factor`),
+    `cum_hazard (times,)`; jumps at or before `t0` are part of `log n(t0)`."""
+    jump_times = jnp.asarray(jump_times)
+    if jump_times.shape[0]:
+        after = (jump_times[None, :] > t0) & (jump_times[None, :] <= ts[:, None])
+        jumps = jnp.sum(jnp.where(after, log_jump_factors[None, :], 0.0), axis=-1)
+    else:
+        jumps = 0.0
+    return jnp.minimum(log_n0 + jumps - cum_hazard, 0.0)
+
+
+def make_solution(C, ts, log_reliability, cov, stats, result) -> FirstExcursionSolution:
+    """The one assembly of a `FirstExcursionSolution` from `log P_a` (`(..., times)`) and
+    `Σ` at the report times (`(times, q, q)`, symmetrised here); `ts` and `cov_y` are
+    broadcast to the shape of `log_reliability` (the batched engine shares `cov`)."""
+    cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
+    cov_y = jnp.einsum("i,tij,j->t", C, cov, C)
+    shape = log_reliability.shape
+    return FirstExcursionSolution(ts=jnp.broadcast_to(ts, shape),
+                                  log_reliability=log_reliability,
+                                  cov_y=jnp.broadcast_to(cov_y, shape), cov=cov, stats=stats,
+                                  result=result)

@@ -7,9 +7,10 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
+
+from ._linalg import expm
 
 
 class AbstractTimeFunction(eqx.Module):
@@ -167,11 +168,12 @@ def covariance_rhs(A, G, cov):
 def van_loan(A, G, h):
     """`(Φ, Q)` of a constant plant over a time `h`: `Φ = e^{Ah}` and
     `Q = ∫₀^h e^{As} G Gᵀ e^{Aᵀs} ds` (the covariance gained from zero), from one block
-    exponential `expm([[-A, GGᵀ], [0, Aᵀ]] h)` (Van Loan 1978). `Q` is symmetrised."""
+    exponential `expm([[-A, GGᵀ], [0, Aᵀ]] h)` (Van Loan 1978). `Q` is symmetrised.
+    The exponential is matmul-only (`fxjax._linalg.expm`): safe under `vmap`."""
     q = A.shape[0]
     GG = G @ G.T
     block = jnp.block([[-A, 0.5 * (GG + GG.T)], [jnp.zeros_like(A), A.T]]) * h
-    E = jax.scipy.linalg.expm(block)
+    E = expm(block)
     Phi = E[q:, q:].T
     Q = Phi @ E[:q, q:]
     return Phi, 0.5 * (Q + Q.T)

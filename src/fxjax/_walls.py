@@ -6,10 +6,12 @@ users only ever write `d(t)`.
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._system import AbstractTimeFunction
@@ -23,20 +25,48 @@ def _float_array(x) -> Array:
 
 
 class AbstractWall(AbstractTimeFunction):
-    """A wall position `d(t)` (scalar). `±inf` means no wall on that side."""
+    """A wall position `d(t)` (scalar), right-continuous, with finitely many jump times.
+    `±inf` means no wall on that side.
 
-    def value_and_velocity(self, t) -> tuple[Array, Array]:
-        """`(d(t), ḋ(t))`, the velocity by forward-mode autodiff (a jvp in `t`)."""
-        t = jnp.asarray(t)
-        if not jnp.issubdtype(t.dtype, jnp.inexact):
-            t = t.astype(jnp.result_type(float))
-        d, v = jax.jvp(self.__call__, (t,), (jnp.ones_like(t),))
+    Subclasses implement `__call__(t)` (the value, right-continuous at a jump),
+    `left_limit(t)` (the value just before `t`) and `jump_times()`. Smooth walls subclass
+    `AbstractSmoothWall`, which supplies the last two.
+    """
+
+    @abc.abstractmethod
+    def __call__(self, t):
+        """`d(t)`, a scalar."""
+
+    @abc.abstractmethod
+    def left_limit(self, t):
+        """`d(t−)`: equal to `d(t)` except at a jump time."""
+
+    @abc.abstractmethod
+    def jump_times(self) -> Float[Array, " jumps"]:
+        """The times where `d` may jump (a 1-D array, possibly empty)."""
+
+    def value_and_velocity(self, t, side: str = "right") -> tuple[Array, Array]:
+        """`(d(t), ḋ(t))` (`side="right"`) or `(d(t−), ḋ(t−))` (`side="left"`), the velocity
+        by forward-mode autodiff (a jvp in `t`)."""
+        t = _float_array(t)
+        fn = self.__call__ if side == "right" else self.left_limit
+        d, v = jax.jvp(fn, (t,), (jnp.ones_like(t),))
         # An infinite wall has no velocity; avoid inf - inf in its tangent.
         v = jnp.where(jnp.isfinite(d), v, 0.0)
         return d, v
 
 
-class ConstantWall(AbstractWall):
+class AbstractSmoothWall(AbstractWall):
+    """A wall without jumps: subclasses implement only `__call__(t)`."""
+
+    def left_limit(self, t):
+        return self(t)
+
+    def jump_times(self) -> Float[Array, " jumps"]:
+        return jnp.zeros((0,))
+
+
+class ConstantWall(AbstractSmoothWall):
     """`d(t) = value`; `value = ±inf` for a one-sided corridor."""
 
     value: Float[Array, ""]
@@ -47,12 +77,8 @@ class ConstantWall(AbstractWall):
     def __call__(self, t):
         return self.value + jnp.zeros_like(t, dtype=self.value.dtype)
 
-    def value_and_velocity(self, t):
-        d = self(t)
-        return d, jnp.zeros_like(d)
 
-
-class SinusoidWall(AbstractWall):
+class SinusoidWall(AbstractSmoothWall):
     """`d(t) = offset + amplitude · sin(2π t / period + phase)` (the form of Eq. 11)."""
 
     offset: Float[Array, ""]
@@ -70,7 +96,7 @@ class SinusoidWall(AbstractWall):
         return self.offset + self.amplitude * jnp.sin(2 * jnp.pi * t / self.period + self.phase)
 
 
-class InterpolatedWall(AbstractWall):
+class InterpolatedWall(AbstractSmoothWall):
     """A C¹ cubic Hermite (Catmull-Rom) curve through samples `(knots[i], values[i])`.
 
     Slopes at interior knots are centred differences, at the ends one-sided differences, so
@@ -125,9 +151,9 @@ class InterpolatedWall(AbstractWall):
         )
 
 
-class FunctionWall(AbstractWall):
+class FunctionWall(AbstractSmoothWall):
     """Wraps a user callable `t -> scalar`. Its closure's arrays are constants to JAX; write
-    an `AbstractWall` subclass to make parameters differentiable leaves."""
+    an `AbstractSmoothWall` subclass to make parameters differentiable leaves."""
 
     fn: Callable
 
@@ -135,14 +161,74 @@ class FunctionWall(AbstractWall):
         return jnp.asarray(self.fn(t))
 
 
+class PiecewiseWall(AbstractWall):
+    """A wall that jumps: `pieces[i]` holds on `[breaks[i-1], breaks[i])` (piece 0 before
+    `breaks[0]`, the last piece from `breaks[-1]` on).
+
+    At a jump time both engines apply the truncated-Gaussian loss exactly, as at switch-on
+    (paper, Remark 1): survivors must lie inside both the old and the new walls, so
+    `P_a(t_j+) = P_a(t_j−) · n(max(d_L−, d_L+), min(d_U−, d_U+)) / n(d_L−, d_U−)`, and an
+    outward jump loses nothing.
+
+    **Arguments:**
+
+    - `breaks`: `(b,)` strictly increasing jump times; differentiable leaves (the engines
+      account for the motion of a jump).
+    - `pieces`: `b + 1` pieces, each a float (`±inf`: no wall there), an `AbstractWall` or a
+      callable `t -> scalar`.
+    """
+
+    breaks: Float[Array, " b"]
+    pieces: tuple[AbstractWall, ...]
+
+    def __init__(self, breaks: ArrayLike, pieces):
+        self.breaks = jnp.atleast_1d(_float_array(breaks))
+        self.pieces = tuple(as_wall(p, name=f"pieces[{i}]") for i, p in enumerate(pieces))
+
+    def __check_init__(self):
+        if self.breaks.ndim != 1:
+            raise ValueError(f"`breaks` must be a 1-D array, got shape {self.breaks.shape}")
+        if len(self.pieces) != self.breaks.shape[0] + 1:
+            raise ValueError(f"a PiecewiseWall with {self.breaks.shape[0]} breaks needs "
+                             f"{self.breaks.shape[0] + 1} pieces, got {len(self.pieces)}")
+        if not isinstance(self.breaks, jax.core.Tracer):
+            b = np.asarray(self.breaks)
+            if not np.all(np.isfinite(b)):
+                raise ValueError("`breaks` must be finite")
+            if np.any(np.diff(b) <= 0):
+                raise ValueError("`breaks` must be strictly increasing")
+
+    def _select(self, t, side):
+        t = _float_array(t)
+        index = jnp.searchsorted(self.breaks, t, side=side)
+        fn = (lambda p: p(t)) if side == "right" else (lambda p: p.left_limit(t))
+        values = jnp.stack([jnp.broadcast_to(fn(p), jnp.shape(t)) for p in self.pieces])
+        return jnp.take(values, index, axis=0)
+
+    def __call__(self, t):
+        return self._select(t, "right")
+
+    def left_limit(self, t):
+        return self._select(t, "left")
+
+    def jump_times(self) -> Float[Array, " jumps"]:
+        return jnp.concatenate([self.breaks] + [p.jump_times() for p in self.pieces])
+
+
 def as_wall(value, *, name: str) -> AbstractWall:
     """Floats (±inf allowed) become `ConstantWall`, callables `FunctionWall`."""
     if isinstance(value, AbstractWall):
         return value
-    if isinstance(value, AbstractTimeFunction):
-        return FunctionWall(value)
     if callable(value):
-        return FunctionWall(value)
+        wall = FunctionWall(value)
+        try:
+            shape = jax.eval_shape(wall, jnp.zeros(())).shape
+        except Exception:  # noqa: BLE001 - a wall that cannot be traced alone is checked later
+            return wall
+        if shape != ():
+            raise ValueError(f"the {name} wall must return a scalar `d(t)`, but it returns "
+                             f"shape {shape}")
+        return wall
     try:
         arr = _float_array(value)
     except TypeError as e:

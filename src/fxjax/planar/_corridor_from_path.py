@@ -14,12 +14,12 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._corridor import Corridor
-from .._walls import AbstractWall
+from .._walls import AbstractSmoothWall
 from ._obstacles import AbstractObstacle, _cross
 from ._path import BSplinePath
 
 
-class ClearanceWall(AbstractWall):
+class ClearanceWall(AbstractSmoothWall):
     """A C¹ cubic Hermite wall through samples `(knots[i], values[i])` in which samples may be
     infinite (no obstacle): on a segment touching an infinite sample the wall is infinite.
 

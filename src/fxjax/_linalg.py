@@ -1,0 +1,96 @@
+"""Small dense linear algebra from matmuls and elementwise operations only.
+
+On XLA's CPU runtime a LAPACK custom call (`getrf`, `trsm`, `syevd`, `potrf`, ... behind
+`jax.scipy.linalg.expm`, `jnp.linalg.solve`, `inv`, `eigh`, `cholesky`) that is batched, by
+`vmap` or inside a loop, fans its batch out into the intra-op thread pool it runs on and waits;
+two such calls running at once on a two-thread pool wait for each other for ever (see
+`docs/xla_cpu_lapack_deadlock.md`). fxjax's matrices are small (the state dimension `q`, or
+`2q` for Van Loan's block), so the few factorisations it needs are written here without LAPACK.
+`tests/test_no_lapack.py` asserts that no compiled fxjax program contains a LAPACK call.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+# Taylor coefficients 1/k! of the degree-19 polynomial used after scaling to ‖X‖₁ ≤ 1: the
+# truncation error is below ‖X‖²⁰/20! ≈ 4e-19 (relative to ‖e^X‖ ≥ e^{-1}), under float64's
+# rounding. Evaluated by Paterson-Stockmeyer in blocks of 5: 7 matmuls.
+_TAYLOR = np.array([1.0 / np.prod(np.arange(1, k + 1, dtype=np.float64)) for k in range(20)])
+
+# Squarings are unrolled and masked (a traced trip count would make reverse mode impossible):
+# ‖X‖₁ up to 2^MAX_SQUARINGS ≈ 1.7e7 is exact to rounding; `expm` reports larger arguments.
+MAX_SQUARINGS = 24
+
+
+def expm(X: Float[Array, "n n"], *, max_squarings: int = MAX_SQUARINGS) -> Float[Array, "n n"]:
+    """`e^X` by scaling and squaring a degree-19 Taylor polynomial: matmuls only, so it is
+    safe under `vmap` and in loops on every backend, and differentiable in both modes.
+
+    `X` is scaled by `2^-s` with `s = ⌈log₂ ‖X‖₁⌉` (per matrix, so a batch of small and large
+    arguments is accurate for each), then squared `s` times. Arguments with
+    `‖X‖₁ > 2^max_squarings` give NaN (which the callers' `eqx.error_if` checks report)."""
+    n = X.shape[-1]
+    dtype = X.dtype
+    norm = jnp.max(jnp.sum(jnp.abs(X), axis=-2))
+    log2 = jnp.log2(jnp.where(norm > 1.0, norm, 1.0))  # double-where: log2(0) never formed
+    s = jnp.ceil(jax.lax.stop_gradient(log2)).astype(jnp.int32)
+    s = jnp.where(norm > 1.0, s, 0)
+    too_large = s > max_squarings
+    s = jnp.minimum(s, max_squarings)
+    Y = X * jnp.exp2(-s.astype(dtype))
+    eye = jnp.eye(n, dtype=dtype)
+    powers = [eye, Y]
+    for _ in range(3):
+        powers.append(powers[-1] @ Y)  # Y², Y³, Y⁴
+    Y5 = powers[-1] @ Y
+    c = _TAYLOR.astype(dtype)
+
+    def block(i):
+        return sum(c[5 * i + j] * powers[j] for j in range(5))
+
+    E = block(3)
+    for i in (2, 1, 0):
+        E = block(i) + Y5 @ E
+    for k in range(max_squarings):
+        E = jnp.where(k < s, E @ E, E)
+    return jnp.where(too_large, jnp.nan, E)
+
+
+def psd_factor(Q: Float[Array, "n n"], *, rtol: float | None = None) -> Float[Array, "n n"]:
+    """A lower-triangular `L` with `L Lᵀ = Q` for a symmetric positive semi-definite `Q`:
+    Cholesky without pivoting in which a pivot below `rtol · max diag(Q)` ends its column at
+    zero (for a PSD matrix the rest of that column is then negligible too: `|q_ik|² ≤ q_ii
+    q_kk`). Singular `Q` (integrated noise over short steps, a start from rest) are fine.
+    Unrolled over `n` (fxjax's matrices are small). Default `rtol`: `n · 10 eps`."""
+    n = Q.shape[-1]
+    dtype = Q.dtype
+    Q = 0.5 * (Q + Q.T)
+    if rtol is None:
+        rtol = n * 10 * float(jnp.finfo(dtype).eps)
+    scale = jnp.maximum(jnp.max(jnp.abs(jnp.diagonal(Q))), jnp.finfo(dtype).tiny)
+    rows = jnp.arange(n)
+    S = Q
+    columns = []
+    for k in range(n):
+        pivot = S[k, k]
+        ok = pivot > rtol * scale
+        root = jnp.sqrt(jnp.where(ok, pivot, 1.0))
+        col = jnp.where(ok & (rows >= k), S[:, k] / root, 0.0)
+        columns.append(col)
+        S = S - jnp.outer(col, col)
+    return jnp.stack(columns, axis=-1)
+
+
+def is_positive_semidefinite(Q: Float[Array, "n n"], *, rtol: float = 1e-6) -> Array:
+    """Whether the symmetric `Q` is PSD up to `rtol · max|Q|`: the residual of its
+    semi-definite Cholesky factor (`psd_factor`) is small exactly when no negative pivot was
+    dropped. A bool scalar; no LAPACK."""
+    dtype = Q.dtype
+    Q = 0.5 * (Q + Q.T)
+    scale = jnp.maximum(jnp.max(jnp.abs(Q)), jnp.finfo(dtype).tiny)
+    L = psd_factor(Q)
+    return jnp.max(jnp.abs(L @ L.T - Q)) <= rtol * scale

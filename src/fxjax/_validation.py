@@ -1,0 +1,195 @@
+"""The front door of every engine: one place for input checks (both tiers), the working dtype
+and the dtype-aware default tolerances.
+
+- Trace-time checks (`make_problem`): types, shapes and, where values are concrete, their
+  values, raising `TypeError` / `ValueError` with a message that says what to fix.
+- Traced checks (`check_problem`, inside jit): the same conditions on traced values, with
+  `eqx.error_if`, attached to the arrays the solve goes on to use, so that their message comes
+  before any the solver itself would raise on the same bad values.
+
+`require` is the one helper behind both tiers; the joint solve, the batched solve, Monte
+Carlo and `risk_cost` all use it, so every message is written once.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._corridor import Corridor
+from ._linalg import is_positive_semidefinite
+from ._system import LinearSystem, check_system_values
+
+# Times sampled (with the report times) to check time-varying plants and walls inside jit.
+NUM_CHECK_SAMPLES = 17
+
+
+def is_concrete(*xs) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def require(x, ok, message: str, *, error: type[Exception] = ValueError):
+    """Check `ok` about `x`: raise `error(message)` now when `ok` is concrete, else attach an
+    `eqx.error_if` to `x` (returned). The one helper behind both tiers of checks."""
+    if is_concrete(ok):
+        if not bool(np.all(np.asarray(ok))):
+            raise error(message)
+        return x
+    return eqx.error_if(x, ~jnp.all(ok), message)
+
+
+def working_dtype(system: LinearSystem, cov0=None):
+    """The working dtype: that of the system's array leaves (and `cov0`), never a guess and
+    never widened by fxjax (float64 only where the user enabled it)."""
+    leaves = [x for x in jax.tree_util.tree_leaves(system) if eqx.is_array(x)]
+    dtypes = [x.dtype for x in leaves if jnp.issubdtype(x.dtype, jnp.inexact)]
+    if cov0 is not None and hasattr(cov0, "dtype"):
+        dtypes.append(cov0.dtype)
+    dtype = jnp.result_type(*dtypes) if dtypes else jnp.result_type(float)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    return dtype
+
+
+def _as_array(x, dtype):
+    """Python and numpy inputs stay numpy (cheap; the jitted solve takes them as arrays),
+    JAX arrays and tracers stay JAX."""
+    if isinstance(x, (jax.Array, jax.core.Tracer)):
+        return jnp.asarray(x, dtype)
+    return np.asarray(x, dtype)
+
+
+def default_tolerances(dtype, rtol=None, atol=None, *, kind: str = "joint"):
+    """`(rtol, atol)` of an adaptive solve in `dtype`.
+
+    - `kind="joint"` (Σ and the cumulative hazard): 1e-7, 1e-10 in float64 (P_hit to ~1e-8 on
+      the paper's examples), 1e-5, 1e-8 in float32 (tighter than float32 resolves only costs
+      steps).
+    - `kind="covariance"` (the batched engine's shared Σ, interpolated at every node):
+      1e-10, 1e-14 in float64, 1e-6, 1e-9 in float32.
+    """
+    single = jnp.finfo(dtype).bits <= 32
+    defaults = {"joint": ((1e-7, 1e-10), (1e-5, 1e-8)),
+                "covariance": ((1e-10, 1e-14), (1e-6, 1e-9))}[kind]
+    default_rtol, default_atol = defaults[1] if single else defaults[0]
+    return (default_rtol if rtol is None else rtol, default_atol if atol is None else atol)
+
+
+class Problem(eqx.Module):
+    """A first-excursion problem that has passed the trace-time checks: the plant, the
+    corridor (or `None` for the batched engine, whose corridors come per candidate), the
+    horizon `[t0, t1]`, the report times and `Σ(t0)`, all in the working dtype."""
+
+    system: LinearSystem
+    corridor: Corridor | None
+    t0: Float[Array, ""]
+    t1: Float[Array, ""]
+    ts: Float[Array, " times"]
+    cov0: Float[Array, "q q"]
+
+    @property
+    def dtype(self):
+        return self.cov0.dtype
+
+
+def check_types(system, corridor=None):
+    if not isinstance(system, LinearSystem):
+        raise TypeError(f"`system` must be a fxjax.LinearSystem, got {type(system).__name__}")
+    if corridor is not None and not isinstance(corridor, Corridor):
+        raise TypeError(f"`corridor` must be a fxjax.Corridor, got {type(corridor).__name__}")
+
+
+def make_problem(system, corridor, t0, t1, ts, cov0) -> Problem:
+    """Trace-time validation and conversion shared by every engine (`corridor=None` for the
+    batched engine, which checks each candidate's corridor with `check_corridor`)."""
+    check_types(system, corridor)
+    dtype = working_dtype(system, cov0)
+    q = system.num_states
+    t0 = _as_array(t0, dtype)
+    t1 = _as_array(t1, dtype)
+    if t0.ndim != 0 or t1.ndim != 0:
+        raise ValueError("`t0` and `t1` must be scalars")
+    if ts is None:
+        raise TypeError("`ts` (the times at which to report P_hit) is required")
+    ts = _as_array(ts, dtype)
+    if ts.ndim == 0:
+        ts = ts[None]
+    if ts.ndim != 1 or ts.shape[0] == 0:
+        raise ValueError(f"`ts` must be a non-empty 1-D array of times, got shape {ts.shape}")
+    if is_concrete(t0, t1, ts):
+        # One host transfer for all the concrete checks.
+        t0_, t1_ = float(np.asarray(t0)), float(np.asarray(t1))
+        ts_np = np.asarray(ts)
+        if not (np.isfinite(t0_) and np.isfinite(t1_)):
+            raise ValueError("`t0` and `t1` must be finite")
+        if t1_ <= t0_:
+            raise ValueError(f"need t1 > t0, got t0 = {t0_}, t1 = {t1_}")
+        if np.any(np.diff(ts_np) < 0):
+            raise ValueError("`ts` must be non-decreasing")
+        if ts_np[0] < t0_ or ts_np[-1] > t1_:
+            raise ValueError(f"`ts` must lie in [t0, t1] = [{t0_}, {t1_}]")
+        if corridor is not None and corridor.t_on is not None and is_concrete(corridor.t_on):
+            t_on = float(np.asarray(corridor.t_on))
+            if not t0_ <= t_on <= t1_:
+                raise ValueError(f"`t_on` = {t_on} must lie in [t0, t1]")
+    if cov0 is None:
+        cov0 = np.zeros((q, q), dtype)
+    else:
+        cov0 = _as_array(cov0, dtype)
+        if cov0.shape != (q, q):
+            raise ValueError(f"`cov0` must have shape ({q}, {q}), got {cov0.shape}")
+        if is_concrete(cov0):
+            c = np.asarray(cov0, dtype=np.float64)
+            if not np.all(np.isfinite(c)):
+                raise ValueError("`cov0` contains NaN or inf")
+            scale = max(np.abs(c).max(), 1e-300)
+            if np.abs(c - c.T).max() > 1e-6 * scale:
+                raise ValueError("`cov0` must be symmetric")
+            if np.linalg.eigvalsh(0.5 * (c + c.T)).min() < -1e-8 * scale:
+                raise ValueError("`cov0` must be positive semi-definite")
+    return Problem(system, corridor, t0, t1, ts, cov0)
+
+
+def check_samples(problem: Problem) -> Float[Array, " samples"]:
+    """The times at which time-varying plants and walls are checked inside jit."""
+    return jnp.concatenate([jnp.linspace(problem.t0, problem.t1, NUM_CHECK_SAMPLES,
+                                         dtype=problem.dtype), problem.ts])
+
+
+def check_corridor(corridor: Corridor, samples, t0, t1, token):
+    """The traced checks of a corridor (`eqx.error_if`), attached to `token`."""
+    walls = jax.vmap(corridor.walls_at)(samples)
+    token = require(token, ~jnp.any(walls.lower >= walls.upper),
+                    "the corridor needs d_L(t) < d_U(t) while it is on; it fails at some "
+                    "sampled time")
+    token = require(token, ~jnp.any(jnp.isnan(walls.lower) | jnp.isnan(walls.upper)),
+                    "a wall is NaN at some sampled time")
+    if corridor.t_on is not None:
+        token = require(token, (corridor.t_on >= t0) & (corridor.t_on <= t1),
+                        "`t_on` must lie in [t0, t1]")
+    return token
+
+
+def check_problem(problem: Problem) -> Problem:
+    """The traced checks (`eqx.error_if`) of a problem, inside jit. Returns the problem with
+    the checks attached to `t1`, `ts` and `cov0`: use the returned one."""
+    t0, t1, ts, cov0 = problem.t0, problem.t1, problem.ts, problem.cov0
+    dtype = problem.dtype
+    t1, ts, cov0 = require((t1, ts, cov0), t1 > t0, "need t1 > t0")
+    t1, ts, cov0 = require((t1, ts, cov0),
+                           ~(jnp.any(jnp.diff(ts) < 0) | (ts[0] < t0) | (ts[-1] > t1)),
+                           "`ts` must be non-decreasing and lie in [t0, t1]")
+    scale = jnp.maximum(jnp.max(jnp.abs(cov0)), jnp.finfo(dtype).tiny)
+    cov0 = require(cov0, jnp.all(jnp.isfinite(cov0)), "`cov0` contains NaN or inf")
+    cov0 = require(cov0, jnp.max(jnp.abs(cov0 - cov0.T)) <= 1e-6 * scale,
+                   "`cov0` must be symmetric")
+    cov0 = require(cov0, is_positive_semidefinite(cov0), "`cov0` must be positive semi-definite")
+    problem = Problem(problem.system, problem.corridor, t0, t1, ts, cov0)
+    samples = check_samples(problem)
+    cov0 = check_system_values(problem.system, samples, cov0)
+    if problem.corridor is not None:
+        cov0 = check_corridor(problem.corridor, samples, t0, t1, cov0)
+    return Problem(problem.system, problem.corridor, t0, t1, ts, cov0)
