@@ -157,8 +157,8 @@ def _check_corridor(corridor: Corridor, samples, t0, t1, token):
     return token
 
 
-def _candidate(p, *, corridor_fn, per_candidate, system, hazard, grid, ts, t0, t1, samples,
-               dtype):
+def _candidate(p, *, corridor_fn, per_candidate, system, hazard, hazard_state, grid, ts,
+               t0, t1, samples, dtype):
     """`log P_a (times,)` for the candidate with parameters `p`."""
     x, w, denom, coef = grid["rule"]
     shared_breaks, shared_cov = grid["breaks"], grid["cov"]
@@ -189,7 +189,8 @@ def _candidate(p, *, corridor_fn, per_candidate, system, hazard, grid, ts, t0, t
 
     # ---- the hazard at every node: the one shared implementation ----
     num_panels = widths.shape[0]
-    rate = jax.vmap(lambda t, S: hazard_rate(hazard, system, corridor, t, S, dtype))(
+    rate = jax.vmap(
+        lambda t, S: hazard_rate(hazard, hazard_state, system, corridor, t, S, dtype))(
         nodes.reshape(-1), cov.reshape((-1,) + cov.shape[-2:]))
     rate = rate.reshape(num_panels, num_nodes).astype(dtype)
 
@@ -365,7 +366,7 @@ def _solve_batch(system, corridor_fn, params, hazard, t0, t1, ts, cov0, num_pane
                  chunk_size, mesh, throw, batch):
     dtype = cov0.dtype
     cov0 = check_values(system, None, t0, t1, ts, cov0)
-    hazard = hazard.prepare(system)
+    hazard_state = hazard.init(system)
     params = jax.tree.map(jnp.asarray, params)
 
     # ---- probe one candidate: its type, and which jump times depend on the parameters ----
@@ -395,7 +396,8 @@ def _solve_batch(system, corridor_fn, params, hazard, t0, t1, ts, cov0, num_pane
                 report_weights=_report_weights(breaks, ts, rule[1], rule[3]))
     samples = jnp.concatenate([jnp.linspace(t0, t1, 17, dtype=dtype), ts])
     one = functools.partial(_candidate, corridor_fn=corridor_fn, per_candidate=per_candidate,
-                            system=system, hazard=hazard, grid=grid, ts=ts, t0=t0, t1=t1,
+                            system=system, hazard=hazard, hazard_state=hazard_state,
+                            grid=grid, ts=ts, t0=t0, t1=t1,
                             samples=samples, dtype=dtype)
 
     # ---- chunks of candidates, each sharded over the devices ----

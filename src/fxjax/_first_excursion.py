@@ -138,12 +138,12 @@ HAZARD_SCALE = 1e-4
 
 
 def _vector_field(t, state, args):
-    system, corridor, hazard = args
+    system, corridor, hazard, hazard_state = args
     cov, _ = state
     A = system.A(t)
     G = system.G(t)
     dcov = covariance_rhs(A, G, cov).astype(cov.dtype)
-    rate = hazard_rate(hazard, system, corridor, t, cov, dtype=cov.dtype)
+    rate = hazard_rate(hazard, hazard_state, system, corridor, t, cov, dtype=cov.dtype)
     return dcov, (rate / HAZARD_SCALE).astype(cov.dtype)
 
 
@@ -226,7 +226,7 @@ def _solve(system, corridor, hazard, t0, t1, ts, cov0, solver, rtol, atol,
            stepsize_controller, adjoint, max_steps, dt0, throw):
     dtype = cov0.dtype
     t1, ts, cov0 = check_values(system, corridor, t0, t1, ts, cov0, return_times=True)
-    hazard = hazard.prepare(system)
+    hazard_state = hazard.init(system)
     jumps = [jnp.clip(jnp.asarray(x, dtype), t0, t1) for x in corridor.jump_times()]
     if stepsize_controller is None:
         controller = default_controller(rtol, atol, jumps)
@@ -246,7 +246,8 @@ def _solve(system, corridor, hazard, t0, t1, ts, cov0, solver, rtol, atol,
     y0 = (cov0, jnp.zeros((), dtype))
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(_vector_field), solver, t0, t1, dt0, y0,
-        args=(system, corridor, hazard), saveat=saveat, stepsize_controller=controller,
+        args=(system, corridor, hazard, hazard_state), saveat=saveat,
+        stepsize_controller=controller,
         adjoint=adjoint, max_steps=max_steps, throw=throw,
     )
     if t_on is None:

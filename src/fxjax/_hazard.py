@@ -67,17 +67,19 @@ class HazardInputs(eqx.Module):
 
 
 class AbstractHazard(eqx.Module):
-    """The hazard `C(t) ≥ 0` of `P_a' = -C P_a`. Subclasses implement `__call__`.
+    """The hazard `C(t) ≥ 0` of `P_a' = -C P_a`. Subclasses implement `init` and `__call__`.
 
-    `prepare(system)` is called once per solve, before integration, and may return a copy
-    holding plant-dependent constants (e.g. a spectral bandwidth for clumping corrections).
+    `state = hazard.init(system)` is called once per solve (inside jit), before integration:
+    plant constants (e.g. a spectral bandwidth for clumping corrections), or None. Every
+    evaluation gets it back: `hazard(inputs, walls, state)`.
     """
 
-    def prepare(self, system: LinearSystem) -> AbstractHazard:
-        return self
+    @abc.abstractmethod
+    def init(self, system: LinearSystem):
+        """Plant constants for `__call__`, computed once per solve; may be None."""
 
     @abc.abstractmethod
-    def __call__(self, inputs: HazardInputs, walls: WallState) -> Float[Array, ""]:
+    def __call__(self, inputs: HazardInputs, walls: WallState, state) -> Float[Array, ""]:
         """The hazard at one time, for walls `walls` (`∓inf` where there is none)."""
 
 
@@ -116,7 +118,7 @@ class AbstractWallFluxHazard(AbstractHazard):
         upper = one_wall(walls.upper, walls.upper_velocity, 1.0)
         return lower, upper
 
-    def __call__(self, inputs, walls):
+    def __call__(self, inputs, walls, state=None):
         lower, upper = self.wall_terms(inputs, walls)
         return lower + upper
 
@@ -125,6 +127,9 @@ class PaperHazard(AbstractWallFluxHazard):
     """Eq. (1) as published: `C = C1 + C2 + C3 + C4`. First order in the wall velocity, so
     for a wall receding faster than the diffusion `C1 + C3` (or `C2 + C4`) can turn
     negative; use `RiceHazard` if that matters."""
+
+    def init(self, system):
+        return None
 
     def flux(self, mu0, w, cov_c):
         # C3/C4: Σ_c N(h : 0, Σ_c) ∓ h E(h : 0, Σ_c) = E[u₀⁺]; C1/C2: ḋ-terms = w P(u₀ > 0).
@@ -135,6 +140,9 @@ class PaperHazard(AbstractWallFluxHazard):
 class RiceHazard(AbstractWallFluxHazard):
     """The exact Rice flux through a moving wall, `E[(u₀ + w)⁺]`: the same truncated-Gaussian
     model as `PaperHazard`, without linearising in the wall velocity. Never negative."""
+
+    def init(self, system):
+        return None
 
     def flux(self, mu0, w, cov_c):
         return expected_positive_part(mu0 + w, cov_c)
@@ -168,8 +176,8 @@ def resolve_hazard(method) -> AbstractHazard:
     raise TypeError(f"`method` must be a name or an AbstractHazard, got {method!r}")
 
 
-def hazard_rate(hazard: AbstractHazard, system: LinearSystem, corridor: Corridor, t, cov,
-                dtype=None):
+def hazard_rate(hazard: AbstractHazard, state, system: LinearSystem, corridor: Corridor, t,
+                cov, dtype=None):
     """`C(t)` for the corridor (0 before `t_on`), given `Σ(t)`. The one place the joint
     and the batched solves evaluate the hazard."""
     A = system.A(t)
@@ -179,7 +187,7 @@ def hazard_rate(hazard: AbstractHazard, system: LinearSystem, corridor: Corridor
     if dtype is not None:
         walls = WallState(*(jnp.asarray(x, dtype) for x in (
             walls.lower, walls.upper, walls.lower_velocity, walls.upper_velocity)))
-    rate = hazard(inputs, walls)
+    rate = hazard(inputs, walls, state)
     if corridor.t_on is not None:
         rate = jnp.where(t >= corridor.t_on, rate, 0.0)
     return rate
