@@ -1,17 +1,23 @@
-"""Accuracy of the clumping-aware hazards at low damping (issue 5), against Monte Carlo.
+"""Accuracy of the clumping-aware hazards at low damping (issues 5, 12), against Monte Carlo.
 
-Cases:
+Two parts, reported separately:
 
-- Au & Beck (2001): `ẍ + 2ζω ẋ + ω² x = W`, `ω = 7.85`, `ζ = 0.02`, `E[W W] = 2πS δ`, `S = 1`
-  (`G = sqrt(2πS)` on the velocity), from rest, `|x| < b`, `b ∈ {1.0, ..., 1.8}`, `T = 30`;
-- the family `ẍ + 2ζ ẋ + x = sqrt(4ζ) ξ` (`σ∞ = 1`) from rest, `|x| < k`, `k ∈ {2.5, 3, 3.5}`,
-  `ζ ∈ {0.02, 0.05, 0.1, 0.2, 0.5}`, `T = 50`.
+- **design** (looked at while designing the hazards): round 1's cases, Au & Beck (2001)
+  `ẍ + 2ζω ẋ + ω² x = W`, `ω = 7.85`, `ζ = 0.02`, `S = 1` from rest, `|x| < b`,
+  `b ∈ {1.0, ..., 1.8}`, `T = 30`, and the unit family `ẍ + 2ζ ẋ + x = sqrt(4ζ) ξ` from rest,
+  `|x| < k`, `k ∈ {2.5, 3, 3.5}`, `ζ ∈ {0.02, ..., 0.5}`, `T = 50`; plus a two-mode plant
+  (far modes), asymmetric walls, a stationary start and a lightly damped mass-varying plant.
+- **held aside** (set up before, run once after the design was frozen): SDOF at other `ω`
+  and `ζ ∈ [0.01, 0.15]`, close and dominated two-mode plants, a one-sided wall, asymmetric
+  walls from stationarity, a second mass-varying plant.
 
-Monte Carlo: `fxjax.monte_carlo` (exact discretisation, Hermite crossing test) with enough
-paths for a relative standard error of at most `--target-se` (3 %) from a pilot estimate;
-results are cached in `benchmarks/results/low_damping_mc.json` and re-used. The grid bias is
-checked on two cases: the same paths monitored only at grid points (`crossing="grid"`, an upper
-bound on the Hermite test's bias) and an independent run at half the step.
+Levels are in units of the stationary (or, for the mass-varying plants, initial frozen)
+standard deviation of `y`. Monte Carlo: `fxjax.monte_carlo` (exact discretisation, Hermite
+crossing test) with enough paths for a relative standard error of at most `--target-se`
+(3 %) from a pilot estimate; results are cached in `benchmarks/results/low_damping_mc.json`
+and re-used. The grid bias is checked on two cases: the same paths monitored only at grid
+points (`crossing="grid"`, an upper bound on the Hermite test's bias) and an independent run
+at half the step.
 
 Writes `benchmarks/results/low_damping.{md,json}` and `low_damping.png`.
 
@@ -37,6 +43,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import fxjax  # noqa: E402
+import fxjax._spectral  # noqa: E402
+import fxjax.examples  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 MC_CACHE = RESULTS / "low_damping_mc.json"
@@ -53,25 +61,106 @@ def sdof(omega, zeta, g):
     return fxjax.LinearSystem(A, jnp.array([[0.0], [g]]), jnp.array([1.0, 0.0]))
 
 
+def modes(*specs):
+    """`y = Σ_k x_k`, `ẍ_k + 2ζ_k ω_k ẋ_k + ω_k² x_k = g_k ξ_k` (independent white noises),
+    `g_k` such that mode `k` has stationary variance `share_k`; `specs` = (ω, ζ, share)."""
+    n = len(specs)
+    A = np.zeros((2 * n, 2 * n))
+    G = np.zeros((2 * n, n))
+    C = np.zeros(2 * n)
+    for k, (w, z, share) in enumerate(specs):
+        A[2 * k, 2 * k + 1] = 1.0
+        A[2 * k + 1, 2 * k] = -w * w
+        A[2 * k + 1, 2 * k + 1] = -2.0 * z * w
+        G[2 * k + 1, k] = math.sqrt(share * 4.0 * z * w**3)
+        C[2 * k] = 1.0
+    return fxjax.LinearSystem(jnp.asarray(A), jnp.asarray(G), jnp.asarray(C))
+
+
+def mass_varying(m0, m_rate, b, k=1.0):
+    """`m(t) ÿ + b ẏ + k y = f w`, `m(t) = m0 - m_rate t` (Example 2's form, lightly damped),
+    `f` such that the frozen stationary variance at `t = 0`, `f² m0² / (2 b k)`, is 1."""
+    f = math.sqrt(2.0 * b * k) / m0
+    A = fxjax.examples.MassVaryingOscillator(*(jnp.asarray(float(x)) for x in (m0, m_rate, b, k)))
+    return fxjax.LinearSystem(A, jnp.array([[0.0], [f]]), jnp.array([1.0, 0.0]))
+
+
+def build(case):
+    """`(system, corridor, cov0)` of a case (`cov0` None: from rest)."""
+    kind = case["plant"]
+    if kind == "sdof":
+        system = sdof(case["omega"], case["zeta"], case["g"])
+    elif kind == "modes":
+        system = modes(*case["modes"])
+    else:
+        system = mass_varying(*case["mass"])
+    corridor = fxjax.Corridor(case["lower"], case["upper"])
+    cov0 = None
+    if case.get("start") == "stationary":
+        cov0 = fxjax._spectral.stationary_covariance(system.A.value, system.G.value)
+    return system, corridor, cov0
+
+
+def _sdof_case(name, family, omega, zeta, lower, upper, T, part, g=None, **kw):
+    g = math.sqrt(4 * zeta * omega**3) if g is None else g
+    return dict(name=name, family=family, part=part, plant="sdof", omega=omega, zeta=zeta,
+                g=g, lower=lower, upper=upper, T=T, **kw)
+
+
 def cases():
     out = []
     for b in (1.0, 1.2, 1.4, 1.6, 1.8):
-        out.append(dict(name=f"aubeck_b{b}", family="Au & Beck", omega=7.85, zeta=0.02,
-                        g=math.sqrt(2 * math.pi), level=b, T=30.0))
+        out.append(_sdof_case(f"aubeck_b{b}", "Au & Beck", 7.85, 0.02, -b, b, 30.0, "design",
+                              g=math.sqrt(2 * math.pi)))
     for zeta in (0.02, 0.05, 0.1, 0.2, 0.5):
         for k in (2.5, 3.0, 3.5):
-            out.append(dict(name=f"family_z{zeta}_k{k}", family="unit oscillator", omega=1.0,
-                            zeta=zeta, g=math.sqrt(4 * zeta), level=k, T=50.0))
+            out.append(_sdof_case(f"family_z{zeta}_k{k}", "unit oscillator", 1.0, zeta, -k, k,
+                                  50.0, "design"))
+    # ---- design additions (issue 12) ----
+    out += [
+        dict(name="modes_far_k3", family="two modes, far (1, 3)", part="design",
+             plant="modes", modes=((1.0, 0.02, 0.5), (3.0, 0.02, 0.5)), zeta=0.02,
+             lower=-3.0, upper=3.0, T=50.0),
+        _sdof_case("asym_z0.05", "unit osc., walls -2.5/+3.5", 1.0, 0.05, -2.5, 3.5, 50.0,
+                   "design"),
+        _sdof_case("stat_z0.02_k3.5", "unit osc., stationary start", 1.0, 0.02, -3.5, 3.5,
+                   50.0, "design", start="stationary"),
+        dict(name="massvar_a", family="mass-varying, ζ 0.02-0.03", part="design",
+             plant="mass", mass=(1.0, 0.006, 0.04), zeta=0.02, lower=-2.5, upper=2.5, T=100.0),
+    ]
+    # ---- held aside (issue 12): run once, after the design was fixed ----
+    out += [
+        _sdof_case("ho_w3_z0.01_k3", "SDOF ω=3", 3.0, 0.01, -3.0, 3.0, 30.0, "held-aside"),
+        _sdof_case("ho_w2_z0.15_k3", "SDOF ω=2", 2.0, 0.15, -3.0, 3.0, 40.0, "held-aside"),
+        _sdof_case("ho_w0.5_z0.03_k3", "SDOF ω=0.5", 0.5, 0.03, -3.0, 3.0, 150.0,
+                   "held-aside"),
+        _sdof_case("ho_w5_z0.07_k3.2", "SDOF ω=5", 5.0, 0.07, -3.2, 3.2, 20.0, "held-aside"),
+        dict(name="ho_modes_close", family="two modes, close (1, 1.15)", part="held-aside",
+             plant="modes", modes=((1.0, 0.02, 0.5), (1.15, 0.02, 0.5)), zeta=0.02,
+             lower=-3.2, upper=3.2, T=60.0),
+        dict(name="ho_modes_dominant", family="two modes, one dominant (1, 4)",
+             part="held-aside", plant="modes", modes=((1.0, 0.01, 0.8), (4.0, 0.05, 0.2)),
+             zeta=0.01, lower=-3.0, upper=3.0, T=60.0),
+        dict(name="ho_modes_far_stat", family="two modes, far, stationary start",
+             part="held-aside", plant="modes", modes=((1.0, 0.03, 0.6), (2.5, 0.02, 0.4)),
+             zeta=0.02, lower=-3.5, upper=3.5, T=40.0, start="stationary"),
+        _sdof_case("ho_onesided_z0.02", "unit osc., one-sided y < 3", 1.0, 0.02,
+                   -math.inf, 3.0, 50.0, "held-aside"),
+        _sdof_case("ho_asym_stat_w2_z0.01", "SDOF ω=2, walls -3.5/+2.8, stationary", 2.0,
+                   0.01, -3.5, 2.8, 30.0, "held-aside", start="stationary"),
+        dict(name="ho_massvar_b", family="mass-varying, growing mass", part="held-aside",
+             plant="mass", mass=(0.6, -0.008, 0.03), zeta=0.02, lower=-5.0, upper=5.0,
+             T=80.0),
+    ]
     return out
 
 
 def run_mc(case, num_paths, seed, dt=None, crossing="hermite"):
-    system = sdof(case["omega"], case["zeta"], case["g"])
-    corridor = fxjax.Corridor(-case["level"], case["level"])
+    system, corridor, cov0 = build(case)
     start = time.perf_counter()
     mc = fxjax.monte_carlo(system, corridor, 0.0, case["T"], ts=jnp.array([case["T"]]),
                            num_paths=num_paths, key=jax.random.key(seed), dt=dt,
-                           crossing=crossing, chunk_size=16384)
+                           crossing=crossing, chunk_size=16384, cov0=cov0)
     p = float(mc.p_hit[-1])
     return dict(p=p, se=float(mc.stderr[-1]), num_paths=int(num_paths), dt=float(mc.dt),
                 num_steps=int(mc.num_steps), crossing=crossing, seed=seed,
@@ -87,10 +176,10 @@ def save_cache(cache):
     MC_CACHE.write_text(json.dumps(cache, indent=1, sort_keys=True))
 
 
-def fill_mc(target_se, max_paths):
+def fill_mc(target_se, max_paths, part=None):
     cache = load_cache()
     for i, case in enumerate(cases()):
-        if case["name"] in cache:
+        if case["name"] in cache or (part is not None and case["part"] != part):
             continue
         pilot = run_mc(case, PILOT_PATHS, seed=1000 + i)
         p = max(pilot["p"], 1.0 / PILOT_PATHS)
@@ -119,14 +208,13 @@ def fill_mc(target_se, max_paths):
     return cache
 
 
-def run_methods(case):
-    system = sdof(case["omega"], case["zeta"], case["g"])
-    corridor = fxjax.Corridor(-case["level"], case["level"])
+def run_methods(case, columns=None):
+    system, corridor, cov0 = build(case)
     out = {}
-    for name in COLUMNS:
+    for name in columns or COLUMNS:
         sol = fxjax.first_excursion(system, corridor, 0.0, case["T"],
                                     ts=jnp.array([case["T"]]), method=METHOD_ARG[name],
-                                    rtol=1e-8, atol=1e-12, max_steps=100_000)
+                                    cov0=cov0, rtol=1e-8, atol=1e-12, max_steps=100_000)
         out[name] = float(sol.p_hit[-1])
     return out
 
@@ -135,8 +223,7 @@ def time_methods(case, repeats=3):
     """Seconds per solve (compiled; min over repeats) and solver steps, per method."""
     import timeit
 
-    system = sdof(case["omega"], case["zeta"], case["g"])
-    corridor = fxjax.Corridor(-case["level"], case["level"])
+    system, corridor, _ = build(case)
     ts = jnp.array([case["T"]])
     out = {}
     for name in COLUMNS:
@@ -239,8 +326,10 @@ def main():
     parser.add_argument("--mc-only", action="store_true")
     parser.add_argument("--target-se", type=float, default=0.03)
     parser.add_argument("--max-paths", type=int, default=1_500_000)
+    parser.add_argument("--part", choices=("design", "held-aside"), default=None,
+                        help="only fill the MC cache of this part")
     args = parser.parse_args()
-    cache = fill_mc(args.target_se, args.max_paths)
+    cache = fill_mc(args.target_se, args.max_paths, args.part)
     if args.mc_only:
         return
     rows = []

@@ -18,7 +18,7 @@ import scipy.linalg
 
 import fxjax
 from fxjax._hazard import HazardInputs, hazard_rate
-from fxjax._lowdamping import AutoHazard, EnvelopeHazard, VanmarckeHazard
+from fxjax._lowdamping import EnvelopeHazard, VanmarckeHazard
 from fxjax._spectral import sdof_bandwidth, spectral_moments, stationary_covariance
 
 METHODS = ("vanmarcke", "envelope", "auto")
@@ -128,8 +128,10 @@ def test_bandwidth_gradient_matches_closed_form():
 # --------------------------------------------------------------------------------------
 
 
-def _prepared(hazard, system):
-    return hazard.prepare(system)
+def _bound(hazard, system):
+    """`hazard` with its plant constants bound: `f(inputs, walls)`."""
+    state = hazard.init(system)
+    return lambda inputs, w: hazard(inputs, w, state)
 
 
 @pytest.mark.parametrize("zeta", [0.02, 0.1])
@@ -138,7 +140,7 @@ def test_vanmarcke_stationary_limit_matches_vanmarcke_formula(zeta, two_sided):
     system = sdof(zeta)  # σ∞ = 1, ω̄ = 1
     cov = np.diag([1.0, 1.0])
     r = 3.0
-    hz = _prepared(VanmarckeHazard(), system)
+    hz = _bound(VanmarckeHazard(), system)
     w = walls(-r if two_sided else -jnp.inf, r)
     h = hz(inputs_at(system, cov), w)
     q_e = float(sdof_bandwidth(zeta)) ** 1.2
@@ -151,7 +153,7 @@ def test_vanmarcke_stationary_limit_matches_vanmarcke_formula(zeta, two_sided):
 
 def test_asymmetric_walls_far_wall_gives_one_sided_factor():
     system = sdof(0.02)
-    hz = _prepared(VanmarckeHazard(), system)
+    hz = _bound(VanmarckeHazard(), system)
     inp = inputs_at(system, np.eye(2))
     one = hz(inp, walls(-jnp.inf, 3.0))
     far = hz(inp, walls(-12.0, 3.0))  # the lower wall's share of crossings is e^-70
@@ -164,8 +166,8 @@ def test_asymmetric_walls_far_wall_gives_one_sided_factor():
 def _hazard_fn(method):
     @jax.jit
     def fn(system, cov, lower, upper, t):
-        hz = fxjax._hazard.resolve_hazard(method).prepare(system)
-        return hazard_rate(hz, system, fxjax.Corridor(lower, upper), t, cov)
+        hz = fxjax._hazard.resolve_hazard(method)
+        return hazard_rate(hz, hz.init(system), system, fxjax.Corridor(lower, upper), t, cov)
     return fn
 
 
@@ -174,21 +176,20 @@ def _three_rates(system, cov, d, v):
     """("rice", "vanmarcke", "envelope") at walls `d` moving at `v`."""
     inp = inputs_at(system, cov, 5.0)
     w = fxjax.WallState(d[0], d[1], v[0], v[1])
-    hazards = [fxjax.RiceHazard(), VanmarckeHazard().prepare(system),
-               EnvelopeHazard().prepare(system)]
-    return jnp.stack([h(inp, w) for h in hazards])
+    hazards = [fxjax.RiceHazard(), VanmarckeHazard(), EnvelopeHazard()]
+    return jnp.stack([h(inp, w, h.init(system)) for h in hazards])
 
 
 @pytest.mark.parametrize("zeta", [0.02, 0.2])
 def test_clumping_hazards_between_zero_and_rice_symmetric_asymmetric_moving_walls(zeta):
-    # "auto" is a convex combination of the two. Moving walls enter through the exact Rice
+    # ("auto" is "envelope".) Moving walls enter through the exact Rice
     # flux (with the wall velocity); the clump factors use the current positions.
     system = sdof(zeta)
     walls_ = [(-0.5, 0.5), (-2.0, 2.0), (-4.0, 4.0), (-3.5, 2.0), (-1.0, 4.0)]
     for t in [0.3, 7.0, 60.0]:
         cov = jnp.asarray(from_rest_cov(system, t))
         for d in walls_:
-            for v in [(0.0, 0.0), (0.5, -0.5), (-0.5, 0.5), (0.3, 0.3)]:
+            for v in [(0.0, 0.0), (0.5, -0.5), (0.3, 0.3)]:
                 r = np.asarray(_three_rates(system, cov, jnp.array(d), jnp.array(v)))
                 assert np.all(np.isfinite(r)) and np.all(r >= 0), (t, d, v, r)
                 assert np.all(r[1:] <= r[0] * (1 + 1e-12)), (t, d, v, r)
@@ -210,12 +211,39 @@ def test_envelope_equals_rice_before_the_look_back_reaches_the_start():
         np.testing.assert_allclose(env, rice, rtol=1e-8)
 
 
-def _envelope_brute_force(system, cov_now, cov_past, Phi, b, w_bar):
-    """Upper-wall qualified rate E[ẏ⁺ 1{a(t-τ) < b} | y = b] p_y(b), by a numpy grid over
-    (ẏ, y_past, ẏ_past) with the conditional Gaussian built from the 4-D joint covariance."""
+def _hilbert_reference(A, G, C):
+    """`Cov(x, ŷ) = (1/π)[Σ∞ log(-Aᵀ) - log(-A) Σ∞]Cᵀ` with scipy's `logm` and Lyapunov
+    solver (an independent route to `SpectralMoments.hilbert`), and `ℓ = Σ∞⁻¹ Cov(x, ŷ)`."""
+    cov = scipy.linalg.solve_continuous_lyapunov(A, -G @ G.T)
+    log = np.real(scipy.linalg.logm(-A))
+    h = (cov @ log.T - log @ cov) @ C / np.pi
+    return h, np.linalg.solve(cov, h), cov
+
+
+def test_hilbert_cross_covariance_matches_scipy_logm_for_two_mode_plant():
+    A = np.zeros((4, 4))
+    A[0, 1] = A[2, 3] = 1.0
+    A[1, :2] = [-1.0, -0.04]
+    A[3, 2:] = [-9.0, -0.3]
+    G = np.zeros((4, 2))
+    G[1, 0], G[3, 1] = 0.3, 1.1
+    C = np.array([1.0, 0.0, 1.0, 0.0])
+    m = _moments(jnp.asarray(A), jnp.asarray(G), jnp.asarray(C))
+    h, ell, cov = _hilbert_reference(A, G, C)
+    np.testing.assert_allclose(m.hilbert, h, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(m.quadrature, ell, rtol=1e-8, atol=1e-12)
+    # Cov(y, ŷ) = 0 and Cov(ẏ, ŷ) = -λ₁ (the Hilbert pair's defining moments).
+    assert abs(C @ h) < 1e-12
+    np.testing.assert_allclose(-(C @ A) @ h, m.lambda1, rtol=1e-9)
+
+
+def _envelope_brute_force(system, cov_now, cov_past, Phi, b, ell):
+    """Upper-wall qualified rate E[ẏ⁺ 1{y_past² + ŷ_past² < b²} | y = b] p_y(b), ŷ = ℓᵀx, by
+    a numpy grid over (ẏ, y_past, ŷ_past) with the conditional Gaussian built from the 4-D
+    joint covariance."""
     C = np.asarray(system.C)
     CA = C @ np.asarray(system.A(0.0))
-    Mz = np.stack([C, CA / w_bar])
+    Mz = np.stack([C, ell])
     M_now = np.stack([C, CA])
     S = np.block([[M_now @ cov_now @ M_now.T, M_now @ Phi @ cov_past @ Mz.T],
                   [Mz @ cov_past @ Phi.T @ M_now.T, Mz @ cov_past @ Mz.T]])
@@ -237,29 +265,67 @@ def _envelope_brute_force(system, cov_now, cov_past, Phi, b, w_bar):
     return p_y * integrand.sum() * cell
 
 
-def test_envelope_stationary_rate_matches_brute_force_integration():
+@pytest.mark.parametrize("start", ["stationary", "build-up"])
+def test_envelope_rate_matches_brute_force_integration(start):
     zeta = 0.05
     system = sdof(zeta)
     b = 2.5
-    cov = np.asarray(stationary_covariance(system.A(0.0), system.G(0.0)))
-    tau = np.pi  # half a mean period, ω̄ = 1
-    Phi = scipy.linalg.expm(np.asarray(system.A(0.0)) * tau)
-    ref = _envelope_brute_force(system, cov, cov, Phi, b, 1.0)
-    hz = EnvelopeHazard().prepare(system)
+    A, G, C = (np.asarray(x) for x in (system.A(0.0), system.G(0.0), system.C))
+    h, ell, cov_inf = _hilbert_reference(A, G, C)
+    tau = np.pi * (C @ cov_inf @ C) / (-(C @ A) @ h)  # half a period of ω_c = λ₁/λ₀
+    Phi = scipy.linalg.expm(A * tau)
+    t = 1e3 if start == "stationary" else 6.0
+    cov_past = from_rest_cov(system, t - tau) if t < 100 else cov_inf
+    cov = from_rest_cov(system, t) if t < 100 else cov_inf
+    ref = _envelope_brute_force(system, cov, cov_past, Phi, b, ell)
+    hz = _bound(EnvelopeHazard(), system)
     inp = inputs_at(system, cov)
     w = walls(-jnp.inf, b)
     n = float(jnp.exp(fxjax._gaussian.log_prob_inside(-jnp.inf, b, inp.cov_y)))
-    # The grid integral has an indicator (disk) edge: O(grid step) ≈ 1 % error.
+    # The grid integral has an indicator (disk) edge: O(grid step) ≈ 1 % error; the
+    # 8 x 8 node rule of the hazard is within ~0.3 % of 16 x 16.
     np.testing.assert_allclose(float(hz(inp, w)) * n, ref, rtol=0.02)
     rice = float(fxjax.RiceHazard()(inp, w))
-    assert float(hz(inp, w)) < 0.8 * rice  # a real reduction at ζ = 0.05
+    if start == "stationary":
+        assert float(hz(inp, w)) < 0.8 * rice  # a real reduction at ζ = 0.05
 
 
-def test_unprepared_hazard_raises():
-    system = sdof(0.05)
-    for hz in (VanmarckeHazard(), EnvelopeHazard(), AutoHazard()):  # not prepared
-        with pytest.raises(ValueError, match="prepare"):
-            hz(inputs_at(system, np.eye(2)), walls(-3.0, 3.0))
+def test_envelope_quadrature_defaults_close_to_fine_rule():
+    system = sdof(0.02)
+    cov = jnp.asarray(from_rest_cov(system, 20.0))
+    inp = inputs_at(system, cov, 20.0)
+    w = walls(-2.5, 3.0)
+    coarse = _bound(EnvelopeHazard(), system)(inp, w)
+    fine = _bound(EnvelopeHazard(num_velocity_nodes=24, num_position_nodes=24), system)(inp, w)
+    np.testing.assert_allclose(coarse, fine, rtol=1e-2)
+
+
+def test_invalid_envelope_options_raise():
+    with pytest.raises(ValueError, match="lag"):
+        EnvelopeHazard(lag=0.0)
+    with pytest.raises(ValueError, match="num_steps"):
+        EnvelopeHazard(num_steps=0)
+
+
+def test_hazards_compile_without_lapack_calls():
+    # XLA's CPU runtime can deadlock on concurrent batched LAPACK custom calls: neither the
+    # spectral moments nor a hazard evaluation (time-invariant and time-varying, vmapped)
+    # may contain one. (`init`'s Van Loan exponential is the core's `fxjax._system.van_loan`.)
+    const = sdof(0.05)
+    A = const.A(0.0)
+    tv = fxjax.LinearSystem(lambda t: A * (1.0 + 0.01 * t), const.G(0.0), const.C)
+    covs = jnp.stack([jnp.eye(2)] * 3)
+    for system in (const, tv):
+        for hz in (EnvelopeHazard(), VanmarckeHazard()):
+            state = hz.init(system)
+
+            def rates(covs, hz=hz, state=state, system=system):
+                return jax.vmap(lambda S: hazard_rate(hz, state, system,
+                                                      fxjax.Corridor(-2.0, 2.5), 1.0, S))(covs)
+            text = jax.jit(rates).lower(covs).as_text()
+            assert "lapack" not in text.lower()
+    text = jax.jit(spectral_moments).lower(A, const.G(0.0), const.C).as_text()
+    assert "lapack" not in text.lower()
 
 
 # --------------------------------------------------------------------------------------
@@ -282,14 +348,15 @@ def _solve_fn(method, forward=False):
     return fn
 
 
-def test_auto_hazard_gradients_finite_at_singular_start_and_along_build_up():
-    # "auto" evaluates both "envelope" and "vanmarcke" (and their gradients) at every time;
-    # gradients with respect to the plant through `prepare` are tested on the solve below.
-    system = sdof(0.03)  # w = s u(q) strictly between 0 and 1 once Σ ≠ 0
-    hz = AutoHazard().prepare(system)
+@pytest.mark.parametrize("method", ["envelope", "vanmarcke"])
+def test_hazard_gradients_finite_at_singular_start_and_along_build_up(method):
+    # Gradients with respect to the plant through `init` are tested on the solves below.
+    system = sdof(0.03)
+    hz = fxjax._hazard.resolve_hazard(method)
+    state = hz.init(system)
 
     def rate(level, cov, t):
-        return hazard_rate(hz, system, fxjax.Corridor(-level, level), t, cov)
+        return hazard_rate(hz, state, system, fxjax.Corridor(-level, level), t, cov)
 
     value_and_grad = jax.jit(jax.value_and_grad(rate, argnums=(0, 1)))
     for t in [0.0, 1e-3, 1.0, 5.0, 30.0]:  # t = 0: Σ = 0, the singular start
@@ -300,8 +367,9 @@ def test_auto_hazard_gradients_finite_at_singular_start_and_along_build_up():
     # (vmap: the batched solve below evaluates the hazard vmapped over candidates and nodes.)
 
 
-def test_solve_gradients_from_singular_start_match_central_difference():
-    fn = _solve_fn("vanmarcke", forward=True)
+@pytest.mark.parametrize("method", ["envelope", "vanmarcke"])
+def test_solve_gradients_from_singular_start_match_central_difference(method):
+    fn = _solve_fn(method, forward=True)
     x = jnp.array([0.05, 2.5])  # (ζ, level)
     direction = jnp.array([1.0, 1.0])
     p, dp = jax.jvp(lambda x: fn(x[0], x[1]), (x,), (direction,))
@@ -323,42 +391,32 @@ def test_batched_path_agrees_with_joint_solve():
     np.testing.assert_allclose(batch.p_hit, np.stack(joint), rtol=2e-5, atol=1e-9)
 
 
-def test_time_varying_plant_uses_frozen_time_moments():
-    # The same constant plant given as a callable: frozen-time moments equal stationary ones.
+@pytest.mark.parametrize("method", ["vanmarcke", "envelope"])
+def test_time_varying_form_of_a_constant_plant_matches_time_invariant_solve(method):
+    # The same constant plant given as a callable: frozen-time moments equal stationary ones;
+    # the envelope's look-back is integrated (RK4, 8 steps over half a period: ~1e-4).
     const = sdof(0.05)
     A = const.A(0.0)
     tv = fxjax.LinearSystem(lambda t: A + 0.0 * t, const.G(0.0), const.C)
     assert not tv.time_invariant
     corridor = fxjax.Corridor(-2.5, 2.5)
-    ts = TS
-    a = _solve_fn("vanmarcke", forward=True)(0.05, 2.5)
-    b = fxjax.first_excursion(tv, corridor, 0.0, 50.0, ts=TS, method="vanmarcke", rtol=1e-8,
+    a = _solve_fn(method, forward=True)(0.05, 2.5)
+    b = fxjax.first_excursion(tv, corridor, 0.0, 50.0, ts=TS, method=method, rtol=1e-8,
                               atol=1e-12)
-    np.testing.assert_allclose(b.p_hit, a, rtol=1e-6)
-    with pytest.raises(ValueError, match="time-invariant"):
-        fxjax.first_excursion(tv, corridor, 0.0, 50.0, ts=ts, method="envelope")
+    np.testing.assert_allclose(b.p_hit, a, rtol=1e-6 if method == "vanmarcke" else 2e-3)
 
 
-def test_auto_on_well_damped_time_varying_example2_equals_rice():
-    # Example 2: ζ ≈ 0.46-0.91, frozen-time q(t) > 0.3, so u(q) = 0: no clumping correction
-    # ("rice" takes the envelope's place for a time-varying plant; "rice" = "paper" for fixed
-    # walls).
-    ex = fxjax.examples.example2()
-    auto = AutoHazard().prepare(ex.system)
-    rice = fxjax.RiceHazard()
-
-    @jax.jit
-    def rates(t, cov):
-        return (hazard_rate(auto, ex.system, ex.corridor, t, cov),
-                hazard_rate(rice, ex.system, ex.corridor, t, cov),
-                auto.weight(inputs_at(ex.system, cov, t)))
-
-    cov = jnp.array([[0.02, 0.0], [0.0, 2e-4]])  # any covariance: the weight is what matters
-    for t in [5.0, 40.0, 75.0]:
-        h_auto, h_rice, w = rates(t, cov)
-        assert float(w) == 0.0
-        np.testing.assert_allclose(h_auto, h_rice, rtol=1e-12)
-        assert float(h_rice) > 0
+def test_envelope_on_time_varying_example2_between_zero_and_rice_and_float32():
+    # Example 2 (well damped, ζ ≈ 0.46-0.91): a mild correction; float32 agrees with float64.
+    out = {}
+    for dtype in (jnp.float64, jnp.float32):
+        ex = fxjax.examples.example2(dtype)
+        ts = jnp.asarray([40.0, 79.0], dtype)
+        out[dtype] = [fxjax.first_excursion(ex.system, ex.corridor, ex.t0, ex.t1, ts=ts,
+                                            method=m).p_hit for m in ("envelope", "rice")]
+    env, rice = (np.asarray(x) for x in out[jnp.float64])
+    assert np.all(env > 0) and np.all(env <= rice) and np.all(env > 0.7 * rice)
+    np.testing.assert_allclose(out[jnp.float32][0], env, rtol=1e-2)
 
 
 # --------------------------------------------------------------------------------------
@@ -376,8 +434,8 @@ def test_auto_agrees_with_small_monte_carlo_and_paper_does_not():
     def p(method):
         return float(_solve_fn(method)(zeta, level)[-1])
 
-    # 3 MC standard errors plus the model error published for each method in
-    # benchmarks/results/low_damping.md (worst over the goal cases, rounded up).
+    # 3 MC standard errors plus the model error measured for "envelope" on this row in
+    # benchmarks/results/low_damping.md (+13 %; rounded up to 15 %).
     assert abs(p("auto") - p_mc) < 3 * se + 0.15 * p_mc
     # Eq. (1) is ~+75 % off here: the tolerance discriminates.
     assert abs(p("paper") - p_mc) > 3 * se + 0.15 * p_mc

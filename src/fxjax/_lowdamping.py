@@ -3,13 +3,15 @@ crossing of a clump as a new excursion (paper, Remark 2). See `docs/low_damping.
 
 - `"vanmarcke"` (`VanmarckeHazard`): Vanmarcke's (1975) correction of the Rice rate by the
   fraction of crossings that start a new clump, made nonstationary.
-- `"envelope"` (`EnvelopeHazard`): count a crossing only if the energy envelope half a mean
-  period earlier was inside the barrier, from the exact joint Gaussian of the state now and
-  then; no empirical constant.
-- `"auto"`: documented choice between them (see `AutoHazard`).
+- `"envelope"` (`EnvelopeHazard`): count a crossing only if the analytic-signal envelope
+  `|y + iŷ|` a look-back `τ` earlier was inside the wall's level, from the exact joint
+  Gaussian of the state now and then (`ŷ`: the Hilbert partner of `y`, a linear functional of
+  the state); no empirical constant; time-invariant and time-varying plants.
+- `"auto"`: the recommended method, `"envelope"` (see `AutoHazard`).
 
-All are pure functions of `(HazardInputs, WallState)` plus plant constants computed once in
-`prepare`, so the joint and the batched solves use them unchanged.
+All are pure functions of `(HazardInputs, WallState)` and the plant constants returned by
+`init(system)` (computed once per solve), so the joint and the batched solves use them
+unchanged. No LAPACK custom call is compiled (see `fxjax._spectral.solve_small`).
 """
 
 from __future__ import annotations
@@ -37,11 +39,11 @@ def _safe_div(a, b, floor):
 
 
 class _PlantConstants(eqx.Module):
-    """What a clumping hazard needs from the plant: the stationary spectral moments (frozen at
-    `t` for a time-varying plant) and `G(t)`."""
+    """What Vanmarcke's hazard needs from the plant: the stationary spectral moments (None for
+    a time-varying plant: frozen at `t`) and `G(t)`."""
 
     moments: SpectralMoments | None
-    G: Callable | None
+    G: Callable
 
     def at(self, inputs: HazardInputs, C) -> tuple[SpectralMoments, Array]:
         G = self.G(inputs.t)
@@ -90,22 +92,19 @@ class VanmarckeHazard(AbstractHazard):
     The cap `1/n` keeps `h` at or below `"rice"` (it binds only for `r ≲ 2.5 q_e`).
 
     `q` and `ω̄ = sqrt(λ₂/λ₀)` are the stationary ones of a time-invariant plant (computed once
-    in `prepare`), frozen-time ones of a time-varying plant; where the (frozen) plant has no
+    in `init`), frozen-time ones of a time-varying plant; where the (frozen) plant has no
     stationary covariance (unstable), `q = 1` is used: the correction is then mild.
     """
 
     exponent: float = eqx.field(static=True, default=1.2)
     growth: bool = eqx.field(static=True, default=True)
-    plant: _PlantConstants | None = None
 
-    def prepare(self, system: LinearSystem) -> VanmarckeHazard:
-        return eqx.tree_at(lambda h: h.plant, self, _plant_constants(system),
-                           is_leaf=lambda x: x is None)
+    def init(self, system: LinearSystem) -> _PlantConstants:
+        return _plant_constants(system)
 
-    def __call__(self, inputs: HazardInputs, walls: WallState) -> Float[Array, ""]:
-        if self.plant is None:
-            raise ValueError("call `hazard.prepare(system)` first (first_excursion does)")
-        moments, G = self.plant.at(inputs, inputs.C)
+    def __call__(self, inputs: HazardInputs, walls: WallState,
+                 state: _PlantConstants) -> Float[Array, ""]:
+        moments, G = state.at(inputs, inputs.C)
         dtype = inputs.cov_y.dtype
         floor = variance_floor(dtype)
         rice_l, rice_u = RiceHazard().wall_terms(inputs, walls)  # ν_w / n
@@ -156,20 +155,54 @@ def _gauss_legendre(num: int):
 
 
 class _LookBack(eqx.Module):
-    """Constants of the look-back `τ` for a time-invariant plant: `Φ(τ)⁻¹`, `Q(τ)`, `Φ(τ)`."""
+    """Plant constants of the look-back for a time-invariant plant: the stationary moments
+    (with the Hilbert projection), `τ`, `Φ(τ) = e^{Aτ}`, `Ψ = e^{-Aτ}` and `Q(τ)`."""
 
     moments: SpectralMoments
     tau: Float[Array, ""]
     Phi: Float[Array, "q q"]
-    Phi_inv: Float[Array, "q q"]
+    Psi: Float[Array, "q q"]
     Q: Float[Array, "q q"]
 
 
-def _look_back(A, G, C, lag) -> _LookBack:
-    moments = spectral_moments(A, G, C)
-    tau = 2.0 * jnp.pi * lag / moments.mean_frequency
-    Phi, Q = van_loan(A, G, tau)
-    return _LookBack(moments, tau, Phi, jnp.linalg.inv(Phi), Q)
+class _TimeVaryingPlant(eqx.Module):
+    """A time-varying plant's `A(t)`, `G(t)`: the look-back is integrated at each `t`."""
+
+    A: Callable
+    G: Callable
+
+
+def _look_back_time(moments: SpectralMoments, lag: float):
+    """`τ = 2π lag / ω_c`, `ω_c = λ₁/λ₀` the mean instantaneous frequency (a clump's crossings
+    of one wall are one period apart)."""
+    return 2.0 * jnp.pi * lag / moments.centroid_frequency
+
+
+def _backward_transition(A_fn, G_fn, t, tau, cov, num_steps):
+    """`Σ(t - τ)` and `Φ(t, t - τ)` of a time-varying plant from `Σ(t)`: classical RK4 in
+    `s` from `t` down to `t - τ` on `dΣ/ds = AΣ + ΣAᵀ + GGᵀ` and `∂Φ(t, s)/∂s = -Φ(t, s) A(s)`
+    (the exact inverse of the forward propagation, so exact up to the RK4 error
+    `O((ω h)⁴)`, `h = τ/num_steps`). Matmul only."""
+    q = cov.shape[0]
+    h = -tau / num_steps
+
+    def f(s, S, P):
+        A = A_fn(s)
+        G = G_fn(s)
+        return covariance_rhs(A, G, S), -P @ A
+
+    S = cov
+    P = jnp.eye(q, dtype=cov.dtype)
+    s = t
+    for _ in range(num_steps):
+        k1 = f(s, S, P)
+        k2 = f(s + 0.5 * h, S + 0.5 * h * k1[0], P + 0.5 * h * k1[1])
+        k3 = f(s + 0.5 * h, S + 0.5 * h * k2[0], P + 0.5 * h * k2[1])
+        k4 = f(s + h, S + h * k3[0], P + h * k3[1])
+        S = S + h / 6.0 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+        P = P + h / 6.0 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+        s = s + h
+    return S, P
 
 
 def _disk_probability(mean, cov, radius, nodes, weights, reg):
@@ -202,54 +235,74 @@ def _disk_probability(mean, cov, radius, nodes, weights, reg):
 
 class EnvelopeHazard(AbstractHazard):
     r"""Count a crossing only if it starts a new clump: the Rice flux through each wall,
-    restricted to paths whose energy envelope `a = sqrt(y² + ẏ²/ω̄²)` a look-back `τ` earlier
-    (half a mean period, `τ = π/ω̄`, by default) was below the wall's level `|d_w|`:
+    restricted to paths whose analytic-signal envelope `a = |y + iŷ|` a look-back `τ` earlier
+    was below the wall's level `|d_w|`:
 
     $h = \sum_w \frac{1}{n} E[(u_w)^+ ; y = d_w, a(t-τ) < |d_w|]\, p_y(d_w)$,
 
-    from the exact joint Gaussian of `x(t)` and `x(t-τ)`, `Cov(x(t), x(t-τ)) = Φ(τ) Σ(t-τ)`.
-    No empirical constant. Always `≤ "rice"`.
+    from the exact joint Gaussian of `x(t)` and `x(t-τ)`, `Cov(x(t), x(t-τ)) = Φ Σ(t-τ)`.
+    `u_w` is the outward speed relative to the wall (as in `"rice"`), so `0 ≤ h ≤ "rice"`.
 
-    The past covariance comes from `Σ(t)` alone (a pure hazard): for a time-invariant plant
-    `Σ(t) = Φ Σ(t-τ) Φᵀ + Q(τ)` (Van Loan), so `M = Φ⁻¹ (Σ(t) - Q) Φ⁻ᵀ`. From rest, `M` is
-    positive semi-definite once `t - t0 ≥ τ` (then exact) and negative semi-definite before
-    (the look-back reaches before the start, where the plant was at rest: `Σ(t-τ) = 0`, every
-    crossing is new), so `Σ(t-τ) = M` if `ρ = tr M / |M|_F ≥ 1` (PSD), 0 if `ρ ≤ -1` (NSD),
-    and `M (ρ + 1)/2` in between (indefinite `M`, only for other starts: keeps the hazard
-    continuous). Exact also for a stationary start
-    (the plant ran before `t0`); other `cov0` are treated as if the plant had run before `t0`.
+    - `ŷ ≈ ℓᵀ x`, `ℓ = Σ∞⁻¹ Cov(x, ŷ)`, the projection of the Hilbert transform of `y` on the
+      state (`fxjax._spectral`): for a sum of lightly damped modes `≈ -ẏ_k/ω_k` per mode, so
+      the envelope follows each mode's own phase (the energy envelope `y² + ẏ²/ω̄²` with one
+      `ω̄` mixes modes and ripples).
+    - `τ = 2π lag / ω_c`, `ω_c = λ₁/λ₀` the mean instantaneous frequency; `lag` in periods
+      (default 1/2: the previous crossing opportunity, the opposite wall half a period ago).
+    - Past covariance from `Σ(t)` alone (the hazard stays pure): for a time-invariant plant
+      `Σ(t) = Φ Σ(t-τ) Φᵀ + Q(τ)`, so `M = Ψ (Σ(t) - Q) Ψᵀ`, `Ψ = e^{-Aτ}`; for a
+      time-varying plant `M` and `Φ(t, t-τ)` by RK4 backwards over `[t-τ, t]` with the true
+      `A(s), G(s)` (`num_steps`), and `ℓ`, `ω_c` frozen at `t`. From rest, `M` is PSD once
+      `t - t0 ≥ τ` (then exact) and NSD before (the look-back reaches before the start, where
+      the plant was at rest: `Σ(t-τ) = 0`, every crossing is new), so `Σ(t-τ) = M` if
+      `ρ = tr M / |M|_F ≥ 1`, 0 if `ρ ≤ -1`, `M (ρ + 1)/2` between (keeps `h` continuous).
+      Exact for a start from rest and from stationarity.
 
-    Needs a time-invariant plant (`prepare` raises otherwise: the backward reconstruction
-    with a frozen-time `Φ(τ)⁻¹` amplifies the mismatch by `e^{2ζω̄τ}`, ~23x at `ζ = 0.5`);
-    `"auto"` uses `"rice"` in its place there. A plant without a stationary spectrum
-    (unstable) gets no correction (`"rice"`).
+    A (frozen) plant without a stationary spectrum (unstable) gets no correction (`"rice"`).
     """
 
     lag: float = eqx.field(static=True, default=0.5)
-    num_velocity_nodes: int = eqx.field(static=True, default=16)
-    num_position_nodes: int = eqx.field(static=True, default=16)
-    look_back: _LookBack | None = None
+    num_velocity_nodes: int = eqx.field(static=True, default=8)
+    num_position_nodes: int = eqx.field(static=True, default=8)
+    num_steps: int = eqx.field(static=True, default=8)
 
-    def prepare(self, system: LinearSystem) -> EnvelopeHazard:
+    def __check_init__(self):
+        if not self.lag > 0:
+            raise ValueError(f"`lag` must be positive, got {self.lag}")
+        for name in ("num_velocity_nodes", "num_position_nodes", "num_steps"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"`{name}` must be at least 1")
+
+    def init(self, system: LinearSystem) -> _LookBack | _TimeVaryingPlant:
         if not system.time_invariant:
-            raise ValueError(
-                "method='envelope' needs a time-invariant plant (constant A and G): it "
-                "reconstructs Σ(t-τ) from Σ(t) with Φ(τ), Q(τ); for a time-varying plant use "
-                "'vanmarcke' (frozen-time bandwidth) or 'auto'")
-        look = _look_back(system.A.value, system.G.value, system.C, self.lag)
-        return eqx.tree_at(lambda h: h.look_back, self, look, is_leaf=lambda x: x is None)
+            return _TimeVaryingPlant(system.A, system.G)
+        A = system.A.value
+        G = system.G.value
+        moments = spectral_moments(A, G, system.C)
+        tau = _look_back_time(moments, self.lag)
+        Phi, Q = van_loan(A, G, tau)
+        Psi, _ = van_loan(-A, jnp.zeros_like(G), tau)
+        return _LookBack(moments, tau, Phi, Psi, Q)
 
-    def __call__(self, inputs: HazardInputs, walls: WallState) -> Float[Array, ""]:
-        look = self.look_back
-        if look is None:
-            raise ValueError("call `hazard.prepare(system)` first (first_excursion does)")
+    def __call__(self, inputs: HazardInputs, walls: WallState,
+                 state: _LookBack | _TimeVaryingPlant) -> Float[Array, ""]:
         dtype = inputs.cov_y.dtype
         floor = variance_floor(dtype)
         reg = float(np.sqrt(np.finfo(dtype).eps)) * 1e-2
         rice_l, rice_u = RiceHazard().wall_terms(inputs, walls)
+        C = inputs.C
+        CA = C @ inputs.A
 
-        # Past covariance and its cross-covariance with the present (class docstring).
-        M = look.Phi_inv @ (inputs.cov - look.Q) @ look.Phi_inv.T
+        # ---- past covariance M = Σ(t-τ) (unramped) and Φ(t, t-τ) ----
+        if isinstance(state, _LookBack):
+            moments = state.moments
+            M = state.Psi @ (inputs.cov - state.Q) @ state.Psi.T
+            Phi = state.Phi
+        else:
+            moments = spectral_moments(inputs.A, state.G(inputs.t), C)  # frozen at t
+            tau = _look_back_time(moments, self.lag)
+            M, Phi = _backward_transition(state.A, state.G, inputs.t, tau, inputs.cov,
+                                          self.num_steps)
         M = 0.5 * (M + M.T)
         # M is PSD (ρ = tr M / |M| ≥ 1) or NSD (ρ ≤ -1) from rest; a ramp between keeps the
         # hazard continuous for an indefinite M (starts other than rest or stationarity).
@@ -257,12 +310,9 @@ class EnvelopeHazard(AbstractHazard):
         nonzero = norm2 > jnp.finfo(dtype).tiny
         rho = jnp.trace(M) / jnp.sqrt(jnp.where(nonzero, norm2, 1.0))
         past = M * jnp.where(nonzero, jnp.clip(0.5 * (rho + 1.0), 0.0, 1.0), 0.0)
-        C = inputs.C
-        CA = C @ inputs.A
-        w_bar = look.moments.mean_frequency
-        Mz = jnp.stack([C, CA / w_bar])  # z = (y, ẏ/ω̄) at t - τ
+        Mz = jnp.stack([C, moments.quadrature])  # z = (y, ŷ) at t - τ
         cov_z = Mz @ past @ Mz.T
-        cross = Mz @ past @ look.Phi.T  # Cov(z, x(t))
+        cross = Mz @ past @ Phi.T  # Cov(z, x(t))
         c_zy = cross @ C
         c_zv = cross @ CA
 
@@ -284,12 +334,13 @@ class EnvelopeHazard(AbstractHazard):
             present = jnp.isfinite(d) & ~inputs.degenerate
             d = jnp.where(present, d, 1.0)  # a dummy wall at 1: no 0-radius disk
             h = d * inputs.cov_rho / cov_y  # Eq. (8), (9)
-            # Outward speed u = sign (ẏ - ḋ) > 0  <=>  sign ξ > sign ξ0.
+            # Outward speed u = sign (ẏ - ḋ) > 0  <=>  sign ξ > sign ξ0; the weight
+            # (t - sign ξ0)⁺ φ(t) in t = sign ξ, on its range to 6 standard deviations.
             xi0 = jnp.where(c_ok, (velocity - h) / sd_c, 0.0)
-            t0 = jnp.maximum(sign * xi0, -8.5)
-            t1 = jnp.maximum(t0, 0.0) + 8.5
+            t0 = jnp.maximum(sign * xi0, -6.0)
+            t1 = jnp.maximum(t0, 0.0) + 6.0
             half = 0.5 * (t1 - t0)
-            t = 0.5 * (t1 + t0) + half * xv  # t = sign ξ
+            t = 0.5 * (t1 + t0) + half * xv
             weight = wv * half * (t - sign * xi0) * jnp.exp(-0.5 * t * t)
             xi = sign * t
             mean1 = c_zy * d / cov_y
@@ -301,7 +352,7 @@ class EnvelopeHazard(AbstractHazard):
 
         f_l = fraction(walls.lower, walls.lower_velocity, -1.0)
         f_u = fraction(walls.upper, walls.upper_velocity, 1.0)
-        ok = look.moments.valid
+        ok = moments.valid
         f_l = jnp.where(ok, f_l, 1.0)
         f_u = jnp.where(ok, f_u, 1.0)
         return rice_l * f_l + rice_u * f_u
@@ -310,56 +361,18 @@ class EnvelopeHazard(AbstractHazard):
 register_hazard("envelope", EnvelopeHazard)
 
 
-def _smoothstep(x):
-    x = jnp.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
 class AutoHazard(AbstractHazard):
-    r"""`"auto"`: a blend of `"envelope"` and `"vanmarcke"` by the plant's bandwidth and the
-    progress of the build-up (measured against Monte Carlo in `docs/low_damping.md`):
+    r"""`"auto"`: the recommended clumping hazard, today `EnvelopeHazard()` with its
+    defaults. Round 1's blend of `"envelope"` and `"vanmarcke"` by bandwidth thresholds chosen
+    on its own validation cases is gone (it did not transfer to multi-mode plants)."""
 
-    $h = (1 - w) h_\mathrm{envelope} + w h_\mathrm{vanmarcke}$, $w = s \cdot u(q)$,
+    envelope: EnvelopeHazard = EnvelopeHazard()
 
-    - `s = σ_E²(t) / λ₀ ∈ [0, 1]`, the energy-envelope variance `(Σ_y + Σ_ẏ/ω̄²)/2` relative to
-      its stationary value: 0 at a start from rest, 1 in stationarity. The one-look-back
-      envelope criterion is close to exact for the first clump after a start from rest and
-      counts too many new clumps once the survivors are depleted; Vanmarcke's empirical
-      formula is calibrated for the stationary (quasi-stationary decay) regime.
-    - `u(q)` = 1 for `q ≤ q_narrow` (0.2, `ζ ≲ 0.03` for a single oscillator), 0 for
-      `q ≥ q_broad` (0.3, `ζ ≳ 0.08`), smooth in between: for broader bands the envelope
-      criterion is accurate on its own and Vanmarcke's `q^1.2` correction over-corrects.
+    def init(self, system: LinearSystem):
+        return self.envelope.init(system)
 
-    For a time-varying plant (frozen-time `q(t)`, `λ₀(t)`), `"rice"` replaces `"envelope"`:
-    the backward reconstruction of `Σ(t-τ)` from a frozen plant amplifies the mismatch by
-    `Φ(τ)⁻¹` and is not reliable (see `EnvelopeHazard`).
-    """
-
-    q_narrow: float = eqx.field(static=True, default=0.2)
-    q_broad: float = eqx.field(static=True, default=0.3)
-    envelope: AbstractHazard = EnvelopeHazard()
-    vanmarcke: VanmarckeHazard = VanmarckeHazard()
-
-    def prepare(self, system: LinearSystem) -> AutoHazard:
-        # The envelope look-back reconstructs Σ(t-τ) exactly only for a time-invariant plant;
-        # for a time-varying one "rice" takes its place (they agree where u(q) = 0).
-        envelope = self.envelope if system.time_invariant else RiceHazard()
-        return AutoHazard(self.q_narrow, self.q_broad, envelope.prepare(system),
-                          self.vanmarcke.prepare(system))
-
-    def weight(self, inputs: HazardInputs) -> Float[Array, ""]:
-        """`w = s u(q)` (class docstring)."""
-        if self.vanmarcke.plant is None:
-            raise ValueError("call `hazard.prepare(system)` first (first_excursion does)")
-        moments, _ = self.vanmarcke.plant.at(inputs, inputs.C)
-        w2 = moments.mean_frequency**2
-        s = jnp.clip(0.5 * (inputs.cov_y + inputs.cov_ydot / w2) / moments.lambda0, 0.0, 1.0)
-        u = _smoothstep((self.q_broad - moments.bandwidth) / (self.q_broad - self.q_narrow))
-        return jnp.where(moments.valid, s * u, 0.0)
-
-    def __call__(self, inputs: HazardInputs, walls: WallState) -> Float[Array, ""]:
-        w = self.weight(inputs)
-        return (1.0 - w) * self.envelope(inputs, walls) + w * self.vanmarcke(inputs, walls)
+    def __call__(self, inputs: HazardInputs, walls: WallState, state) -> Float[Array, ""]:
+        return self.envelope(inputs, walls, state)
 
 
 register_hazard("auto", AutoHazard)
