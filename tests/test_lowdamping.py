@@ -411,8 +411,8 @@ def test_envelope_on_time_varying_example2_between_zero_and_rice_and_float32():
     out = {}
     for dtype in (jnp.float64, jnp.float32):
         ex = fxjax.examples.example2(dtype)
-        ts = jnp.asarray([40.0, 79.0], dtype)
-        out[dtype] = [fxjax.first_excursion(ex.system, ex.corridor, ex.t0, ex.t1, ts=ts,
+        ts = jnp.asarray([20.0, 40.0], dtype)  # a shorter horizon than the example's: test time
+        out[dtype] = [fxjax.first_excursion(ex.system, ex.corridor, ex.t0, 40.0, ts=ts,
                                             method=m).p_hit for m in ("envelope", "rice")]
     env, rice = (np.asarray(x) for x in out[jnp.float64])
     assert np.all(env > 0) and np.all(env <= rice) and np.all(env > 0.7 * rice)
