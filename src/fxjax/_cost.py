@@ -6,6 +6,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._solution import FirstExcursionSolution
+from ._validation import require
 
 
 def risk_cost(
@@ -28,8 +29,10 @@ def risk_cost(
 
     **Returns:** `J` (or `log J`): a scalar, or `(batch,)` for a batched solution.
 
-    **Raises:** `TypeError` for a solution together with `log_reliability` or `p_hit`, for
-    `T` without either of them, or with both.
+    **Raises:** `ValueError` for `T ≤ 0`, `p_hit` outside `[0, 1]` or `log_reliability > 0`
+    (concrete inputs), or the same message from `eqx.error_if` inside `jit`; `TypeError` for
+    a solution together with `log_reliability` or `p_hit`, for `T` without either of them,
+    or with both.
     """
     if isinstance(T, FirstExcursionSolution):
         if log_reliability is not None or p_hit is not None:
@@ -40,9 +43,16 @@ def risk_cost(
     elif log_reliability is None:
         if p_hit is None:
             raise TypeError("give `log_reliability` or `p_hit` with `T`")
-        log_reliability = jnp.log1p(-jnp.asarray(p_hit))
+        p_hit = jnp.asarray(p_hit)
+        p_hit = require(p_hit, (p_hit >= 0) & (p_hit <= 1),
+                        "`p_hit` must lie in [0, 1] (a probability)")
+        log_reliability = jnp.log1p(-p_hit)
     elif p_hit is not None:
         raise TypeError("give only one of `log_reliability` and `p_hit`")
     T = jnp.asarray(T)
-    log_j = jnp.log(T) - jnp.asarray(log_reliability)
+    log_reliability = jnp.asarray(log_reliability)
+    T = require(T, T > 0, "the manoeuvre time `T` must be positive")
+    log_reliability = require(log_reliability, ~(log_reliability > 0),
+                              "`log_reliability` = log P_a must be <= 0")
+    log_j = jnp.log(T) - log_reliability
     return log_j if log else jnp.exp(log_j)
