@@ -356,26 +356,19 @@ def test_gradient_wrt_plant_matches_central_difference():
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
 
 
-def test_no_retrace_for_new_values_of_same_shapes():
-    sizes = []
-    for i, amp in enumerate([0.01, 0.02, 0.03]):
-        corridor = make_ex1_corridor(P0.at[2].set(amp))
-        fxjax.first_excursion(EX1.system, corridor, 0.0, 40.0 - i, ts=TS1 * (1 - i / 40))
-        sizes.append(_solve._cached._cache_size())
-    assert sizes[0] == sizes[1] == sizes[2]
+def test_new_values_of_the_same_shapes_reuse_the_compiled_solve():
+    def run(amp, t1, t_on, cov_scale, num_ts=TS1.shape[0]):
+        corridor = fxjax.Corridor(fxjax.SinusoidWall(-0.55, amp, 25.0),
+                                  fxjax.SinusoidWall(0.6, -0.05, 40.0), t_on=t_on)
+        fxjax.first_excursion(EX1.system, corridor, 0.0, t1,
+                              ts=jnp.linspace(0.0, t1, num_ts), cov0=cov_scale * jnp.eye(4))
+        return _solve._cached._cache_size()
 
-
-def test_jit_of_whole_solve_traces_once():
-    @jax.jit
-    @eqx.debug.assert_max_traces(max_traces=1)
-    def f(amp, t1):
-        corridor = make_ex1_corridor(P0.at[2].set(amp))
-        return fxjax.first_excursion(EX1.system, corridor, 0.0, t1, ts=jnp.array([t1]),
-                                     solver=diffrax.Tsit5()).p_hit
-
-    a = f(0.03, 40.0)
-    b = f(0.02, 30.0)
-    assert float(a[0]) != float(b[0])
+    first = run(0.01, 40.0, 1.0, 1e-4)
+    assert run(0.02, 39.0, 2.0, 2e-4) == first
+    assert run(0.03, 38.0, 0.5, 0.0) == first
+    # The count does see a new compilation: a different number of report times.
+    assert run(0.03, 38.0, 0.5, 0.0, num_ts=7) == first + 1
 
 
 # --------------------------------------------------------------------------- cost, dtype

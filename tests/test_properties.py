@@ -1,5 +1,6 @@
 """Property-based checks over random stable plants with `C G = 0` and random walls:
-`0 ≤ P_hit ≤ 1`, non-decreasing for `"rice"`, finite values and gradients, float32 finite.
+`P_hit` non-decreasing for `"rice"` (its hazard is never negative), the start `P_hit(0) =
+1 - n(0)` (Eq. 5, here by scipy), finite values and gradients, float32 agreeing with float64.
 
 All examples share one compiled solve (fixed shapes: q = 3, Eq. 11-type walls)."""
 
@@ -55,6 +56,11 @@ def paper32(A, G, params, cov0):
     return solve(A, G, params, cov0, "paper", jnp.float32).p_hit
 
 
+@jax.jit
+def paper64(A, G, params, cov0):
+    return solve(A, G, params, cov0, "paper", jnp.float64).p_hit
+
+
 plants = st.integers(0, 2**31 - 1)
 walls = st.tuples(
     st.floats(-2.0, -0.05), st.floats(0.05, 2.0),  # offsets
@@ -75,10 +81,17 @@ def test_random_plants_give_valid_probabilities_and_finite_gradients(seed, wall_
     cov0 = 0.5 * (cov0 + cov0.T)
     params = jnp.asarray(wall_params, jnp.float64)
     p_hit, (gA, gp) = rice_and_grad(jnp.asarray(A), jnp.asarray(G), params, jnp.asarray(cov0))
+    import scipy.stats
+
     p = np.asarray(p_hit)
-    assert np.all((p >= 0) & (p <= 1))
     assert np.all(np.diff(p) >= -1e-12)  # the Rice hazard is never negative
+    lo, up = wall_params[0], wall_params[1]  # sinusoids with zero phase: d(0) = offset
+    s0 = np.sqrt(cov0[0, 0])
+    n0 = (scipy.stats.norm.cdf(up / s0) - scipy.stats.norm.cdf(lo / s0)) if s0 > 0 else 1.0
+    np.testing.assert_allclose(p[0], 1.0 - n0, rtol=1e-9, atol=1e-15)
     assert np.all(np.isfinite(np.asarray(gA))) and np.all(np.isfinite(np.asarray(gp)))
     p32 = np.asarray(paper32(jnp.asarray(A), jnp.asarray(G), params, jnp.asarray(cov0)))
+    p64 = np.asarray(paper64(jnp.asarray(A), jnp.asarray(G), params, jnp.asarray(cov0)))
     assert p32.dtype == np.float32
-    assert np.all(np.isfinite(p32)) and np.all((p32 >= 0) & (p32 <= 1))
+    # float32 (rtol 1e-6 solve, eps 1.2e-7, erfc tails) agrees with float64 to 1e-4.
+    np.testing.assert_allclose(p32, p64, rtol=0, atol=1e-4)

@@ -38,13 +38,13 @@ def test_time_varying_noise_on_output_is_caught_inside_the_solve():
     # C G(t) = 0 only for t < 5: the check samples G over the horizon.
     G = lambda t: G1.at[2, 0].set(jnp.where(t > 5.0, 0.1, 0.0))
     system = fxjax.LinearSystem(A1, G, C1)
-    with pytest.raises(Exception, match=r"C @ G\(t\) = 0"):
+    with pytest.raises(RuntimeError, match=r"C @ G\(t\) = 0"):
         solve(system)
 
 
 def test_time_varying_nan_in_A_is_caught_inside_the_solve():
     system = fxjax.LinearSystem(lambda t: A1 * jnp.where(t > 7.0, jnp.nan, 1.0), G1, C1)
-    with pytest.raises(Exception, match=r"`A\(t\)` contains NaN or inf"):
+    with pytest.raises(RuntimeError, match=r"`A\(t\)` contains NaN or inf"):
         solve(system)
 
 
@@ -71,7 +71,7 @@ def test_bad_corridor_raises():
 
 def test_crossing_time_varying_walls_are_caught_inside_the_solve():
     corridor = fxjax.Corridor(fxjax.SinusoidWall(0.0, 0.5, 20.0), 0.3)
-    with pytest.raises(Exception, match=r"d_L\(t\) < d_U\(t\)"):
+    with pytest.raises(RuntimeError, match=r"d_L\(t\) < d_U\(t\)"):
         solve(corridor=corridor)
 
 
@@ -111,8 +111,38 @@ def test_traced_bad_values_are_caught_inside_jit():
     def f(t1, cov0):
         return solve(t1=t1, ts=jnp.array([1.0]), cov0=cov0).p_hit
 
-    with pytest.raises(Exception, match="need t1 > t0"):
+    with pytest.raises(RuntimeError, match="need t1 > t0"):
         f(-1.0, jnp.zeros((4, 4)))
-    with pytest.raises(Exception, match="positive semi-definite"):
+    with pytest.raises(RuntimeError, match="positive semi-definite"):
         f(10.0, -jnp.eye(4))
     assert np.isfinite(float(f(10.0, jnp.zeros((4, 4)))[0]))
+
+
+def test_wall_returning_a_vector_names_the_wall():
+    with pytest.raises(ValueError, match=r"the upper wall must return a scalar .* shape \(3,\)"):
+        fxjax.Corridor(-1.0, lambda t: jnp.ones(3) * t)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(T=0.0, log_reliability=-0.1), "`T` must be positive"),
+    (dict(T=-1.0, p_hit=0.1), "`T` must be positive"),
+    (dict(T=1.0, p_hit=1.5), r"`p_hit` must lie in \[0, 1\]"),
+    (dict(T=1.0, p_hit=-0.1), r"`p_hit` must lie in \[0, 1\]"),
+    (dict(T=1.0, log_reliability=0.2), "log P_a must be <= 0"),
+])
+def test_risk_cost_rejects_impossible_inputs(kwargs, match):
+    T = kwargs.pop("T")
+    with pytest.raises(ValueError, match=match):
+        fxjax.risk_cost(T, **kwargs)
+    # The same check, traced.
+    name, value = next(iter(kwargs.items()))
+    f = jax.jit(lambda T, v: fxjax.risk_cost(T, **{name: v}))
+    with pytest.raises(RuntimeError, match=match):
+        f(T, value).block_until_ready()
+
+
+def test_piecewise_wall_needs_one_more_piece_than_breaks():
+    with pytest.raises(ValueError, match="needs 3 pieces, got 2"):
+        fxjax.PiecewiseWall([1.0, 2.0], [0.5, 0.4])
+    with pytest.raises(ValueError, match="strictly increasing"):
+        fxjax.PiecewiseWall([2.0, 1.0], [0.5, 0.4, 0.3])

@@ -53,9 +53,15 @@ def log_reliability_from_parts(ts, t0, log_n0, jump_times, log_jump_factors, cum
     (paper, Eq. 1 and Remark 1; switch-on, removal and wall jumps are all jumps).
 
     `jump_times (J,)`, `log_jump_factors (J,)` (see `fxjax._corridor.log_jump_factor`),
-    `cum_hazard (times,)`; jumps at or before `t0` are part of `log n(t0)`."""
+    `cum_hazard (times,)`; jumps at or before `t0` are part of `log n(t0)`. A time listed more
+    than once (both walls jumping together, a removal at a break) is one jump: its factor
+    already compares all the walls before and after, so it counts once."""
     jump_times = jnp.asarray(jump_times)
     if jump_times.shape[0]:
+        order = jnp.argsort(jump_times)
+        jump_times, log_jump_factors = jump_times[order], log_jump_factors[order]
+        repeat = jnp.concatenate([jnp.zeros((1,), bool), jump_times[1:] == jump_times[:-1]])
+        log_jump_factors = jnp.where(repeat, 0.0, log_jump_factors)
         after = (jump_times[None, :] > t0) & (jump_times[None, :] <= ts[:, None])
         jumps = jnp.sum(jnp.where(after, log_jump_factors[None, :], 0.0), axis=-1)
     else:
