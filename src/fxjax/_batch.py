@@ -29,6 +29,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import Tracer
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, Float
 
@@ -123,6 +124,7 @@ def _covariance_ode(system, t0, t1, times, cov0, solver, rtol, atol, max_steps, 
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
         max_steps=max_steps, throw=throw,
     )
+    assert sol.ys is not None  # saved at `times`
     cov = 0.5 * (sol.ys + jnp.swapaxes(sol.ys, -1, -2))
     return cov, sol.result, sol.stats
 
@@ -155,7 +157,7 @@ def _traced_jump_groups(corridor: Corridor) -> tuple[int, ...]:
     """Indices of the corridor's jump-time groups that depend on the parameters (traced);
     the others are constants of the trace and go into the shared grid."""
     return tuple(i for i, g in enumerate(corridor.jump_time_groups())
-                 if isinstance(g, jax.core.Tracer))
+                 if isinstance(g, Tracer))
 
 
 def _candidate(p, *, corridor_fn, traced_groups, problem: Problem, hazard, state,
@@ -319,7 +321,7 @@ def first_excursion_batch(
     batch = sizes.pop()
     if batch == 0:
         raise ValueError("`params` has an empty batch")
-    if not any(isinstance(x, jax.core.Tracer) for x in leaves):
+    if not any(isinstance(x, Tracer) for x in leaves):
         # Trace-time checks on the first candidate (type, a constant `t_on` in [t0, t1]).
         probe = corridor_fn(jax.tree.map(lambda x: jnp.asarray(x)[0], params))
         if not isinstance(probe, Corridor):

@@ -7,6 +7,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import Tracer
 from jaxtyping import Array, Float
 
 from ._gaussian import log_prob_inside
@@ -80,25 +81,25 @@ class Corridor(eqx.Module):
             if shape != ():
                 raise ValueError(f"the {name} wall must return a scalar `d(t)`, but it "
                                  f"returns shape {shape}")
-            if isinstance(wall, ConstantWall) and not isinstance(wall.value, jax.core.Tracer):
+            if isinstance(wall, ConstantWall) and not isinstance(wall.value, Tracer):
                 if np.isnan(np.asarray(wall.value)):
                     raise ValueError(f"the {name} wall is NaN")
         lo, up = self.lower, self.upper
         if (isinstance(lo, ConstantWall) and isinstance(up, ConstantWall)
-                and not isinstance(lo.value, jax.core.Tracer)
-                and not isinstance(up.value, jax.core.Tracer)):
+                and not isinstance(lo.value, Tracer)
+                and not isinstance(up.value, Tracer)):
             if np.any(np.asarray(lo.value) >= np.asarray(up.value)):
                 raise ValueError(f"the corridor needs d_L < d_U, got d_L = {lo.value}, "
                                  f"d_U = {up.value}")
         for name in ("t_on", "t_off_lower", "t_off_upper"):
             x = getattr(self, name)
-            if x is not None and not isinstance(x, jax.core.Tracer):
+            if x is not None and not isinstance(x, Tracer):
                 if not np.isfinite(np.asarray(x)):
                     raise ValueError(f"`{name}` must be finite (use None for 'never'/'start')")
-        if self.t_on is not None and not isinstance(self.t_on, jax.core.Tracer):
+        if self.t_on is not None and not isinstance(self.t_on, Tracer):
             for name in ("t_off_lower", "t_off_upper"):
                 x = getattr(self, name)
-                if x is not None and not isinstance(x, jax.core.Tracer):
+                if x is not None and not isinstance(x, Tracer):
                     if np.asarray(x) < np.asarray(self.t_on):
                         raise ValueError(f"`{name}` = {x} is before `t_on` = {self.t_on}")
 

@@ -3,10 +3,13 @@ integrated together as one jit-compiled diffrax vector field."""
 
 from __future__ import annotations
 
+from typing import cast
+
 import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
 
 from ._corridor import Corridor, log_jump_factor, log_prob_inside_walls
 from ._hazard import AbstractHazard, hazard_rate, resolve_hazard
@@ -34,11 +37,11 @@ def _vector_field(t, y, args):
 def first_excursion(
     system: LinearSystem,
     corridor: Corridor,
-    t0,
-    t1,
+    t0: Float[ArrayLike, ""],
+    t1: Float[ArrayLike, ""],
     *,
-    ts,
-    cov0=None,
+    ts: Float[ArrayLike, " times"],
+    cov0: Float[ArrayLike, "q q"] | None = None,
     method: str | AbstractHazard = "paper",
     solver: diffrax.AbstractSolver | None = None,
     rtol: float | None = None,
@@ -46,7 +49,7 @@ def first_excursion(
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
     max_steps: int = 4096,
-    dt0=None,
+    dt0: float | Float[Array, ""] | None = None,
     throw: bool = True,
 ) -> FirstExcursionSolution:
     """Probability that `y = C x` has left `d_L(t) < y < d_U(t)` by each time in `ts`.
@@ -75,7 +78,13 @@ def first_excursion(
     - `adjoint`: a diffrax adjoint (default `RecursiveCheckpointAdjoint`, reverse mode).
     - `max_steps`, `dt0`, `throw`: as in `diffrax.diffeqsolve`.
 
-    **Returns:** a `FirstExcursionSolution`.
+    **Returns:** a `FirstExcursionSolution` at `ts`.
+
+    **Raises:** `TypeError` / `ValueError` naming the argument for wrong types, shapes or
+    (concrete) values: `C G ≠ 0`, NaN/inf in `A` or `G`, `d_L ≥ d_U`, `t1 ≤ t0`, `ts` outside
+    `[t0, t1]` or decreasing, `t_on` outside the horizon, a non-symmetric, indefinite or NaN
+    `cov0`, an unknown `method`; the same conditions on traced values as an `eqx.error_if`
+    runtime error.
 
     At every jump of the walls (switch-on at `t_on`, a `PiecewiseWall` break, removal) the
     survival probability is multiplied by the truncated-Gaussian jump factor
@@ -94,10 +103,14 @@ def first_excursion(
 
 
 @eqx.filter_jit
-def _solve(problem: Problem, hazard, *, solver, rtol, atol, stepsize_controller, adjoint,
-           max_steps, dt0, throw):
+def _solve(problem: Problem, hazard: AbstractHazard, *, solver: diffrax.AbstractSolver,
+           rtol: float, atol: float,
+           stepsize_controller: diffrax.AbstractStepSizeController | None,
+           adjoint: diffrax.AbstractAdjoint, max_steps: int,
+           dt0: float | Float[Array, ""] | None, throw: bool) -> FirstExcursionSolution:
     problem = check_problem(problem)
     system, corridor = problem.system, problem.corridor
+    assert corridor is not None  # the joint engine always has one (make_problem)
     t0, t1, ts, cov0, dtype = problem.t0, problem.t1, problem.ts, problem.cov0, problem.dtype
     state = hazard.init(system)
     jumps = jnp.sort(corridor.jump_times().astype(dtype))  # raw: a jump past t1 never counts
@@ -108,7 +121,9 @@ def _solve(problem: Problem, hazard, *, solver, rtol, atol, stepsize_controller,
     else:
         controller = stepsize_controller
     if has_jumps and not isinstance(controller, diffrax.ClipStepSizeController):
-        controller = diffrax.ClipStepSizeController(controller, jump_ts=jumps_in)
+        # (Jump times need an adaptive controller to clip; diffrax checks that.)
+        controller = diffrax.ClipStepSizeController(
+            cast(diffrax.AbstractAdaptiveStepSizeController, controller), jump_ts=jumps_in)
     if has_jumps:
         saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts),
                                       diffrax.SubSaveAt(ts=jumps_in)])
@@ -120,6 +135,7 @@ def _solve(problem: Problem, hazard, *, solver, rtol, atol, stepsize_controller,
         args=(system, corridor, hazard, state), saveat=saveat, stepsize_controller=controller,
         adjoint=adjoint, max_steps=max_steps, throw=throw,
     )
+    assert sol.ys is not None  # saved at `ts` (and the jump times)
     if has_jumps:
         (covs, cum_hazard), (cov_jumps, _) = sol.ys
         cov_jumps = 0.5 * (cov_jumps + jnp.swapaxes(cov_jumps, -1, -2))

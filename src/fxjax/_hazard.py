@@ -91,13 +91,25 @@ class AbstractWallFluxHazard(AbstractHazard):
     (`Σ_y = 0`, where the hazard's limit is 0) are handled here, gradient-safely."""
 
     @abc.abstractmethod
-    def flux(self, mu0, w, cov_c):
-        """Mean outward flux per unit density at the wall."""
+    def flux(self, mu0: Float[Array, ""], w: Float[Array, ""],
+             cov_c: Float[Array, ""]) -> Float[Array, ""]:
+        """Mean outward flux per unit density at the wall.
+
+        **Arguments:**
+
+        - `mu0`: the fixed-wall mean outward speed of the output at the wall (`−h_L` at the
+          lower wall, `h_U` at the upper one; Eq. 8, 9).
+        - `w`: the wall's inward speed (`ḋ_L`, resp. `−ḋ_U`).
+        - `cov_c`: the conditional velocity variance `Σ_c` (Eq. 7).
+
+        **Returns:** the expected outward speed through the wall, a scalar.
+        """
 
     def init(self, system: LinearSystem) -> None:
         return None
 
-    def wall_terms(self, inputs: HazardInputs, walls: WallState):
+    def wall_terms(self, inputs: HazardInputs, walls: WallState
+                   ) -> tuple[Float[Array, ""], Float[Array, ""]]:
         """`(lower, upper)`: the lower wall's `C1 + C3` and the upper wall's `C2 + C4`."""
         dtype = inputs.cov_y.dtype
         cov_y_safe = jnp.where(inputs.degenerate, 1.0, inputs.cov_y)
@@ -123,7 +135,8 @@ class AbstractWallFluxHazard(AbstractHazard):
         upper = one_wall(walls.upper, walls.upper_velocity, 1.0)
         return lower, upper
 
-    def __call__(self, inputs, walls, state=None):
+    def __call__(self, inputs: HazardInputs, walls: WallState, state: None = None
+                 ) -> Float[Array, ""]:
         lower, upper = self.wall_terms(inputs, walls)
         return lower + upper
 
@@ -133,7 +146,8 @@ class PaperHazard(AbstractWallFluxHazard):
     for a wall receding faster than the diffusion `C1 + C3` (or `C2 + C4`) can turn
     negative; use `RiceHazard` if that matters."""
 
-    def flux(self, mu0, w, cov_c):
+    def flux(self, mu0: Float[Array, ""], w: Float[Array, ""],
+             cov_c: Float[Array, ""]) -> Float[Array, ""]:
         # C3/C4: Σ_c N(h : 0, Σ_c) ∓ h E(h : 0, Σ_c) = E[u₀⁺]; C1/C2: ḋ-terms = w P(u₀ > 0).
         positive, prob = expected_positive_part_and_cdf(mu0, cov_c)
         return positive + w * prob
@@ -143,7 +157,8 @@ class RiceHazard(AbstractWallFluxHazard):
     """The exact Rice flux through a moving wall, `E[(u₀ + w)⁺]`: the same truncated-Gaussian
     model as `PaperHazard`, without linearising in the wall velocity. Never negative."""
 
-    def flux(self, mu0, w, cov_c):
+    def flux(self, mu0: Float[Array, ""], w: Float[Array, ""],
+             cov_c: Float[Array, ""]) -> Float[Array, ""]:
         return expected_positive_part(mu0 + w, cov_c)
 
 
@@ -154,11 +169,20 @@ _HAZARDS: dict[str, Callable[[], AbstractHazard]] = {
 
 
 def register_hazard(name: str, factory: Callable[[], AbstractHazard]) -> None:
-    """Make `method=name` available in `first_excursion` (and the batched solve)."""
+    """Make `method=name` available in every engine (`first_excursion`,
+    `first_excursion_batch`).
+
+    **Arguments:**
+
+    - `name`: the method name; an existing name is replaced.
+    - `factory`: a function of no arguments returning the hazard (e.g. the hazard's class).
+    """
     _HAZARDS[name] = factory
 
 
 def available_methods() -> tuple[str, ...]:
+    """The registered method names (`"paper"`, `"rice"`, the low-damping hazards and any
+    added with `register_hazard`)."""
     return tuple(_HAZARDS)
 
 

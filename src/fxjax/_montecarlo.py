@@ -33,6 +33,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import Tracer
 from jaxtyping import Array, Bool, Float, Int
 
 from ._corridor import Corridor
@@ -87,7 +88,7 @@ class MonteCarloSolution(eqx.Module):
 
 
 def _concrete_float(x, name):
-    if isinstance(x, jax.core.Tracer):
+    if isinstance(x, Tracer):
         raise TypeError(f"`monte_carlo` builds its time grid from `{name}`, which must be "
                         "concrete: call it outside `jit`/`vmap` over times")
     return np.asarray(x, dtype=np.float64)
@@ -151,6 +152,7 @@ def _ode_transition(system, ta, tb, rtol, atol):
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
         saveat=diffrax.SaveAt(t1=True), max_steps=4096,
     )
+    assert sol.ys is not None  # saved at `tb`
     phi, Q = sol.ys
     return phi[0], Q[0]
 
@@ -468,6 +470,7 @@ def monte_carlo(
         if progress:
             part = jax.block_until_ready(part)
         totals = part if totals is None else tuple(a + b for a, b in zip(totals, part))
+    assert totals is not None  # at least one chunk (num_paths >= 1)
     new_hits, s1, s2 = totals
     idx = jnp.asarray(ts_index)
     num_hits = jnp.cumsum(new_hits)[idx]

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax.numpy as jnp
+from diffrax import RESULTS
 from jaxtyping import Array, Float
 
 
@@ -29,8 +32,8 @@ class FirstExcursionSolution(eqx.Module):
     log_reliability: Float[Array, " times"]
     cov_y: Float[Array, " times"]
     cov: Float[Array, "times q q"]
-    stats: dict
-    result: object
+    stats: dict[str, Any]
+    result: RESULTS
 
     @property
     def p_hit(self) -> Float[Array, " times"]:

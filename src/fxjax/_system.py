@@ -8,6 +8,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float
 
 from ._linalg import expm
@@ -72,7 +73,7 @@ def is_time_invariant(fn) -> bool:
 
 
 def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+    return not isinstance(x, Tracer)
 
 
 class LinearSystem(eqx.Module):
@@ -179,7 +180,7 @@ def van_loan(A, G, h):
     return Phi, 0.5 * (Q + Q.T)
 
 
-def check_system_values(system: LinearSystem, ts: ArrayLike, token):
+def check_system_values(system: LinearSystem, ts: Float[Array, " samples"], token):
     """Value checks inside jit (`eqx.error_if`) at the sample times `ts`: finite `A`, `G`
     and `C G = 0`. Returns `token` with the checks attached."""
     A = jax.vmap(system.A)(ts)

@@ -17,6 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import Tracer
 from jaxtyping import Array, Float
 
 from ._corridor import Corridor
@@ -28,7 +29,7 @@ NUM_CHECK_SAMPLES = 17
 
 
 def is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+    return not any(isinstance(x, Tracer) for x in xs)
 
 
 def require(x, ok, message: str, *, error: type[Exception] = ValueError):
@@ -57,7 +58,7 @@ def working_dtype(system: LinearSystem, cov0=None):
 def _as_array(x, dtype):
     """Python and numpy inputs stay numpy (cheap; the jitted solve takes them as arrays),
     JAX arrays and tracers stay JAX."""
-    if isinstance(x, (jax.Array, jax.core.Tracer)):
+    if isinstance(x, (jax.Array, Tracer)):
         return jnp.asarray(x, dtype)
     return np.asarray(x, dtype)
 
@@ -85,6 +86,8 @@ class Problem(eqx.Module):
 
     system: LinearSystem
     corridor: Corridor | None
+    # numpy arrays where the inputs were Python/numpy values (cheap to check), which become JAX
+    # arrays inside the jitted engines.
     t0: Float[Array, ""]
     t1: Float[Array, ""]
     ts: Float[Array, " times"]
@@ -150,7 +153,7 @@ def make_problem(system, corridor, t0, t1, ts, cov0) -> Problem:
                 raise ValueError("`cov0` must be symmetric")
             if np.linalg.eigvalsh(0.5 * (c + c.T)).min() < -1e-8 * scale:
                 raise ValueError("`cov0` must be positive semi-definite")
-    return Problem(system, corridor, t0, t1, ts, cov0)
+    return Problem(system, corridor, t0, t1, ts, cov0)  # pyright: ignore[reportArgumentType]
 
 
 def check_samples(problem: Problem) -> Float[Array, " samples"]:

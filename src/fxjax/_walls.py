@@ -12,6 +12,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float
 
 from ._system import AbstractTimeFunction
@@ -121,7 +122,7 @@ class InterpolatedWall(AbstractSmoothWall):
             )
         if self.knots.shape[0] < 2:
             raise ValueError("an interpolated wall needs at least two knots")
-        if not isinstance(self.knots, jax.core.Tracer) and bool(
+        if not isinstance(self.knots, Tracer) and bool(
             jnp.any(jnp.diff(self.knots) <= 0)
         ):
             raise ValueError("`knots` must be strictly increasing")
@@ -191,7 +192,7 @@ class PiecewiseWall(AbstractWall):
         if len(self.pieces) != self.breaks.shape[0] + 1:
             raise ValueError(f"a PiecewiseWall with {self.breaks.shape[0]} breaks needs "
                              f"{self.breaks.shape[0] + 1} pieces, got {len(self.pieces)}")
-        if not isinstance(self.breaks, jax.core.Tracer):
+        if not isinstance(self.breaks, Tracer):
             b = np.asarray(self.breaks)
             if not np.all(np.isfinite(b)):
                 raise ValueError("`breaks` must be finite")

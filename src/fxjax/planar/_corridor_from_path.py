@@ -8,9 +8,9 @@ obstacle boundary at distances `λ_U` and `λ_L`: the walls are `d_U = λ_U` and
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import Tracer
 from jaxtyping import Array, Float
 
 from .._corridor import Corridor
@@ -146,7 +146,7 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
     points, s, d_lower, d_upper = clearances(path, obstacles, num_samples)
     bad = _crossings(points, obstacles)
     speed = path.speed
-    concrete = not any(isinstance(x, jax.core.Tracer) for x in (bad, speed))
+    concrete = not any(isinstance(x, Tracer) for x in (bad, speed))
     if concrete:
         bad_np = np.asarray(bad)
         if bad_np[0]:

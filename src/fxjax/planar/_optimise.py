@@ -32,6 +32,7 @@ def _solve_path(path, obstacles, system, num_samples, cov0, method, engine, num_
     if engine == "joint":
         corridor = corridor_from_path(path, obstacles, num_samples=num_samples)
         T = corridor.t_off_upper
+        assert T is not None  # corridor_from_path removes the corridor at arrival
         sol = first_excursion(system, corridor, 0.0, T, ts=T[None], cov0=cov0, method=method,
                               **solve_kwargs)
         return sol.log_reliability[-1], T
