@@ -23,6 +23,8 @@ the Riccati equation alone. The hazard of every candidate is then evaluated at t
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import diffrax
 import equinox as eqx
@@ -31,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.core import Tracer
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float, PyTree
 
 from ._corridor import Corridor, log_jump_factor, log_prob_inside_walls
 from ._hazard import AbstractHazard, hazard_rate, resolve_hazard
@@ -248,13 +250,13 @@ def _interpolate_shared(grid: _SharedGrid, t):
 
 def first_excursion_batch(
     system: LinearSystem,
-    corridor_fn,
-    params,
-    t0,
-    t1,
+    corridor_fn: Callable[[PyTree], Corridor],
+    params: PyTree[Float[ArrayLike, "batch ..."]],
+    t0: Float[ArrayLike, ""],
+    t1: Float[ArrayLike, ""],
     *,
-    ts,
-    cov0=None,
+    ts: Float[ArrayLike, " times"],
+    cov0: Float[ArrayLike, "q q"] | None = None,
     method: str | AbstractHazard = "paper",
     num_panels: int = 16,
     nodes_per_panel: int = 8,
@@ -265,7 +267,7 @@ def first_excursion_batch(
     atol: float | None = None,
     max_steps: int = 4096,
     chunk_size: int | None = None,
-    devices=None,
+    devices: Sequence[Any] | None = None,  # jax.Device objects
     throw: bool = True,
 ) -> FirstExcursionSolution:
     """First-excursion probabilities of many corridors for one plant, with `Σ(t)` computed
@@ -304,6 +306,13 @@ def first_excursion_batch(
     `ts` and `cov_y` have shape `(batch, times)`; `cov` is the shared `(times, q, q)` (it does
     not depend on the walls, and a batch copy would cost `batch · times · q²`). `stats` are
     those of the covariance solve.
+
+    **Raises:** `TypeError` / `ValueError` as `first_excursion` for the plant, times and
+    `cov0` (and, on the first candidate, its corridor); `TypeError` for a `corridor_fn` that is
+    not callable or does not return a `Corridor`; `ValueError` for `params` without a common
+    leading batch axis, out-of-range `num_panels`, `nodes_per_panel`, `grading`,
+    `chunk_size`, an unknown `covariance`, `"closed_form"` for a time-varying plant, or no
+    `devices`. Traced values are checked with `eqx.error_if`, for every candidate.
     """
     problem = make_problem(system, None, t0, t1, ts, cov0)
     if not callable(corridor_fn):

@@ -3,12 +3,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.core import Tracer
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._gaussian import log_prob_inside
 from ._walls import AbstractWall, ConstantWall, _float_array, as_wall
@@ -51,6 +53,10 @@ class Corridor(eqx.Module):
     the wall is gone. `walls_at` is the only place that says so; every engine calls it.
     Switch-on, removal and the jumps of a `PiecewiseWall` are all jumps of the corridor, and
     every engine applies the same jump law to them (`log_jump_factor`).
+
+    **Raises:** `ValueError` for a NaN or non-scalar wall, `d_L ≥ d_U` (constant walls),
+    non-scalar or non-finite times, or a removal before `t_on` (concrete values); walls that
+    vary in time are checked inside the solves.
     """
 
     lower: AbstractWall
@@ -59,8 +65,16 @@ class Corridor(eqx.Module):
     t_off_lower: Float[Array, ""] | None
     t_off_upper: Float[Array, ""] | None
 
-    def __init__(self, lower, upper, *, t_on=None, t_off=None, t_off_lower=None,
-                 t_off_upper=None):
+    def __init__(
+        self,
+        lower: AbstractWall | float | Float[ArrayLike, ""] | Callable,
+        upper: AbstractWall | float | Float[ArrayLike, ""] | Callable,
+        *,
+        t_on: Float[ArrayLike, ""] | None = None,
+        t_off: Float[ArrayLike, ""] | None = None,
+        t_off_lower: Float[ArrayLike, ""] | None = None,
+        t_off_upper: Float[ArrayLike, ""] | None = None,
+    ):
         self.lower = as_wall(lower, name="lower")
         self.upper = as_wall(upper, name="upper")
         self.t_on = _optional_time(t_on, "t_on")
@@ -103,7 +117,7 @@ class Corridor(eqx.Module):
                     if np.asarray(x) < np.asarray(self.t_on):
                         raise ValueError(f"`{name}` = {x} is before `t_on` = {self.t_on}")
 
-    def walls_at(self, t, side: str = "right") -> WallState:
+    def walls_at(self, t: Float[ArrayLike, ""], side: str = "right") -> WallState:
         """The walls at time `t` (`side="right"`: the value from `t` on; `"left"`: just
         before `t`), `∓inf` with zero velocity where a wall does not exist: before `t_on`
         and from its removal time on."""
@@ -130,7 +144,7 @@ class Corridor(eqx.Module):
                 groups.append(jumps)
         return tuple(groups)
 
-    def jump_times(self) -> Array:
+    def jump_times(self) -> Float[Array, " jumps"]:
         """All the jump times (`jump_time_groups`, concatenated): `(jumps,)`, maybe empty."""
         groups = self.jump_time_groups()
         return jnp.concatenate(groups) if groups else jnp.zeros((0,))

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.core import Tracer
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from ._corridor import Corridor
 from ._linalg import psd_factor
@@ -368,14 +368,14 @@ def _times_in_dtype(corridor: Corridor, dtype) -> Corridor:
 def monte_carlo(
     system: LinearSystem,
     corridor: Corridor,
-    t0,
-    t1,
+    t0: float | Float[ArrayLike, ""],
+    t1: float | Float[ArrayLike, ""],
     *,
-    ts,
+    ts: Float[ArrayLike, " times"],
     num_paths: int,
-    key,
-    dt=None,
-    cov0=None,
+    key: PRNGKeyArray,
+    dt: float | None = None,
+    cov0: Float[ArrayLike, "q q"] | None = None,
     chunk_size: int = 8192,
     num_trajectories: int = 0,
     crossing: str = "hermite",
@@ -411,7 +411,12 @@ def monte_carlo(
     - `rtol`, `atol`: tolerances of the per-step transition ODEs (time-varying plants);
       default `rtol = max(1e-10, 100 eps)`, `atol = 1e-3 rtol` for the dtype's `eps`.
 
-    **Returns:** a `MonteCarloSolution`.
+    **Returns:** a `MonteCarloSolution` at `ts`.
+
+    **Raises:** `TypeError` / `ValueError` as `first_excursion` for the problem; `TypeError`
+    for a non-integer `num_paths`, `chunk_size` or `num_trajectories`, or a `key` that is not
+    a PRNG key; `ValueError` for traced times, non-positive sizes or `dt`, more
+    `num_trajectories` than paths, or an unknown `crossing`.
 
     A validator, not a differentiable solver: the grid is built in Python from the times,
     and each chunk of paths runs as one jit-compiled `lax.scan` over the grid.

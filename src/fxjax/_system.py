@@ -21,7 +21,7 @@ class AbstractTimeFunction(eqx.Module):
     leaves, so they can be differentiated, vmapped and jit-compiled like any other input.
     """
 
-    def __call__(self, t):
+    def __call__(self, t: Float[ArrayLike, ""]) -> Array:
         raise NotImplementedError
 
 
@@ -30,7 +30,7 @@ class Constant(AbstractTimeFunction):
 
     value: Array
 
-    def __call__(self, t):
+    def __call__(self, t: Float[ArrayLike, ""]) -> Array:
         return self.value
 
 
@@ -42,9 +42,9 @@ class FunctionOfTime(AbstractTimeFunction):
     (its fields are then leaves), e.g. `fxjax.examples.MassVaryingOscillator`.
     """
 
-    fn: Callable
+    fn: Callable  # t -> array
 
-    def __call__(self, t):
+    def __call__(self, t: Float[ArrayLike, ""]) -> Array:
         return self.fn(t)
 
 
@@ -88,13 +88,21 @@ class LinearSystem(eqx.Module):
 
     Arrays are wrapped in `Constant`, so the code always calls `system.A(t)`. A callable that
     is an `eqx.Module` keeps its array fields as differentiable leaves.
+
+    **Raises:** `ValueError` for shapes that do not match `C`, NaN/inf in a constant `A` or `G`,
+    or a constant `G` with `C G ≠ 0`; time-varying `A`, `G` are checked inside the solves.
     """
 
     A: Callable
     G: Callable
     C: Float[Array, " q"]
 
-    def __init__(self, A, G, C):
+    def __init__(
+        self,
+        A: Float[ArrayLike, "q q"] | Callable[[Float[Array, ""]], Float[Array, "q q"]],
+        G: Float[ArrayLike, "q m"] | Callable[[Float[Array, ""]], Float[Array, "q m"]],
+        C: Float[ArrayLike, " q"] | Float[ArrayLike, "1 q"],
+    ):
         self.A = as_time_function(A, name="A")
         self.G = as_time_function(G, name="G")
         C = jnp.asarray(C)
@@ -140,7 +148,8 @@ class LinearSystem(eqx.Module):
         """Whether `A` and `G` are constants (enables closed-form covariances)."""
         return is_time_invariant(self.A) and is_time_invariant(self.G)
 
-    def output_moments(self, t, cov):
+    def output_moments(self, t: Float[ArrayLike, ""], cov: Float[Array, "q q"]
+                       ) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
         """`(Σ_y, Σ_ρ, Σ_ẏ)` at time `t` (paper, Table 2): `CΣCᵀ`, `CΣAᵀCᵀ`, `CAΣAᵀCᵀ`."""
         return output_moments(self.A(t), self.C, cov)
 

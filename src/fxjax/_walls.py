@@ -7,7 +7,7 @@ users only ever write `d(t)`.
 from __future__ import annotations
 
 import abc
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -35,20 +35,21 @@ class AbstractWall(AbstractTimeFunction):
     """
 
     @abc.abstractmethod
-    def __call__(self, t):
+    def __call__(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         """`d(t)`, a scalar."""
 
     @abc.abstractmethod
-    def left_limit(self, t):
+    def left_limit(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         """`d(t−)`: equal to `d(t)` except at a jump time."""
 
     @abc.abstractmethod
     def jump_times(self) -> Float[Array, " jumps"]:
         """The times where `d` may jump (a 1-D array, possibly empty)."""
 
-    def value_and_velocity(self, t, side: str = "right") -> tuple[Array, Array]:
+    def value_and_velocity(self, t: Float[ArrayLike, ""], side: str = "right"
+                           ) -> tuple[Float[Array, ""], Float[Array, ""]]:
         """`(d(t), ḋ(t))` (`side="right"`) or `(d(t−), ḋ(t−))` (`side="left"`), the velocity
-        by forward-mode autodiff (a jvp in `t`)."""
+        by forward-mode autodiff (a jvp in `t`); the velocity of an infinite wall is 0."""
         t = _float_array(t)
         fn = self.__call__ if side == "right" else self.left_limit
         d, v = jax.jvp(fn, (t,), (jnp.ones_like(t),))
@@ -60,7 +61,7 @@ class AbstractWall(AbstractTimeFunction):
 class AbstractSmoothWall(AbstractWall):
     """A wall without jumps: subclasses implement only `__call__(t)`."""
 
-    def left_limit(self, t):
+    def left_limit(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         return self(t)
 
     def jump_times(self) -> Float[Array, " jumps"]:
@@ -75,7 +76,7 @@ class ConstantWall(AbstractSmoothWall):
     def __init__(self, value: ArrayLike):
         self.value = _float_array(value)
 
-    def __call__(self, t):
+    def __call__(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         return self.value + jnp.zeros_like(t, dtype=self.value.dtype)
 
 
@@ -87,13 +88,14 @@ class SinusoidWall(AbstractSmoothWall):
     period: Float[Array, ""]
     phase: Float[Array, ""]
 
-    def __init__(self, offset, amplitude, period, phase=0.0):
+    def __init__(self, offset: Float[ArrayLike, ""], amplitude: Float[ArrayLike, ""],
+                 period: Float[ArrayLike, ""], phase: Float[ArrayLike, ""] = 0.0):
         self.offset = _float_array(offset)
         self.amplitude = _float_array(amplitude)
         self.period = _float_array(period)
         self.phase = _float_array(phase)
 
-    def __call__(self, t):
+    def __call__(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         return self.offset + self.amplitude * jnp.sin(2 * jnp.pi * t / self.period + self.phase)
 
 
@@ -105,12 +107,15 @@ class InterpolatedWall(AbstractSmoothWall):
     end segments are extended as straight lines. `values` are differentiable leaves.
     (Hand-written: diffrax's `backward_hermite_coefficients` uses backward differences,
     which lag the data; a wall wants centred slopes.)
+
+    **Raises:** `ValueError` for knots and values of different shapes, fewer than two knots,
+    or knots that are not strictly increasing (when concrete).
     """
 
     knots: Float[Array, " k"]
     values: Float[Array, " k"]
 
-    def __init__(self, knots: ArrayLike, values: ArrayLike):
+    def __init__(self, knots: Float[ArrayLike, " k"], values: Float[ArrayLike, " k"]):
         self.knots = _float_array(knots)
         self.values = _float_array(values)
 
@@ -133,7 +138,7 @@ class InterpolatedWall(AbstractSmoothWall):
         inner = (self.values[2:] - self.values[:-2]) / (self.knots[2:] - self.knots[:-2])
         return jnp.concatenate([secant[:1], inner, secant[-1:]])
 
-    def __call__(self, t):
+    def __call__(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         k, y = self.knots, self.values
         m = self._slopes()
         i = jnp.clip(jnp.searchsorted(k, t, side="right") - 1, 0, k.shape[0] - 2)
@@ -156,9 +161,9 @@ class FunctionWall(AbstractSmoothWall):
     """Wraps a user callable `t -> scalar`. Its closure's arrays are constants to JAX; write
     an `AbstractSmoothWall` subclass to make parameters differentiable leaves."""
 
-    fn: Callable
+    fn: Callable  # t -> scalar
 
-    def __call__(self, t):
+    def __call__(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         return jnp.asarray(self.fn(t))
 
 
@@ -182,7 +187,8 @@ class PiecewiseWall(AbstractWall):
     breaks: Float[Array, " b"]
     pieces: tuple[AbstractWall, ...]
 
-    def __init__(self, breaks: ArrayLike, pieces):
+    def __init__(self, breaks: Float[ArrayLike, " b"],
+                 pieces: Sequence[AbstractWall | float | Callable]):
         self.breaks = jnp.atleast_1d(_float_array(breaks))
         self.pieces = tuple(as_wall(p, name=f"pieces[{i}]") for i, p in enumerate(pieces))
 
@@ -206,10 +212,10 @@ class PiecewiseWall(AbstractWall):
         values = jnp.stack([jnp.broadcast_to(fn(p), jnp.shape(t)) for p in self.pieces])
         return jnp.take(values, index, axis=0)
 
-    def __call__(self, t):
+    def __call__(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         return self._select(t, "right")
 
-    def left_limit(self, t):
+    def left_limit(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         return self._select(t, "left")
 
     def jump_times(self) -> Float[Array, " jumps"]:
