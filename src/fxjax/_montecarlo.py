@@ -414,8 +414,8 @@ def monte_carlo(
     **Returns:** a `MonteCarloSolution` at `ts`.
 
     **Raises:** `TypeError` / `ValueError` as `first_excursion` for the problem; `TypeError`
-    for a non-integer `num_paths`, `chunk_size` or `num_trajectories`, or a `key` that is not
-    a PRNG key; `ValueError` for traced times, non-positive sizes or `dt`, more
+    for traced times, a non-integer `num_paths`, `chunk_size` or `num_trajectories`, or a
+    `key` that is not a PRNG key; `ValueError` for non-positive sizes or `dt`, more
     `num_trajectories` than paths, or an unknown `crossing`.
 
     A validator, not a differentiable solver: the grid is built in Python from the times,

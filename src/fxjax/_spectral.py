@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._gaussian import variance_floor
 
@@ -142,10 +142,19 @@ class SpectralMoments(eqx.Module):
         return jnp.where(positive, jnp.sqrt(jnp.where(positive, q2, 1.0)), 0.0)
 
 
-def spectral_moments(A: Float[Array, "q q"], G: Float[Array, "q m"],
-                     C: Float[Array, " q"]) -> SpectralMoments:
+def spectral_moments(A: Float[ArrayLike, "q q"], G: Float[ArrayLike, "q m"],
+                     C: Float[ArrayLike, " q"]) -> SpectralMoments:
     """`λ₀, λ₁, λ₂` of `y = C x` for the stationary plant `dx = A x dt + G dw` (module
-    docstring). Differentiable in `A`, `G`, `C`; jit- and vmap-compatible."""
+    docstring). Differentiable in `A`, `G`, `C`; jit- and vmap-compatible.
+
+    **Arguments:**
+
+    - `A`: `(q, q)` a stable plant matrix.
+    - `G`: `(q, m)` the noise input matrix.
+    - `C`: `(q,)` the output row.
+
+    **Returns:** the `SpectralMoments` (`bandwidth` `q`, `mean_frequency` `ω̄`).
+    """
     dtype = jnp.result_type(A, G, C)
     A = jnp.asarray(A, dtype)
     G = jnp.asarray(G, dtype)

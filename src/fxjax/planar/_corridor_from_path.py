@@ -7,11 +7,13 @@ obstacle boundary at distances `λ_U` and `λ_L`: the walls are `d_U = λ_U` and
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jax.core import Tracer
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from .._corridor import Corridor
 from .._walls import AbstractSmoothWall
@@ -49,7 +51,7 @@ class ClearanceWall(AbstractSmoothWall):
         return jnp.where(left_ok & right_ok, centred,
                          jnp.where(left_ok, left, jnp.where(right_ok, right, 0.0)))
 
-    def __call__(self, t):
+    def __call__(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         k, y_raw = self.knots, self.values
         finite = jnp.isfinite(y_raw)
         y = jnp.where(finite, y_raw, 0.0)
@@ -66,10 +68,15 @@ class ClearanceWall(AbstractSmoothWall):
         return jnp.where(ok, value, self.sign * jnp.inf)
 
 
-def clearances(path: BSplinePath, obstacles, num_samples: int = 512):
-    """`(points, s, d_lower, d_upper)` along the path: `(N, 2)`, `(N,)`, and the signed lateral
-    clearances `(N,)` to the first obstacle on the right (`≤ 0`, `-inf` if none) and on the
-    left (`≥ 0`, `+inf` if none)."""
+def clearances(
+    path: BSplinePath, obstacles: Sequence[AbstractObstacle], num_samples: int = 512
+) -> tuple[Float[Array, "N 2"], Float[Array, " N"], Float[Array, " N"], Float[Array, " N"]]:
+    """The lateral clearances along `path` at `num_samples` (`N`) points.
+
+    **Returns:** `(points, s, d_lower, d_upper)`: the points `(N, 2)`, their arclengths `(N,)`,
+    and the signed lateral clearances `(N,)` to the first obstacle on the right (`≤ 0`, `-inf`
+    if none) and on the left (`≥ 0`, `+inf` if none).
+    """
     points, tangents, s = path.sample(num_samples)
     normals = jnp.stack([-tangents[:, 1], tangents[:, 0]], axis=-1)  # left normal
     up = jnp.full(points.shape[:1], jnp.inf, points.dtype)
@@ -104,14 +111,19 @@ def _crossings(points, obstacles):
     return bad
 
 
-def path_is_clear(path: BSplinePath, obstacles, *, num_samples: int = 512):
-    """Whether `path` stays outside every obstacle and crosses no boundary (a bool array;
-    vmap it to filter candidate paths before a batched solve)."""
+def path_is_clear(path: BSplinePath, obstacles: Sequence[AbstractObstacle], *,
+                  num_samples: int = 512) -> Bool[Array, ""]:
+    """Whether `path` stays outside every obstacle and crosses no boundary.
+
+    **Returns:** a scalar bool array; `vmap` it to filter candidate paths before a batched
+    solve.
+    """
     points, _, _ = path.sample(num_samples)
     return ~jnp.any(_crossings(points, tuple(obstacles))) & (path.speed > 0)
 
 
-def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, t_on=None,
+def corridor_from_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle], *,
+                       num_samples: int = 512, t_on: Float[ArrayLike, ""] | None = None,
                        remove_at_end: bool = True) -> Corridor:
     """The corridor of lateral clearances along `path` among `obstacles`.
 
@@ -131,8 +143,11 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
     one obstacle to another (it slides off a disc or round a polygon's corner) the clearance
     is the hard minimum over obstacles, so it jumps; the wall interpolates the jump over one
     grid step `L / (num_samples - 1)` with a steep but finite C¹ segment, and the gradient is
-    that of the obstacle hit at each sample. A path starting inside an obstacle, or entering
-    or crossing one, raises (`ValueError` for concrete inputs, else a runtime error).
+    that of the obstacle hit at each sample.
+
+    **Raises:** `TypeError` for a `path` that is not a `BSplinePath` or an obstacle that is not
+    an `AbstractObstacle`; `ValueError` for a path starting inside an obstacle, or entering or
+    crossing one (concrete inputs; else an `eqx.error_if` runtime error).
     """
     if not isinstance(path, BSplinePath):
         raise TypeError(f"`path` must be a fxjax.planar.BSplinePath, got {type(path).__name__}")

@@ -3,15 +3,22 @@ by gradient descent through geometry, walls and the joint solve, with optax."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optax
+from jaxtyping import Array, ArrayLike, Float
 
 from .._batch import first_excursion_batch
 from .._cost import risk_cost
 from .._first_excursion import first_excursion
+from .._hazard import AbstractHazard
+from .._system import LinearSystem
 from ._corridor_from_path import corridor_from_path
+from ._obstacles import AbstractObstacle
 from ._path import BSplinePath
 
 
@@ -46,9 +53,12 @@ def _solve_path(path, obstacles, system, num_samples, cov0, method, engine, num_
     return sol.log_reliability[0, -1], T
 
 
-def path_risk_cost(path: BSplinePath, obstacles, system, *, num_samples: int = 256,
-                   cov0=None, method="paper", log: bool = True, engine: str = "joint",
-                   num_panels: int = 64, **solve_kwargs):
+def path_risk_cost(path: BSplinePath, obstacles: Sequence[AbstractObstacle],
+                   system: LinearSystem, *, num_samples: int = 256,
+                   cov0: Float[ArrayLike, "q q"] | None = None,
+                   method: str | AbstractHazard = "paper", log: bool = True,
+                   engine: str = "joint", num_panels: int = 64,
+                   **solve_kwargs: Any) -> Float[Array, ""]:
     """`J` (or `log J`) of following `path` among `obstacles` with the plant `system`:
     the corridor of lateral clearances, switched on at the start and removed at arrival
     `T = L / U`, solved on `[0, T]`. Differentiable in the control points and `U`.
@@ -57,7 +67,13 @@ def path_risk_cost(path: BSplinePath, obstacles, system, *, num_samples: int = 2
     wall segments where a ray slides onto or off an obstacle; `engine="batch"` uses
     `first_excursion_batch` with one candidate and `num_panels` fixed panels (cheaper, but on
     such steep walls it converges slowly: measured 2.4e-2 vs 5.7e-2 for `P_hit` at 64 panels
-    on the notebook's channel). `solve_kwargs` go to whichever is used."""
+    on the notebook's channel). `solve_kwargs` go to whichever is used.
+
+    **Returns:** `log J` (default) or `J`, a scalar.
+
+    **Raises:** `ValueError` for an unknown `engine`, and as `corridor_from_path` and the
+    chosen engine do.
+    """
     log_rel, T = _solve_path(path, obstacles, system, num_samples, cov0, method, engine,
                              num_panels, solve_kwargs)
     return risk_cost(T, log_rel, log=log)
@@ -68,18 +84,21 @@ class PathOptimisation(eqx.Module):
     `P_hit(T)` and `T` per iteration (`(steps + 1,)`, entry 0 for the initial path)."""
 
     path: BSplinePath
-    cost: jax.Array
-    p_hit: jax.Array
-    duration: jax.Array
+    cost: Float[Array, " steps+1"]
+    p_hit: Float[Array, " steps+1"]
+    duration: Float[Array, " steps+1"]
     best_step: int = eqx.field(static=True)
 
 
-def optimise_path(path: BSplinePath, obstacles, system, *, steps: int = 60,
+def optimise_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle],
+                  system: LinearSystem, *, steps: int = 60,
                   learning_rate: float = 0.05,
                   optimiser: optax.GradientTransformation | None = None,
-                  fix_ends: bool = True, num_samples: int = 256, cov0=None, method="paper",
+                  fix_ends: bool = True, num_samples: int = 256,
+                  cov0: Float[ArrayLike, "q q"] | None = None,
+                  method: str | AbstractHazard = "paper",
                   engine: str = "joint", num_panels: int = 64,
-                  **solve_kwargs) -> PathOptimisation:
+                  **solve_kwargs: Any) -> PathOptimisation:
     """Descend `log J` with respect to the control points (the speed `U` is kept: with a plant
     that does not depend on `U`, `J` only falls as `U` grows; differentiate `path_risk_cost`
     with respect to `U` when the plant depends on it).
@@ -91,6 +110,10 @@ def optimise_path(path: BSplinePath, obstacles, system, *, steps: int = 60,
       `optimiser`: any optax transformation instead.
     - `fix_ends`: keep the first and last control points (start and goal) fixed.
     - `engine`, `num_panels`, `num_samples`, `cov0`, `method`: as in `path_risk_cost`.
+
+    **Returns:** a `PathOptimisation` with the best iterate and the history of `J`.
+
+    **Raises:** `ValueError` for a negative or non-integer `steps`, and as `path_risk_cost`.
 
     Each step is one jit-compiled value-and-gradient of the solve.
     """
