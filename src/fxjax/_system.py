@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable
 
 import equinox as eqx
@@ -20,8 +21,9 @@ class AbstractTimeFunction(eqx.Module):
     leaves, so they can be differentiated, vmapped and jit-compiled like any other input.
     """
 
+    @abc.abstractmethod
     def __call__(self, t):
-        raise NotImplementedError
+        """The value at time `t`."""
 
 
 class Constant(AbstractTimeFunction):

@@ -85,9 +85,9 @@ class AbstractObstacle(eqx.Module):
     def contains(self, points: Float[Array, "N 2"]) -> Bool[Array, " N"]:
         """Whether each point is inside (never for an open polyline)."""
 
+    @abc.abstractmethod
     def segments(self):
         """`(starts, ends)` `(M, 2)` of the boundary, or `None` (a disc)."""
-        return None
 
 
 class Polyline(AbstractObstacle):
@@ -172,3 +172,6 @@ class Disc(AbstractObstacle):
     def contains(self, points):
         d = points - self.centre
         return jnp.sum(d * d, axis=-1) < self.radius**2
+
+    def segments(self):
+        return None
