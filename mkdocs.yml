@@ -94,4 +94,5 @@ nav:
       - Path optimisation: notebooks/path_optimisation.ipynb
   - Benchmarks: benchmarks.md
   - Accuracy: accuracy.md
+  - "Note: batched LAPACK deadlock": xla_cpu_lapack_deadlock.md
   - API reference: api.md

@@ -97,9 +97,9 @@ class AbstractObstacle(eqx.Module):
     def contains(self, points: Float[Array, "N 2"]) -> Bool[Array, " N"]:
         """Whether each point is inside (never for an open polyline)."""
 
+    @abc.abstractmethod
     def segments(self) -> tuple[Float[Array, "M 2"], Float[Array, "M 2"]] | None:
         """`(starts, ends)` `(M, 2)` of the boundary, or `None` (a disc)."""
-        return None
 
 
 class Polyline(AbstractObstacle):
@@ -197,3 +197,6 @@ class Disc(AbstractObstacle):
     def contains(self, points: Float[Array, "N 2"]) -> Bool[Array, " N"]:
         d = points - self.centre
         return jnp.sum(d * d, axis=-1) < self.radius**2
+
+    def segments(self) -> None:
+        return None
