@@ -315,14 +315,17 @@ def _simulate_chunk(g: _Grid, C, init_factor, key, path_ids, num_paths, hermite,
 
 
 @eqx.filter_jit
-def _prepare(problem: Problem, grid, num_steps, rtol, atol):
+def _prepare(problem: Problem, grid: Float[Array, " grid"], *, num_steps: Int[Array, ""],
+             rtol: float, atol: float) -> tuple[_Grid, Float[Array, "q q"]]:
     problem = check_problem(problem)
     grid_data = _make_grid(problem.system, problem.corridor, grid, num_steps, rtol, atol)
     return grid_data, _noise_factor(problem.cov0)
 
 
 @eqx.filter_jit
-def _run_chunk(g, C, init_factor, key, chunk, chunk_size, num_paths, hermite, num_record):
+def _run_chunk(g: _Grid, C: Float[Array, " q"], init_factor: Float[Array, "q q"],
+               key: PRNGKeyArray, chunk: Int[Array, ""], *, chunk_size: int,
+               num_paths: Int[Array, ""], hermite: Bool[Array, ""], num_record: int):
     """Chunk number `chunk` (paths `chunk · chunk_size` onwards), see `_simulate_chunk`.
     Compiled once per `(q, steps, chunk_size, num_record)`, whatever `num_paths` is, and
     for both crossing tests."""
@@ -451,8 +454,8 @@ def monte_carlo(
     grid_np, ts_index = _build_grid(t0, t1, ts, corridor, dt, dtype)
     num_steps = grid_np.shape[0] - 1
     padded = np.pad(grid_np, (0, -num_steps % _STEP_BLOCK), mode="edge")
-    g, init_factor = _prepare(problem, jnp.asarray(padded, dtype), jnp.asarray(num_steps),
-                              rtol, atol)
+    g, init_factor = _prepare(problem, jnp.asarray(padded, dtype),
+                              num_steps=jnp.asarray(num_steps), rtol=rtol, atol=atol)
     hermite = jnp.asarray(crossing == "hermite")
     C = system.C.astype(dtype)
 
@@ -468,8 +471,9 @@ def monte_carlo(
         chunks = tqdm(chunks, desc="monte_carlo", unit="chunk")
     totals = None
     for c in chunks:
-        part, ys, hit = _run_chunk(g, C, init_factor, key, jnp.asarray(c), chunk_size,
-                                   jnp.asarray(num_paths), hermite, num_trajectories)
+        part, ys, hit = _run_chunk(g, C, init_factor, key, jnp.asarray(c),
+                                   chunk_size=chunk_size, num_paths=jnp.asarray(num_paths),
+                                   hermite=hermite, num_record=num_trajectories)
         if c == 0:
             sample_y, sample_hit = ys, hit  # the first `num_trajectories` paths
         if progress:
