@@ -29,6 +29,8 @@ theme:
 
 markdown_extensions:
   - admonition
+  - pymdownx.arithmatex:     # keeps `$...$` in docstrings intact (shown as TeX; no MathJax is loaded)
+      generic: true
   - pymdownx.details
   - pymdownx.superfences
   - pymdownx.highlight

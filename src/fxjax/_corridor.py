@@ -17,8 +17,14 @@ from ._walls import AbstractWall, ConstantWall, _float_array, as_wall
 
 
 class WallState(eqx.Module):
-    """The walls at one time: positions `d_L, d_U` (`∓inf` where there is no wall, or the
-    wall has been removed) and velocities `ḋ_L, ḋ_U` (0 for a missing wall)."""
+    """The walls at one time, as `Corridor.walls_at` returns them (and hazards receive them).
+
+    **Fields:**
+
+    - `lower`, `upper`: the positions `d_L, d_U` (`∓inf` where there is no wall: one-sided,
+      not yet switched on, or removed).
+    - `lower_velocity`, `upper_velocity`: `ḋ_L, ḋ_U` (0 for a missing wall).
+    """
 
     lower: Float[Array, ""]
     upper: Float[Array, ""]

@@ -44,7 +44,16 @@ from ._system import LinearSystem, output_moments
 
 class HazardInputs(eqx.Module):
     """What a hazard may use at time `t`: the state covariance and plant at `t`, and the
-    output moments of Table 2 (`Σ_y`, `Σ_ρ`, `Σ_ẏ`, and `Σ_c` of Eq. 7, clamped at 0)."""
+    output moments of Table 2.
+
+    **Fields:**
+
+    - `t`: the time; `cov`: `(q, q)` the state covariance `Σ(t)`; `A`: `(q, q)` `A(t)`;
+      `C`: `(q,)` the output row.
+    - `cov_y`, `cov_rho`, `cov_ydot`: `Σ_y = CΣCᵀ`, `Σ_ρ = CΣAᵀCᵀ`, `Σ_ẏ = CAΣAᵀCᵀ`.
+    - `cov_c`: `Σ_c = Σ_ẏ − Σ_ρ²/Σ_y` (Eq. 7), clamped at 0.
+    - `degenerate`: a bool, `Σ_y ≈ 0` (e.g. the start from zero covariance).
+    """
 
     t: Float[Array, ""]
     cov: Float[Array, "q q"]

@@ -96,8 +96,14 @@ def stationary_covariance(A: Float[Array, "q q"], G: Float[Array, "q m"]) -> Flo
     """`Σ∞` solving `A Σ + Σ Aᵀ + G Gᵀ = 0` (Kronecker form, `solve_small`; the plants here
     are small).
 
-    For a Hurwitz `A` this is the stationary covariance; otherwise the solution, if any, is
-    not a covariance (see `spectral_moments`, which checks)."""
+    **Arguments:**
+
+    - `A`: `(q, q)` the plant matrix; `G`: `(q, m)` the noise input matrix.
+
+    **Returns:** `(q, q)` the symmetric solution. For a Hurwitz `A` this is the stationary
+    covariance; otherwise the solution, if any, is not a covariance (see `spectral_moments`,
+    which checks).
+    """
     q = A.shape[0]
     eye = jnp.eye(q, dtype=A.dtype)
     lyap = jnp.kron(A, eye) + jnp.kron(eye, A)  # row-major vec(AΣ + ΣAᵀ)
@@ -112,7 +118,15 @@ class SpectralMoments(eqx.Module):
     the plant has no stationary covariance: unstable or marginal `A`, or `λ₀ = 0`, `λ₂ = 0`).
 
     Where `valid` is False the moments are replaced by those of a white-noise-like broadband
-    process (`q = 1`), so downstream formulas stay finite."""
+    process (`q = 1`), so downstream formulas stay finite.
+
+    **Fields:**
+
+    - `lambda0`, `lambda1`, `lambda2`: `λ₀, λ₁, λ₂`.
+    - `valid`: a bool, whether the plant has a stationary covariance.
+    - `hilbert`: `(q,)` `Cov(x, ŷ)` of the state with the Hilbert transform of `y`.
+    - `quadrature`: `(q,)` `ℓ` with `ŷ ≈ ℓᵀ x`.
+    """
 
     lambda0: Float[Array, ""]
     lambda1: Float[Array, ""]

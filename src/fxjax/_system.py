@@ -28,7 +28,12 @@ class AbstractTimeFunction(eqx.Module):
 
 
 class Constant(AbstractTimeFunction):
-    """A value that does not depend on time."""
+    """A value that does not depend on time (what `LinearSystem` makes of an array).
+
+    **Arguments:**
+
+    - `value`: the array returned at every `t`.
+    """
 
     value: Array
 
@@ -37,7 +42,11 @@ class Constant(AbstractTimeFunction):
 
 
 class FunctionOfTime(AbstractTimeFunction):
-    """Wraps a user callable `t -> value`.
+    """Wraps a user callable `t -> value` (what `LinearSystem` makes of a plain function).
+
+    **Arguments:**
+
+    - `fn`: the callable.
 
     Arrays captured by the callable's closure are constants to JAX transforms: to
     differentiate or vmap with respect to them, write the function as an `eqx.Module`

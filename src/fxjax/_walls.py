@@ -69,7 +69,12 @@ class AbstractSmoothWall(AbstractWall):
 
 
 class ConstantWall(AbstractSmoothWall):
-    """`d(t) = value`; `value = ±inf` for a one-sided corridor."""
+    """`d(t) = value`; `value = ±inf` for a one-sided corridor.
+
+    **Arguments:**
+
+    - `value`: the wall position, a scalar (a differentiable leaf).
+    """
 
     value: Float[Array, ""]
 
@@ -81,7 +86,13 @@ class ConstantWall(AbstractSmoothWall):
 
 
 class SinusoidWall(AbstractSmoothWall):
-    """`d(t) = offset + amplitude · sin(2π t / period + phase)` (the form of Eq. 11)."""
+    """`d(t) = offset + amplitude · sin(2π t / period + phase)` (the form of Eq. 11).
+
+    **Arguments:**
+
+    - `offset`, `amplitude`, `period`, `phase`: scalars (differentiable leaves); `phase`
+      defaults to 0.
+    """
 
     offset: Float[Array, ""]
     amplitude: Float[Array, ""]
@@ -101,6 +112,11 @@ class SinusoidWall(AbstractSmoothWall):
 
 class InterpolatedWall(AbstractSmoothWall):
     """A C¹ cubic Hermite (Catmull-Rom) curve through samples `(knots[i], values[i])`.
+
+    **Arguments:**
+
+    - `knots`: `(k,)` strictly increasing times, `k ≥ 2`.
+    - `values`: `(k,)` wall positions at the knots (differentiable leaves).
 
     Slopes at interior knots are centred differences, at the ends one-sided differences, so
     `ḋ(t)` is continuous and no `jump_ts` are needed. Outside `[knots[0], knots[-1]]` the
@@ -158,8 +174,14 @@ class InterpolatedWall(AbstractSmoothWall):
 
 
 class FunctionWall(AbstractSmoothWall):
-    """Wraps a user callable `t -> scalar`. Its closure's arrays are constants to JAX; write
-    an `AbstractSmoothWall` subclass to make parameters differentiable leaves."""
+    """Wraps a user callable `t -> scalar` (what `Corridor` makes of a plain function). Its
+    closure's arrays are constants to JAX; write an `AbstractSmoothWall` subclass to make
+    parameters differentiable leaves.
+
+    **Arguments:**
+
+    - `fn`: the callable `t -> d(t)`.
+    """
 
     fn: Callable  # t -> scalar
 

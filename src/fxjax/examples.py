@@ -18,7 +18,14 @@ __all__ = ["Example", "MassVaryingOscillator", "example1", "example2"]
 
 
 class Example(eqx.Module):
-    """A plant, a corridor and a horizon `[t0, t1]`."""
+    """A plant, a corridor and a horizon `[t0, t1]`.
+
+    **Fields:**
+
+    - `name`: `"example1"` or `"example2"`.
+    - `system`: the `LinearSystem`; `corridor`: the `Corridor`.
+    - `t0`, `t1`: the horizon (floats).
+    """
 
     name: str = eqx.field(static=True)
     system: LinearSystem
@@ -64,7 +71,12 @@ def example1(dtype: DTypeLike | None = None) -> Example:
 
 class MassVaryingOscillator(AbstractTimeFunction):
     """`A(t)` of `ÿ + b/m(t) ẏ + k/m(t) y = f w` with `m(t) = m0 - m_rate t` (Eq. 12),
-    state `[y, ẏ]`. Fields are differentiable leaves."""
+    state `[y, ẏ]`.
+
+    **Arguments:**
+
+    - `m0`, `m_rate`, `b`, `k`: scalars (differentiable leaves).
+    """
 
     m0: Float[Array, ""]
     m_rate: Float[Array, ""]

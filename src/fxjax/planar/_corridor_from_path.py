@@ -28,7 +28,13 @@ class ClearanceWall(AbstractSmoothWall):
     Slopes are centred differences where both neighbours are finite, one-sided differences
     where one is, 0 otherwise. Beyond the last knot the wall holds its last value.
     (`InterpolatedWall` needs finite values; a planar wall is one-sided where a ray meets
-    nothing, so it gets its own subclass.)
+    nothing, so it gets its own subclass.) Made by `corridor_from_path`.
+
+    **Fields:**
+
+    - `knots`: `(k,)` increasing times `s_i / U`; `values`: `(k,)` clearances, `±inf` where a
+      ray meets nothing.
+    - `sign`: `+1` for an upper wall (missing samples are `+inf`), `-1` for a lower one.
     """
 
     knots: Float[Array, " k"]
@@ -73,6 +79,11 @@ def clearances(
 ) -> tuple[Float[Array, "N 2"], Float[Array, " N"], Float[Array, " N"], Float[Array, " N"]]:
     """The lateral clearances along `path` at `num_samples` (`N`) points.
 
+    **Arguments:**
+
+    - `path`: the `BSplinePath`; `obstacles`: a sequence of `AbstractObstacle`s.
+    - `num_samples`: `N`, equal steps of the spline parameter.
+
     **Returns:** `(points, s, d_lower, d_upper)`: the points `(N, 2)`, their arclengths `(N,)`,
     and the signed lateral clearances `(N,)` to the first obstacle on the right (`≤ 0`, `-inf`
     if none) and on the left (`≥ 0`, `+inf` if none).
@@ -114,6 +125,10 @@ def _crossings(points, obstacles):
 def path_is_clear(path: BSplinePath, obstacles: Sequence[AbstractObstacle], *,
                   num_samples: int = 512) -> Bool[Array, ""]:
     """Whether `path` stays outside every obstacle and crosses no boundary.
+
+    **Arguments:**
+
+    - `path`, `obstacles`, `num_samples`: as in `corridor_from_path`.
 
     **Returns:** a scalar bool array; `vmap` it to filter candidate paths before a batched
     solve.

@@ -103,7 +103,11 @@ class AbstractObstacle(eqx.Module):
 
 
 class Polyline(AbstractObstacle):
-    """An open polyline, e.g. a channel bank: `vertices (m, 2)`, `m ≥ 2`, not self-intersecting.
+    """An open polyline, e.g. a channel bank.
+
+    **Arguments:**
+
+    - `vertices`: `(m, 2)`, `m ≥ 2`, not self-intersecting (differentiable leaves).
 
     **Raises:** `ValueError` for a wrong shape, non-finite or repeated consecutive vertices, or
     a self-intersection (checked when the vertices are concrete).
@@ -129,7 +133,11 @@ class Polyline(AbstractObstacle):
 
 
 class Polygon(AbstractObstacle):
-    """A simple polygon `vertices (m, 2)`, `m ≥ 3` (closed implicitly, either orientation).
+    """A simple polygon, closed implicitly, of either orientation.
+
+    **Arguments:**
+
+    - `vertices`: `(m, 2)`, `m ≥ 3`, not self-intersecting (differentiable leaves).
 
     **Raises:** `ValueError` as `Polyline` does.
     """
@@ -162,7 +170,11 @@ class Polygon(AbstractObstacle):
 
 
 class Disc(AbstractObstacle):
-    """A disc of `radius > 0` about `centre (2,)`.
+    """A disc.
+
+    **Arguments:**
+
+    - `centre`: `(2,)`; `radius`: `> 0` (differentiable leaves).
 
     **Raises:** `ValueError` for a wrong shape or a radius `≤ 0` (when concrete).
     """

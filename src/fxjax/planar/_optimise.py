@@ -67,7 +67,16 @@ def path_risk_cost(path: BSplinePath, obstacles: Sequence[AbstractObstacle],
     wall segments where a ray slides onto or off an obstacle; `engine="batch"` uses
     `first_excursion_batch` with one candidate and `num_panels` fixed panels (cheaper, but on
     such steep walls it converges slowly: measured 2.4e-2 vs 5.7e-2 for `P_hit` at 64 panels
-    on the notebook's channel). `solve_kwargs` go to whichever is used.
+    on the notebook's channel).
+
+    **Arguments:**
+
+    - `path`: the `BSplinePath`; `obstacles`: a sequence of `AbstractObstacle`s; `system`: the
+      plant, whose output `y` is the cross-track error.
+    - `num_samples`, `cov0`, `method`: as in `corridor_from_path` and `first_excursion`.
+    - `log`: return `log J` (default, better conditioned for optimisers) or `J`.
+    - `engine`: `"joint"` or `"batch"`; `num_panels`: the batched engine's panels.
+    - `solve_kwargs`: passed to whichever engine is used.
 
     **Returns:** `log J` (default) or `J`, a scalar.
 
@@ -80,8 +89,15 @@ def path_risk_cost(path: BSplinePath, obstacles: Sequence[AbstractObstacle],
 
 
 class PathOptimisation(eqx.Module):
-    """The result of `optimise_path`: the best path found (iterate `best_step`), and `J`,
-    `P_hit(T)` and `T` per iteration (`(steps + 1,)`, entry 0 for the initial path)."""
+    """The result of `optimise_path`.
+
+    **Fields:**
+
+    - `path`: the best path found (iterate `best_step`).
+    - `cost`, `p_hit`, `duration`: `J`, `P_hit(T)` and `T` per iteration (`(steps + 1,)`,
+      entry 0 for the initial path).
+    - `best_step`: the iteration of `path`.
+    """
 
     path: BSplinePath
     cost: Float[Array, " steps+1"]
