@@ -21,6 +21,10 @@ from ._hazard import (
     available_methods as available_methods,
     register_hazard as register_hazard,
 )
+from ._importance import (
+    ImportanceSamplingSolution as ImportanceSamplingSolution,
+    importance_sampling as importance_sampling,
+)
 from ._lowdamping import (
     AutoHazard as AutoHazard,
     EnvelopeHazard as EnvelopeHazard,
