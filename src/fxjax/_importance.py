@@ -323,7 +323,7 @@ def importance_sampling(
         zeros = jnp.zeros(num_times, dtype)
         return ImportanceSamplingSolution(
             ts=ts, p_hit=zeros, stderr=zeros, p_sum=zeros,
-            num_used=jnp.zeros(num_times, int), mean_count=jnp.zeros((), dtype),
+            num_used=jnp.zeros(num_times, jnp.int32), mean_count=jnp.zeros((), dtype),
             num_paths=num_paths, num_steps=int(num_steps), dt=float(np.max(np.diff(grid_np))))
 
     cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
@@ -347,7 +347,8 @@ def importance_sampling(
     stderr = np.where(enough, p_sum * np.sqrt(var_w / n_t), p_sum)
     return ImportanceSamplingSolution(
         ts=ts, p_hit=cast(p_hit), stderr=cast(stderr), p_sum=cast(p_sum),
-        num_used=jnp.asarray(used.astype(np.int64)), mean_count=cast(count / num_paths), num_paths=num_paths, num_steps=int(num_steps),
+        num_used=jnp.asarray(used.astype(np.int32)), mean_count=cast(count / num_paths),
+        num_paths=num_paths, num_steps=int(num_steps),
         dt=float(np.max(np.diff(grid_np))))
 
 
