@@ -42,6 +42,7 @@ from jaxtyping import Array, Float, Int
 
 from ._first_excursion import prepare_inputs
 from ._montecarlo import (
+    _STEP_BLOCK,
     _build_grid,
     _check_key,
     _concrete_float,
@@ -213,8 +214,22 @@ def _run_chunk(ev: _Events, key, chunk, chunk_size, num_paths):
     # the horizon t uses them with the count N_t.
     use = valid[None] & (k[None] <= ev.ts_index[:, None])
     w = jnp.where(use, 1.0 / jnp.maximum(count_t, 1).astype(dtype), 0.0)
-    return (jnp.sum(use, axis=1), jnp.sum(w, axis=1), jnp.sum(w * w, axis=1),
-            jnp.sum(jnp.where(valid, counts[-1], 0)).astype(dtype))
+    # Count, mean and centred sum of squares (two-pass: no cancellation when all weights are
+    # equal), combined across chunks by `_combine`.
+    n = jnp.sum(use, axis=1)
+    mean = jnp.sum(w, axis=1) / jnp.maximum(n, 1).astype(dtype)
+    m2 = jnp.sum(jnp.where(use, (w - mean[:, None]) ** 2, 0.0), axis=1)
+    return n, mean, m2, jnp.sum(jnp.where(valid, counts[-1], 0)).astype(dtype)
+
+
+def _combine(a, b):
+    """Merges `(count, mean, M2, total count)` of two groups of samples (Chan et al. 1979)."""
+    na, ma, m2a, ca = a
+    nb, mb, m2b, cb = b
+    n = na + nb
+    safe = np.maximum(n, 1)
+    delta = mb - ma
+    return n, ma + delta * nb / safe, m2a + m2b + delta**2 * na * nb / safe, ca + cb
 
 
 # --------------------------------------------------------------------------------------
@@ -302,20 +317,24 @@ def importance_sampling(
             raise ValueError(f"`dt` must be a positive finite step, got {dt}")
     grid_np, ts_index = _build_grid(t0, t1, ts, corridor, dt, dtype)
     num_steps = grid_np.shape[0] - 1
-    g, init_factor = _prepare(system, corridor, t0, t1, ts, cov0, jnp.asarray(grid_np, dtype),
+    # Padded like monte_carlo's grid (identity steps, no noise, no walls) so that grids of
+    # similar length share a compilation.
+    padded = np.pad(grid_np, (0, -num_steps % _STEP_BLOCK), mode="edge")
+    g, init_factor = _prepare(system, corridor, t0, t1, ts, cov0, jnp.asarray(padded, dtype),
                               jnp.asarray(num_steps), rtol, atol)
 
     # Output mean and covariance on the grid, and the elementary events.
     f64 = lambda x: np.asarray(x, np.float64)  # noqa: E731
     C = f64(system.C)
-    offsets = np.zeros((num_steps, q))
+    offsets = np.zeros((padded.shape[0] - 1, q))
     mean_y, S = _output_moments(f64(g.phi), f64(g.noise), f64(init_factor), C, mean0, offsets)
     sigma = np.sqrt(np.maximum(np.diag(S), 0.0))
     lower, upper = f64(g.lower), f64(g.upper)
     log_p = np.concatenate([_log_prob_beyond(upper - mean_y, sigma),
                             _log_prob_beyond(mean_y - lower, sigma)])
+    n_grid = padded.shape[0]
     log_p_sum = np.logaddexp.accumulate(
-        np.logaddexp(log_p[: num_steps + 1], log_p[num_steps + 1:]))[ts_index]
+        np.logaddexp(log_p[:n_grid], log_p[n_grid:]))[ts_index]
     p_sum = np.exp(log_p_sum)
     num_times = ts.shape[0]
     if not np.isfinite(log_p_sum[-1]):
@@ -334,15 +353,15 @@ def importance_sampling(
     totals = None
     for c in range(-(-num_paths // chunk_size)):
         part = _run_chunk(ev, key, jnp.asarray(c), chunk_size, jnp.asarray(num_paths))
-        totals = part if totals is None else tuple(a + b for a, b in zip(totals, part))
-    used, s1, s2, count = (f64(x) for x in totals)
+        part = tuple(f64(x) for x in part)
+        totals = part if totals is None else _combine(totals, part)
+    used, mean_w, m2, count = totals
     # Per report time t: P_sum(t) times the mean of 1 / N_t over the `used` samples whose
     # drawn event is at or before t (all of them at t1). With fewer than two such samples
     # there is no variance estimate: the error bar is then the union bound P_sum(t).
     enough = used >= 2
     n_t = np.maximum(used, 1)
-    mean_w = s1 / n_t
-    var_w = np.maximum(s2 - n_t * mean_w**2, 0.0) / np.maximum(n_t - 1, 1)
+    var_w = m2 / np.maximum(n_t - 1, 1)
     p_hit = np.where(used > 0, p_sum * mean_w, 0.0)
     stderr = np.where(enough, p_sum * np.sqrt(var_w / n_t), p_sum)
     return ImportanceSamplingSolution(
