@@ -4,8 +4,8 @@ Writes `benchmarks/results/rare_events.json` and prints the markdown table of
 `docs/rare_events.md`. Run: `python benchmarks/rare_events.py` (float64, ~2 min on 2 cores).
 
 - well damped: Example 1's plant and walls (Eq. 10-11) scaled by `s` about `y = 0`;
-- lightly damped: `ẍ + 2ζ ẋ + x = sqrt(4ζ) ξ` (`σ∞ = 1`), `ζ = 0.05`, from rest, `|x| < k`,
-  `T = 50`.
+- lightly damped: `ẍ + 2ζ ẋ + x = sqrt(4ζ) ξ` (`σ∞ = 1`), `ζ = 0.05, 0.02`, from rest,
+  `|x| < k`, `T = 50`.
 
 IS uses 2000 samples at the default grid step `dt` and at `dt / 2` (the grid bias: IS
 estimates the grid event, below the continuous one); the reference is the `dt / 2` value.
@@ -46,8 +46,26 @@ def oscillator(zeta, k, T=50.0):
 def cases():
     for s in (1.6, 1.8, 2.0, 2.2, 2.4):
         yield dict(plant="Example 1 (well damped)", param=f"s = {s}"), scaled_example1(s)
-    for k in (3.5, 4.0, 4.5, 5.0, 5.5):
-        yield dict(plant="oscillator ζ = 0.05", param=f"k = {k}"), oscillator(0.05, k)
+    for zeta in (0.05, 0.02):
+        for k in (4.5, 5.0, 5.5, 6.0, 6.5):
+            yield dict(plant=f"oscillator ζ = {zeta}", param=f"k = {k}"), oscillator(zeta, k)
+
+
+def grid_event_check(num_paths=100_000):
+    """IS against Monte Carlo on the same grid event (`crossing="grid"`), and the grid's bias
+    against the continuous-time event (`crossing="hermite"`), where MC is cheap."""
+    system, corridor, t0, t1 = scaled_example1(1.15)
+    ts = jnp.array([20.0, 40.0])
+    is_ = fxjax.importance_sampling(system, corridor, t0, t1, ts=ts, num_paths=N,
+                                    key=jax.random.key(0))
+    out = dict(is_p=is_.p_hit.tolist(), is_se=is_.stderr.tolist())
+    for crossing in ("grid", "hermite"):
+        mc = fxjax.monte_carlo(system, corridor, t0, t1, ts=ts, num_paths=num_paths,
+                               key=jax.random.key(1), crossing=crossing)
+        out[f"mc_{crossing}"] = mc.p_hit.tolist()
+        out[f"mc_{crossing}_se"] = mc.stderr.tolist()
+    print(json.dumps(out), flush=True)
+    return out
 
 
 def main():
@@ -69,8 +87,9 @@ def main():
             row[m] = float(sol.p_hit[0])
         rows.append(row)
         print(json.dumps(row), flush=True)
+    check = grid_event_check()
     out = pathlib.Path(__file__).parent / "results" / "rare_events.json"
-    out.write_text(json.dumps(rows, indent=1))
+    out.write_text(json.dumps(dict(rows=rows, grid_event=check), indent=1))
     print(table(rows))
 
 

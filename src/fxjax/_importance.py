@@ -49,6 +49,7 @@ from ._montecarlo import (
     _positive_int,
     _prepare,
     _times_in_dtype,
+    check_mean0,
     default_dt,
 )
 
@@ -100,32 +101,26 @@ class ImportanceSamplingSolution(eqx.Module):
 # --------------------------------------------------------------------------------------
 
 
-def _output_moments(phi, noise, init_factor, C, mean0, offsets):
-    """`(m_y, S)`: the output mean `m_y(t_k)` and covariance `S_jk = Cov(y_j, y_k)` on the grid,
-    from `x_{k+1} = Φ_k x_k + offsets_k + L_k z_{k+1}`, `x_0 = mean0 + L_init z_0`.
+def _output_covariance(phi, noise, init_factor, C):
+    """`S_jk = Cov(y_j, y_k)` on the grid, from `x_{k+1} = Φ_k x_k + L_k z_{k+1}`,
+    `x_0 = L_init z_0`.
 
     `W[:, k] = Cov(x_j, y_k)` for `k <= j` is carried forward (`W <- Φ_j W`), and the new column
     `P_{j+1} C` appended, so the cost is `O(K² q²)` and the memory `O(K²)`."""
     K = phi.shape[0]
     q = C.shape[0]
     P = init_factor @ init_factor.T
-    m = mean0.copy()
     W = np.zeros((q, K + 1))
     S = np.zeros((K + 1, K + 1))
-    mean_y = np.zeros(K + 1)
     W[:, 0] = P @ C
     S[0, 0] = C @ W[:, 0]
-    mean_y[0] = C @ m
     for j in range(K):
         W[:, : j + 1] = phi[j] @ W[:, : j + 1]
         P = phi[j] @ P @ phi[j].T + noise[j] @ noise[j].T
         P = 0.5 * (P + P.T)
-        m = phi[j] @ m + offsets[j]
         W[:, j + 1] = P @ C
         S[j + 1, : j + 2] = C @ W[:, : j + 2]
-        mean_y[j + 1] = C @ m
-    S = np.tril(S) + np.tril(S, -1).T
-    return mean_y, S
+    return np.tril(S) + np.tril(S, -1).T
 
 
 # --------------------------------------------------------------------------------------
@@ -140,10 +135,9 @@ class _Events(eqx.Module):
     noise: Float[Array, "steps q q"]
     init_factor: Float[Array, "q q"]
     C: Float[Array, " q"]
-    mean_y: Float[Array, " grid"]
     S: Float[Array, "grid grid"]
     sigma: Float[Array, " grid"]
-    lower: Float[Array, " grid"]  # ∓inf where no wall
+    lower: Float[Array, " grid"]  # d - m_y, ∓inf where no wall
     upper: Float[Array, " grid"]
     log_p: Float[Array, " events"]  # log P_e: upper events 0..K, then lower events
     ts_index: Int[Array, " times"]
@@ -197,7 +191,7 @@ def _run_chunk(ev: _Events, key, chunk, chunk_size, num_paths):
     sigma_safe = jnp.where(ok, sigma_k, 1.0)
     y0_k = jnp.take_along_axis(y0, k[None], axis=0)[0]
     coef = jnp.where(ok, (tau - y0_k / sigma_safe) / sigma_safe, 0.0)
-    y = ev.mean_y[:, None] + y0 + ev.S[:, k] * coef[None]
+    y = y0 + ev.S[:, k] * coef[None]  # the zero-mean fluctuation; walls are d - m_y
 
     trig_up = y >= ev.upper[:, None]
     trig_lo = y <= ev.lower[:, None]
@@ -235,20 +229,6 @@ def _combine(a, b):
 # --------------------------------------------------------------------------------------
 # Front
 # --------------------------------------------------------------------------------------
-
-
-def check_mean0(mean0, q, dtype):
-    """`m(t0)` as a concrete `(q,)` float64 numpy array (zeros when `None`)."""
-    if mean0 is None:
-        return np.zeros(q)
-    if isinstance(mean0, jax.core.Tracer):
-        raise TypeError("`mean0` must be concrete here (call outside `jit`)")
-    m = np.asarray(jnp.asarray(mean0, dtype), np.float64)
-    if m.shape != (q,):
-        raise ValueError(f"`mean0` must have shape ({q},), got {m.shape}")
-    if not np.all(np.isfinite(m)):
-        raise ValueError("`mean0` contains NaN or inf")
-    return m
 
 
 def importance_sampling(
@@ -321,17 +301,15 @@ def importance_sampling(
     # similar length share a compilation.
     padded = np.pad(grid_np, (0, -num_steps % _STEP_BLOCK), mode="edge")
     g, init_factor = _prepare(system, corridor, t0, t1, ts, cov0, jnp.asarray(padded, dtype),
-                              jnp.asarray(num_steps), rtol, atol)
+                              jnp.asarray(num_steps), rtol, atol, mean0)
 
-    # Output mean and covariance on the grid, and the elementary events.
+    # Output covariance on the grid, and the elementary events against the walls of the
+    # zero-mean fluctuation (`g.lower`, `g.upper` are `d - m_y`).
     f64 = lambda x: np.asarray(x, np.float64)  # noqa: E731
-    C = f64(system.C)
-    offsets = np.zeros((padded.shape[0] - 1, q))
-    mean_y, S = _output_moments(f64(g.phi), f64(g.noise), f64(init_factor), C, mean0, offsets)
+    S = _output_covariance(f64(g.phi), f64(g.noise), f64(init_factor), f64(system.C))
     sigma = np.sqrt(np.maximum(np.diag(S), 0.0))
     lower, upper = f64(g.lower), f64(g.upper)
-    log_p = np.concatenate([_log_prob_beyond(upper - mean_y, sigma),
-                            _log_prob_beyond(mean_y - lower, sigma)])
+    log_p = np.concatenate([_log_prob_beyond(upper, sigma), _log_prob_beyond(-lower, sigma)])
     n_grid = padded.shape[0]
     log_p_sum = np.logaddexp.accumulate(
         np.logaddexp(log_p[:n_grid], log_p[n_grid:]))[ts_index]
@@ -346,7 +324,7 @@ def importance_sampling(
             num_paths=num_paths, num_steps=int(num_steps), dt=float(np.max(np.diff(grid_np))))
 
     cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-    ev = _Events(g.phi, g.noise, init_factor, system.C.astype(dtype), cast(mean_y), cast(S),
+    ev = _Events(g.phi, g.noise, init_factor, system.C.astype(dtype), cast(S),
                  cast(sigma), cast(lower), cast(upper), cast(log_p),
                  jnp.asarray(ts_index))
     chunk_size = min(chunk_size, num_paths)

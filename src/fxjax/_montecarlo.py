@@ -17,6 +17,11 @@ by default, inside each step on the cubic Hermite interpolant of `y` built from 
 end between grid points (the interpolant's error is then the only time-step bias; halving
 `dt` changes `P_hit` within noise on the paper's examples, see the README).
 
+A drift `b(t)` and an initial mean `mean0` enter through the output mean `m_y = C m`,
+`m' = A m + b` (one tight-tolerance solve on the grid): by linearity a path is `m_y` plus a
+zero-mean path, so the zero-mean simulation runs against the walls `d - m_y` (moving at
+`ḋ - ṁ_y`) and the law on the grid stays exact.
+
 The grid contains `t0`, `t1`, every report time in `ts`, the switch-on time and the removal
 times exactly, so switch-on (hit if outside at `t_on`, right-continuous) and removal (a wall
 exists on `[t_on, t_off)`) follow `Corridor.walls_at` with no rounding of times.
@@ -35,7 +40,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._corridor import Corridor
 from ._first_excursion import check_values, prepare_inputs
-from ._system import LinearSystem, covariance_rhs, van_loan
+from ._system import LinearSystem, covariance_rhs, mean_rhs, van_loan
 
 __all__ = ["MonteCarloSolution", "monte_carlo"]
 
@@ -50,7 +55,8 @@ class MonteCarloSolution(eqx.Module):
     - `stderr`: `(times,)` its binomial standard error `sqrt(p (1 - p) / num_paths)`.
     - `num_hits`: `(times,)` the number of paths that have left by each time.
     - `mean_y`, `std_y`: `(times,)` the sample mean and standard deviation of the output
-      `y = C x` over all paths (unconstrained: hit paths are not removed).
+      `y = C x` over all paths (unconstrained: hit paths are not removed); the mean is the
+      exact `m_y(t)` plus the sample mean of the zero-mean fluctuation.
     - `num_paths`, `num_steps`, `dt`: the number of paths, of grid steps, the largest step.
     - `crossing`: how excursions were detected (`"hermite"` or `"grid"`).
     - `sample_ts`: `(grid,)` the simulation grid, or `None` without sample trajectories.
@@ -226,11 +232,36 @@ class _Grid(eqx.Module):
     upper_raw_velocity: Float[Array, " grid"]
     lower_on: Bool[Array, " steps"]
     upper_on: Bool[Array, " steps"]
+    mean_y: Float[Array, " grid"]  # the output mean m_y = C m (walls above are d - m_y)
 
 
-def _make_grid(system, corridor, grid, num_steps, rtol, atol) -> _Grid:
+def _mean_on_grid(system, grid, mean0, rtol, atol):
+    """`(m_y, ṁ_y)` on the grid: the output mean `C m` of `m' = A m + b`, `m(t0) = mean0`
+    (one diffrax solve at the tolerances of the transitions), and its rate `C (A m + b)`
+    (`ẏ = C (A x + b)` since `C G = 0`). Zeros without drift or initial mean."""
+    dtype = grid.dtype
+    if mean0 is None and not system.has_drift:
+        zeros = jnp.zeros(grid.shape, dtype)
+        return zeros, zeros
+
+    def field(t, m, args):
+        return mean_rhs(system.A(t), system.drift_at(t), m).astype(dtype)
+
+    m0 = jnp.zeros(system.num_states, dtype) if mean0 is None else jnp.asarray(mean0, dtype)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(field), diffrax.Tsit5(), grid[0], grid[-1], None, m0,
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        saveat=diffrax.SaveAt(ts=grid), max_steps=100_000,
+    )
+    m = sol.ys
+    rate = jax.vmap(lambda t, m: system.C @ field(t, m, None))(grid, m)
+    return (m @ system.C).astype(dtype), rate.astype(dtype)
+
+
+def _make_grid(system, corridor, grid, num_steps, rtol, atol, mean0=None) -> _Grid:
     """The grid's precomputed data; steps from `num_steps` on are padding (identity
-    transition, no noise, no walls) so that grids of similar length share a compilation."""
+    transition, no noise, no walls) so that grids of similar length share a compilation.
+    The walls are those of the zero-mean fluctuation, `d - m_y` moving at `ḋ - ṁ_y`."""
     dtype = grid.dtype
     q = system.num_states
     phi, noise = _transitions(system, grid, rtol, atol)
@@ -256,9 +287,12 @@ def _make_grid(system, corridor, grid, num_steps, rtol, atol) -> _Grid:
     # Absent walls (±inf) are masked by `*_on`; zero them so no inf - inf is ever formed.
     d_l, v_l = (jnp.where(jnp.isfinite(d_l), x, 0.0) for x in (d_l, v_l))
     d_u, v_u = (jnp.where(jnp.isfinite(d_u), x, 0.0) for x in (d_u, v_u))
+    m_y, v_y = _mean_on_grid(system, grid, mean0, rtol, atol)
     return _Grid(phi.astype(dtype), noise.astype(dtype), CA, (grid[1:] - grid[:-1]),
-                 lower, upper, d_l.astype(dtype), d_u.astype(dtype), v_l.astype(dtype),
-                 v_u.astype(dtype), lower_on, upper_on)
+                 (lower - m_y).astype(dtype), (upper - m_y).astype(dtype),
+                 (d_l - m_y).astype(dtype), (d_u - m_y).astype(dtype),
+                 (v_l - v_y).astype(dtype), (v_u - v_y).astype(dtype), lower_on, upper_on,
+                 m_y)
 
 
 # --------------------------------------------------------------------------------------
@@ -318,9 +352,22 @@ def _simulate_chunk(g: _Grid, C, init_factor, key, path_ids, num_paths, hermite,
 
 
 @eqx.filter_jit
-def _prepare(system, corridor, t0, t1, ts, cov0, grid, num_steps, rtol, atol):
+def _prepare(system, corridor, t0, t1, ts, cov0, grid, num_steps, rtol, atol, mean0=None):
     cov0 = check_values(system, corridor, t0, t1, ts, cov0)
-    return _make_grid(system, corridor, grid, num_steps, rtol, atol), _noise_factor(cov0)
+    g = _make_grid(system, corridor, grid, num_steps, rtol, atol, mean0)
+    return g, _noise_factor(cov0)
+
+
+def check_mean0(mean0, q, dtype):
+    """`m(t0)` as a `(q,)` array of `dtype` (`None` stays `None`: zero), checked if concrete."""
+    if mean0 is None:
+        return None
+    m = jnp.asarray(mean0, dtype)
+    if m.shape != (q,):
+        raise ValueError(f"`mean0` must have shape ({q},), got {m.shape}")
+    if not isinstance(m, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(m))):
+        raise ValueError("`mean0` contains NaN or inf")
+    return m
 
 
 @eqx.filter_jit
@@ -377,6 +424,7 @@ def monte_carlo(
     key,
     dt=None,
     cov0=None,
+    mean0=None,
     chunk_size: int = 8192,
     num_trajectories: int = 0,
     crossing: str = "hermite",
@@ -388,7 +436,7 @@ def monte_carlo(
     `d_L(t) < y < d_U(t)` by each time in `ts` (the quantity `first_excursion` approximates).
 
     Same inputs and semantics as `first_excursion`: the plant starts at `t0` from
-    `x(t0) ~ N(0, cov0)`; the corridor is on from `t_on` (a path outside at `t_on` has hit
+    `x(t0) ~ N(mean0, cov0)`; the corridor is on from `t_on` (a path outside at `t_on` has hit
     at `t_on`), a wall exists on `[t_on, t_off)`, `∓inf` walls are absent.
 
     **Arguments:**
@@ -402,6 +450,9 @@ def monte_carlo(
       `(t1 - t0) / 200`. The transitions are exact for any step; `dt` only sets how finely
       excursions are looked for.
     - `cov0`: `(q, q)` initial covariance (default zero).
+    - `mean0`: `(q,)` initial mean (default zero). With it or a `drift` on the system, the
+      output mean `m_y(t_k)` comes from one tight-tolerance solve of `m' = A m + b` on the
+      grid, and each path is `m_y` plus the zero-mean simulation (exact by linearity).
     - `chunk_size`: paths simulated together; memory is `O(chunk_size · q + steps · q²)`.
     - `num_trajectories`: also return the outputs of this many paths on the grid.
     - `crossing`: `"hermite"` (default) also looks for excursions inside each step on the
@@ -429,6 +480,7 @@ def monte_carlo(
         raise ValueError(f"`crossing` must be 'hermite' or 'grid', got {crossing!r}")
     key = _check_key(key)
     corridor = _times_in_dtype(corridor, dtype)
+    mean0 = check_mean0(mean0, system.num_states, dtype)
     if rtol is None:
         rtol = max(1e-10, 100 * float(jnp.finfo(dtype).eps))
     if atol is None:
@@ -445,7 +497,7 @@ def monte_carlo(
     num_steps = grid_np.shape[0] - 1
     padded = np.pad(grid_np, (0, -num_steps % _STEP_BLOCK), mode="edge")
     g, init_factor = _prepare(system, corridor, t0, t1, ts, cov0, jnp.asarray(padded, dtype),
-                              jnp.asarray(num_steps), rtol, atol)
+                              jnp.asarray(num_steps), rtol, atol, mean0)
     hermite = jnp.asarray(crossing == "hermite")
     C = system.C.astype(dtype)
 
@@ -473,14 +525,14 @@ def monte_carlo(
     num_hits = jnp.cumsum(new_hits)[idx]
     p_hit = num_hits.astype(dtype) / num_paths
     stderr = jnp.sqrt(p_hit * (1 - p_hit) / num_paths)
-    mean_y = s1[idx] / num_paths
+    mean_y = s1[idx] / num_paths + g.mean_y[idx]
     var_y = jnp.maximum(s2[idx] / num_paths - mean_y**2, 0.0) * (num_paths
                                                                  / max(num_paths - 1, 1))
     std_y = jnp.sqrt(var_y)
 
     sample_ts = None
     if num_trajectories > 0:
-        sample_y = sample_y[:, : num_steps + 1]
+        sample_y = sample_y[:, : num_steps + 1] + g.mean_y[: num_steps + 1]
         sample_ts = jnp.asarray(grid_np, dtype)
     else:
         sample_y = sample_hit = None

@@ -75,7 +75,8 @@ def _is_concrete(x) -> bool:
 
 
 class LinearSystem(eqx.Module):
-    """The plant `dx = A(t) x dt + G(t) dw`, `y = C x` with `C G = 0` (paper, Section 2.1).
+    """The plant `dx = (A(t) x + b(t)) dt + G(t) dw`, `y = C x` with `C G = 0` (paper,
+    Section 2.1, with a known drift `b`).
 
     **Arguments:**
 
@@ -83,6 +84,11 @@ class LinearSystem(eqx.Module):
     - `G`: `(q, m)` array, or a callable `t -> (q, m)`; `w` is a unit Wiener process.
     - `C`: `(q,)` output row. The method requires `C G(t) = 0` for all `t` (no direct
       feed-through of noise to the output); `first_excursion` checks it.
+    - `drift`: `None` (the paper's zero-mean plant), a `(q,)` array or a callable
+      `t -> (q,)`: a deterministic input (a current, a cross-wind, a feed-forward command).
+      The state mean then follows `m' = A m + b`, the output mean is `m_y = C m`, and the
+      first-excursion problem is the zero-mean one with walls `d(t) - m_y(t)`; `Σ` does not
+      change.
 
     Arrays are wrapped in `Constant`, so the code always calls `system.A(t)`. A callable that
     is an `eqx.Module` keeps its array fields as differentiable leaves.
@@ -91,10 +97,12 @@ class LinearSystem(eqx.Module):
     A: Callable
     G: Callable
     C: Float[Array, " q"]
+    drift: Callable | None
 
-    def __init__(self, A, G, C):
+    def __init__(self, A, G, C, *, drift=None):
         self.A = as_time_function(A, name="A")
         self.G = as_time_function(G, name="G")
+        self.drift = None if drift is None else as_time_function(drift, name="drift")
         C = jnp.asarray(C)
         if not jnp.issubdtype(C.dtype, jnp.inexact):
             C = C.astype(jnp.result_type(float))
@@ -113,9 +121,14 @@ class LinearSystem(eqx.Module):
                              f"got {a_shape}")
         if len(g_shape) != 2 or g_shape[0] != q:
             raise ValueError(f"`G(t)` must have shape ({q}, m), got {g_shape}")
+        if self.drift is not None:
+            b_shape = jax.eval_shape(self.drift, 0.0).shape
+            if b_shape != (q,):
+                raise ValueError(f"`drift` (b(t)) must have shape ({q},) to match `C`, got "
+                                 f"{b_shape}")
         # Eager checks for constant, concrete matrices; everything else is checked
         # inside the solve with `eqx.error_if`.
-        for name, fn in (("A", self.A), ("G", self.G)):
+        for name, fn in (("A", self.A), ("G", self.G), ("drift", self.drift)):
             if is_time_invariant(fn) and _is_concrete(fn.value):
                 if not np.all(np.isfinite(np.asarray(fn.value))):
                     raise ValueError(f"`{name}` contains NaN or inf")
@@ -137,6 +150,17 @@ class LinearSystem(eqx.Module):
     def time_invariant(self) -> bool:
         """Whether `A` and `G` are constants (enables closed-form covariances)."""
         return is_time_invariant(self.A) and is_time_invariant(self.G)
+
+    @property
+    def has_drift(self) -> bool:
+        """Whether a drift `b(t)` was given (the mean may then be nonzero)."""
+        return self.drift is not None
+
+    def drift_at(self, t):
+        """`b(t)`, zeros without a drift."""
+        if self.drift is None:
+            return jnp.zeros(self.num_states, self.C.dtype)
+        return self.drift(t)
 
     def output_moments(self, t, cov):
         """`(Σ_y, Σ_ρ, Σ_ẏ)` at time `t` (paper, Table 2): `CΣCᵀ`, `CΣAᵀCᵀ`, `CAΣAᵀCᵀ`."""
@@ -177,6 +201,11 @@ def van_loan(A, G, h):
     return Phi, 0.5 * (Q + Q.T)
 
 
+def mean_rhs(A, b, mean):
+    """`m' = A m + b`, the state mean of `dx = (A x + b) dt + G dw`."""
+    return A @ mean + b
+
+
 def check_system_values(system: LinearSystem, ts: ArrayLike, token):
     """Value checks inside jit (`eqx.error_if`) at the sample times `ts`: finite `A`, `G`
     and `C G = 0`. Returns `token` with the checks attached."""
@@ -186,6 +215,9 @@ def check_system_values(system: LinearSystem, ts: ArrayLike, token):
     G = jnp.broadcast_to(G, (ts.shape[0],) + G.shape[-2:])
     token = eqx.error_if(token, ~jnp.all(jnp.isfinite(A)), "`A(t)` contains NaN or inf")
     token = eqx.error_if(token, ~jnp.all(jnp.isfinite(G)), "`G(t)` contains NaN or inf")
+    if system.drift is not None:
+        b = jax.vmap(system.drift)(ts)
+        token = eqx.error_if(token, ~jnp.all(jnp.isfinite(b)), "`drift` (b(t)) contains NaN or inf")
     cg = jnp.einsum("q,tqm->tm", system.C, G)
     scale = jnp.linalg.norm(system.C) * jnp.linalg.norm(G, axis=(1, 2))
     bad = jnp.any(jnp.abs(cg) > cg_tolerance(cg.dtype) * scale[:, None])
