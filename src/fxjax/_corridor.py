@@ -21,6 +21,16 @@ class WallState(eqx.Module):
     lower_velocity: Float[Array, ""]
     upper_velocity: Float[Array, ""]
 
+    def shifted(self, mean_y, mean_y_rate) -> WallState:
+        """The walls seen by the zero-mean fluctuation `y - m_y`: `d - m_y` moving at
+        `ḋ - ṁ_y` (a known drift or initial mean). Absent walls stay `∓inf` with velocity 0."""
+        def one(d, v):
+            return d - mean_y, jnp.where(jnp.isfinite(d), v - mean_y_rate, 0.0)
+
+        lower, lower_velocity = one(self.lower, self.lower_velocity)
+        upper, upper_velocity = one(self.upper, self.upper_velocity)
+        return WallState(lower, upper, lower_velocity, upper_velocity)
+
 
 def _optional_time(x, name):
     if x is None:
