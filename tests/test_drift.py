@@ -149,3 +149,15 @@ def test_mean0_shifts_like_moving_the_walls():
     b = fxjax.monte_carlo(system, fxjax.Corridor(shifted(-1), shifted(1)), 0.0, 10.0, **kw)
     np.testing.assert_array_equal(a.num_hits, b.num_hits)
     assert int(a.num_hits[-1]) > 50
+
+
+def test_the_ode_engines_refuse_a_drift_instead_of_ignoring_it():
+    # Until the mean joins the joint and batched solves, a drift must not be dropped
+    # silently (that would report the zero-mean P_hit).
+    system = oscillator(0.2, drift=jnp.array([0.0, 0.25]))
+    corridor = fxjax.Corridor(-3.0, 3.0)
+    with pytest.raises(NotImplementedError, match="drift"):
+        fxjax.first_excursion(system, corridor, 0.0, 1.0, ts=jnp.array([1.0]))
+    with pytest.raises(NotImplementedError, match="drift"):
+        fxjax.first_excursion_batch(system, lambda p: corridor, jnp.zeros((2,)), 0.0, 1.0,
+                                    ts=jnp.array([1.0]))

@@ -304,6 +304,9 @@ def first_excursion_batch(
     those of the covariance solve.
     """
     dtype, t0, t1, ts, cov0 = prepare_inputs(system, None, t0, t1, ts, cov0)
+    if isinstance(system, LinearSystem) and system.has_drift:  # issue 14: not yet wired in
+        raise NotImplementedError("`first_excursion_batch` does not support a `drift` yet; use "
+                                  "`monte_carlo` or `importance_sampling`")
     if not callable(corridor_fn):
         raise TypeError(f"`corridor_fn` must be a callable `params -> Corridor`, got "
                         f"{corridor_fn!r}")

@@ -213,6 +213,9 @@ def first_excursion(
     Works in the dtype of the system's arrays; float64 is recommended on CPU.
     """
     dtype, t0, t1, ts, cov0 = prepare_inputs(system, corridor, t0, t1, ts, cov0)
+    if isinstance(system, LinearSystem) and system.has_drift:  # issue 14: not yet wired in
+        raise NotImplementedError("`first_excursion` does not support a `drift` yet; use "
+                                  "`monte_carlo` or `importance_sampling`")
     hazard = resolve_hazard(method)
     rtol, atol = default_tolerances(dtype, rtol, atol)
     solver = diffrax.Dopri8() if solver is None else solver
