@@ -22,6 +22,11 @@ The grid contains `t0`, `t1`, every report time in `ts` and every jump time of t
 outside the new walls at the jump time has hit, right-continuous) and removal (a wall exists
 on `[t_on, t_off)`) follow `Corridor.walls_at` with no rounding of times; inside a step the
 walls are their values from the step's start to the left limit at its end.
+
+A drift `b(t)` and an initial mean `mean0` enter through the output mean `m_y = C m`,
+`m' = A m + b` (one tight-tolerance solve on the grid): by linearity a path is `m_y` plus a
+zero-mean path, so the zero-mean simulation runs against the walls `d - m_y` (moving at
+`ḋ - ṁ_y`) and the law on the grid stays exact.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._corridor import Corridor
 from ._linalg import psd_factor
-from ._system import LinearSystem, covariance_rhs, van_loan
+from ._system import LinearSystem, covariance_rhs, mean_rhs, van_loan
 from ._validation import Problem, check_problem, make_problem
 
 __all__ = ["MonteCarloSolution", "monte_carlo"]
@@ -53,7 +58,8 @@ class MonteCarloSolution(eqx.Module):
     - `stderr`: `(times,)` its binomial standard error `sqrt(p (1 - p) / num_paths)`.
     - `num_hits`: `(times,)` the number of paths that have left by each time.
     - `mean_y`, `std_y`: `(times,)` the sample mean and standard deviation of the output
-      `y = C x` over all paths (unconstrained: hit paths are not removed).
+      `y = C x` over all paths (unconstrained: hit paths are not removed); the mean is the
+      exact `m_y(t)` plus the sample mean of the zero-mean fluctuation.
     - `num_paths`, `num_steps`, `dt`: the number of paths, of grid steps, the largest step.
     - `crossing`: how excursions were detected (`"hermite"` or `"grid"`).
     - `sample_ts`: `(grid,)` the simulation grid, or `None` without sample trajectories.
@@ -224,11 +230,36 @@ class _Grid(eqx.Module):
     upper_end: Float[Array, "steps 2"]
     lower_on: Bool[Array, " steps"]
     upper_on: Bool[Array, " steps"]
+    mean_y: Float[Array, " grid"]  # the output mean m_y = C m (walls above are d - m_y)
 
 
-def _make_grid(system, corridor, grid, num_steps, rtol, atol) -> _Grid:
+def _mean_on_grid(system, grid, mean0, rtol, atol):
+    """`(m_y, ṁ_y)` on the grid: the output mean `C m` of `m' = A m + b`, `m(t0) = mean0`
+    (one diffrax solve at the tolerances of the transitions), and its rate `C (A m + b)`
+    (`ẏ = C (A x + b)` since `C G = 0`). Zeros without drift or initial mean."""
+    dtype = grid.dtype
+    if mean0 is None and not system.has_drift:
+        zeros = jnp.zeros(grid.shape, dtype)
+        return zeros, zeros
+
+    def field(t, m, args):
+        return mean_rhs(system.A(t), system.drift_at(t), m).astype(dtype)
+
+    m0 = jnp.zeros(system.num_states, dtype) if mean0 is None else jnp.asarray(mean0, dtype)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(field), diffrax.Tsit5(), grid[0], grid[-1], None, m0,
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        saveat=diffrax.SaveAt(ts=grid), max_steps=100_000,
+    )
+    m = sol.ys
+    rate = jax.vmap(lambda t, m: system.C @ field(t, m, None))(grid, m)
+    return (m @ system.C).astype(dtype), rate.astype(dtype)
+
+
+def _make_grid(system, corridor, grid, num_steps, rtol, atol, mean0=None) -> _Grid:
     """The grid's precomputed data; steps from `num_steps` on are padding (identity
-    transition, no noise, no walls) so that grids of similar length share a compilation."""
+    transition, no noise, no walls) so that grids of similar length share a compilation.
+    The walls are those of the zero-mean fluctuation, `d - m_y` moving at `ḋ - ṁ_y`."""
     dtype = grid.dtype
     q = system.num_states
     phi, noise = _transitions(system, grid, rtol, atol)
@@ -238,8 +269,13 @@ def _make_grid(system, corridor, grid, num_steps, rtol, atol) -> _Grid:
     A = jax.vmap(system.A)(grid)
     A = jnp.broadcast_to(A, grid.shape + A.shape[-2:])
     CA = jnp.einsum("i,tij->tj", system.C, A).astype(dtype)
-    walls = jax.vmap(corridor.walls_at)(grid)
-    end = jax.vmap(lambda t: corridor.walls_at(t, side="left"))(grid[1:])
+    # The walls of the zero-mean fluctuation `y - m_y`: `d - m_y` moving at `ḋ - ṁ_y`
+    # (`WallState.shifted`; the mean is continuous, so the same shift applies on both sides
+    # of a jump). Absent walls stay ∓inf.
+    m_y, v_y = _mean_on_grid(system, grid, mean0, rtol, atol)
+    walls = jax.vmap(lambda t, m, v: corridor.walls_at(t).shifted(m, v))(grid, m_y, v_y)
+    end = jax.vmap(lambda t, m, v: corridor.walls_at(t, side="left").shifted(m, v))(
+        grid[1:], m_y[1:], v_y[1:])
     point_pad = jnp.concatenate([jnp.zeros(1, bool), pad])
     lower = jnp.where(point_pad, -jnp.inf, walls.lower).astype(dtype)
     upper = jnp.where(point_pad, jnp.inf, walls.upper).astype(dtype)
@@ -255,7 +291,7 @@ def _make_grid(system, corridor, grid, num_steps, rtol, atol) -> _Grid:
                  lower, upper, finite(walls.lower[:-1], walls.lower_velocity[:-1]),
                  finite(walls.upper[:-1], walls.upper_velocity[:-1]),
                  finite(end.lower, end.lower_velocity), finite(end.upper, end.upper_velocity),
-                 lower_on, upper_on)
+                 lower_on, upper_on, m_y)
 
 
 # --------------------------------------------------------------------------------------
@@ -315,7 +351,8 @@ def _simulate_chunk(g: _Grid, C, init_factor, key, path_ids, num_paths, hermite,
 @eqx.filter_jit
 def _prepare(problem: Problem, grid, num_steps, rtol, atol):
     problem = check_problem(problem)
-    grid_data = _make_grid(problem.system, problem.corridor, grid, num_steps, rtol, atol)
+    grid_data = _make_grid(problem.system, problem.corridor, grid, num_steps, rtol, atol,
+                           problem.mean0)
     return grid_data, _noise_factor(problem.cov0)
 
 
@@ -374,6 +411,7 @@ def monte_carlo(
     key,
     dt=None,
     cov0=None,
+    mean0=None,
     chunk_size: int = 8192,
     num_trajectories: int = 0,
     crossing: str = "hermite",
@@ -385,8 +423,8 @@ def monte_carlo(
     `d_L(t) < y < d_U(t)` by each time in `ts` (the quantity `first_excursion` approximates).
 
     Same inputs and semantics as `first_excursion`: the plant starts at `t0` from
-    `x(t0) ~ N(0, cov0)`; the corridor is on from `t_on` (a path outside at `t_on` has hit
-    at `t_on`), a wall exists on `[t_on, t_off)`, `∓inf` walls are absent; at a jump of a
+    `x(t0) ~ N(mean0, cov0)`; the corridor is on from `t_on` (a path outside at `t_on` has
+    hit at `t_on`), a wall exists on `[t_on, t_off)`, `∓inf` walls are absent; at a jump of a
     `PiecewiseWall` a path outside the new walls has hit.
 
     **Arguments:**
@@ -400,6 +438,9 @@ def monte_carlo(
       `(t1 - t0) / 200`. The transitions are exact for any step; `dt` only sets how finely
       excursions are looked for.
     - `cov0`: `(q, q)` initial covariance (default zero).
+    - `mean0`: `(q,)` initial mean (default zero). With it or a `drift` on the system, the
+      output mean `m_y(t_k)` comes from one tight-tolerance solve of `m' = A m + b` on the
+      grid, and each path is `m_y` plus the zero-mean simulation (exact by linearity).
     - `chunk_size`: paths simulated together; memory is `O(chunk_size · q + steps · q²)`.
     - `num_trajectories`: also return the outputs of this many paths on the grid.
     - `crossing`: `"hermite"` (default) also looks for excursions inside each step on the
@@ -416,7 +457,7 @@ def monte_carlo(
     """
     if corridor is None:
         raise TypeError("`corridor` must be a fxjax.Corridor, got None")
-    problem = make_problem(system, corridor, t0, t1, ts, cov0)
+    problem = make_problem(system, corridor, t0, t1, ts, cov0, mean0)
     dtype, t0, t1, ts = problem.dtype, problem.t0, problem.t1, problem.ts
     num_paths = _positive_int(num_paths, "num_paths")
     chunk_size = _positive_int(chunk_size, "chunk_size")
@@ -428,7 +469,7 @@ def monte_carlo(
         raise ValueError(f"`crossing` must be 'hermite' or 'grid', got {crossing!r}")
     key = _check_key(key)
     corridor = _times_in_dtype(corridor, dtype)
-    problem = Problem(system, corridor, t0, t1, ts, problem.cov0)
+    problem = problem.replace(corridor=corridor)
     if rtol is None:
         rtol = max(1e-10, 100 * float(jnp.finfo(dtype).eps))
     if atol is None:
@@ -473,14 +514,17 @@ def monte_carlo(
     num_hits = jnp.cumsum(new_hits)[idx]
     p_hit = num_hits.astype(dtype) / num_paths
     stderr = jnp.sqrt(p_hit * (1 - p_hit) / num_paths)
-    mean_y = s1[idx] / num_paths
-    var_y = jnp.maximum(s2[idx] / num_paths - mean_y**2, 0.0) * (num_paths
-                                                                 / max(num_paths - 1, 1))
+    # The sums are over the zero-mean fluctuation `y - m_y`: its sample variance is that of
+    # `y`, and `m_y` is added to its sample mean.
+    fluct_mean = s1[idx] / num_paths
+    var_y = jnp.maximum(s2[idx] / num_paths - fluct_mean**2, 0.0) * (num_paths
+                                                                     / max(num_paths - 1, 1))
+    mean_y = fluct_mean + g.mean_y[idx]
     std_y = jnp.sqrt(var_y)
 
     sample_ts = None
     if num_trajectories > 0:
-        sample_y = sample_y[:, : num_steps + 1]
+        sample_y = sample_y[:, : num_steps + 1] + g.mean_y[: num_steps + 1]
         sample_ts = jnp.asarray(grid_np, dtype)
     else:
         sample_y = sample_hit = None

@@ -81,7 +81,8 @@ def default_tolerances(dtype, rtol=None, atol=None, *, kind: str = "joint"):
 class Problem(eqx.Module):
     """A first-excursion problem that has passed the trace-time checks: the plant, the
     corridor (or `None` for the batched engine, whose corridors come per candidate), the
-    horizon `[t0, t1]`, the report times and `Σ(t0)`, all in the working dtype."""
+    horizon `[t0, t1]`, the report times, `Σ(t0)` and the initial mean `m(t0)` (`None`:
+    zero), all in the working dtype."""
 
     system: LinearSystem
     corridor: Corridor | None
@@ -89,10 +90,31 @@ class Problem(eqx.Module):
     t1: Float[Array, ""]
     ts: Float[Array, " times"]
     cov0: Float[Array, "q q"]
+    mean0: Float[Array, " q"] | None = None
 
     @property
     def dtype(self):
         return self.cov0.dtype
+
+    @property
+    def has_mean(self) -> bool:
+        """Whether the state mean can be nonzero (a drift or a `mean0`): static, so that the
+        engines skip the mean entirely for the paper's zero-mean problems."""
+        return self.system.has_drift or self.mean0 is not None
+
+    def mean_at_start(self) -> Float[Array, " q"]:
+        """`m(t0)`: `mean0`, zeros without one."""
+        if self.mean0 is None:
+            return jnp.zeros(self.system.num_states, self.dtype)
+        return self.mean0
+
+    def replace(self, **changes) -> Problem:
+        """A copy with some fields replaced (the checked arrays of `check_problem`, a corridor
+        with its times cast to the dtype)."""
+        fields = dict(system=self.system, corridor=self.corridor, t0=self.t0, t1=self.t1,
+                      ts=self.ts, cov0=self.cov0, mean0=self.mean0)
+        fields.update(changes)
+        return Problem(**fields)
 
 
 def check_types(system, corridor=None):
@@ -102,9 +124,10 @@ def check_types(system, corridor=None):
         raise TypeError(f"`corridor` must be a fxjax.Corridor, got {type(corridor).__name__}")
 
 
-def make_problem(system, corridor, t0, t1, ts, cov0) -> Problem:
+def make_problem(system, corridor, t0, t1, ts, cov0, mean0=None) -> Problem:
     """Trace-time validation and conversion shared by every engine (`corridor=None` for the
-    batched engine, which checks each candidate's corridor with `check_corridor`)."""
+    batched engine, which checks each candidate's corridor with `check_corridor`). `mean0`
+    (`m(t0)`, `(q,)`) stays `None` when not given: the zero-mean problem."""
     check_types(system, corridor)
     dtype = working_dtype(system, cov0)
     q = system.num_states
@@ -150,7 +173,14 @@ def make_problem(system, corridor, t0, t1, ts, cov0) -> Problem:
                 raise ValueError("`cov0` must be symmetric")
             if np.linalg.eigvalsh(0.5 * (c + c.T)).min() < -1e-8 * scale:
                 raise ValueError("`cov0` must be positive semi-definite")
-    return Problem(system, corridor, t0, t1, ts, cov0)
+    if mean0 is not None:
+        mean0 = _as_array(mean0, dtype)
+        if mean0.shape != (q,):
+            raise ValueError(f"`mean0` (the initial state mean) must have shape ({q},), got "
+                             f"{mean0.shape}")
+        if is_concrete(mean0):
+            require(mean0, np.isfinite(np.asarray(mean0)), "`mean0` contains NaN or inf")
+    return Problem(system, corridor, t0, t1, ts, cov0, mean0)
 
 
 def check_samples(problem: Problem) -> Float[Array, " samples"]:
@@ -187,9 +217,12 @@ def check_problem(problem: Problem) -> Problem:
     cov0 = require(cov0, jnp.max(jnp.abs(cov0 - cov0.T)) <= 1e-6 * scale,
                    "`cov0` must be symmetric")
     cov0 = require(cov0, is_positive_semidefinite(cov0), "`cov0` must be positive semi-definite")
-    problem = Problem(problem.system, problem.corridor, t0, t1, ts, cov0)
+    mean0 = problem.mean0
+    if mean0 is not None:
+        mean0 = require(mean0, jnp.all(jnp.isfinite(mean0)), "`mean0` contains NaN or inf")
+    problem = problem.replace(t1=t1, ts=ts, cov0=cov0, mean0=mean0)
     samples = check_samples(problem)
     cov0 = check_system_values(problem.system, samples, cov0)
     if problem.corridor is not None:
         cov0 = check_corridor(problem.corridor, samples, t0, t1, cov0)
-    return Problem(problem.system, problem.corridor, t0, t1, ts, cov0)
+    return problem.replace(cov0=cov0)
