@@ -151,13 +151,170 @@ def test_mean0_shifts_like_moving_the_walls():
     assert int(a.num_hits[-1]) > 50
 
 
-def test_the_ode_engines_refuse_a_drift_instead_of_ignoring_it():
-    # Until the mean joins the joint and batched solves, a drift must not be dropped
-    # silently (that would report the zero-mean P_hit).
+def test_the_batched_engine_refuses_a_drift_instead_of_ignoring_it():
+    # Until the mean joins the batched solve, a drift must not be dropped silently (that
+    # would report the zero-mean P_hit).
     system = oscillator(0.2, drift=jnp.array([0.0, 0.25]))
     corridor = fxjax.Corridor(-3.0, 3.0)
     with pytest.raises(NotImplementedError, match="drift"):
-        fxjax.first_excursion(system, corridor, 0.0, 1.0, ts=jnp.array([1.0]))
-    with pytest.raises(NotImplementedError, match="drift"):
         fxjax.first_excursion_batch(system, lambda p: corridor, jnp.zeros((2,)), 0.0, 1.0,
                                     ts=jnp.array([1.0]))
+
+
+def test_mean0_is_checked_at_the_front_door_of_every_engine():
+    system = oscillator(0.2)
+    corridor = fxjax.Corridor(-3.0, 3.0)
+    kw = dict(ts=jnp.array([1.0]))
+    mc = dict(num_paths=10, key=jax.random.key(0))
+    for run, extra in ((fxjax.first_excursion, {}), (fxjax.monte_carlo, mc),
+                       (fxjax.importance_sampling, mc)):
+        with pytest.raises(ValueError, match="mean0"):
+            run(system, corridor, 0.0, 1.0, mean0=jnp.zeros(3), **kw, **extra)
+        with pytest.raises(ValueError, match="mean0"):
+            run(system, corridor, 0.0, 1.0, mean0=jnp.array([0.0, jnp.nan]), **kw, **extra)
+    # Traced: the same message from inside jit.
+    solve = jax.jit(lambda m: fxjax.first_excursion(system, corridor, 0.0, 1.0, mean0=m,
+                                                    **kw).p_hit)
+    with pytest.raises(Exception, match="mean0"):
+        solve(jnp.array([0.0, jnp.nan]))
+
+
+# ---------------------------------------------------------------------------------------
+# The joint engine (first_excursion): the mean in the one vector field
+# ---------------------------------------------------------------------------------------
+
+
+def oscillator_mean(zeta, f, m0, v0):
+    """The closed-form output mean `m_y(t)` of `oscillator(zeta, drift=[0, f])` from
+    `m(0) = (m0, v0)`: `u = m - f` solves `u'' + 2ζu' + u = 0`."""
+    omega = math.sqrt(1 - zeta**2)
+    u0 = m0 - f
+
+    def mean_y(t):
+        return f + jnp.exp(-zeta * t) * (u0 * jnp.cos(omega * t)
+                                         + (v0 + zeta * u0) / omega * jnp.sin(omega * t))
+
+    return mean_y
+
+
+ZETA, F, M0 = 0.3, 0.5, np.array([-0.8, 0.4])
+TIGHT = dict(rtol=1e-10, atol=1e-13)
+
+
+def _corridor(lower, upper_early, upper_late):
+    """Switched on at t = 1, the upper wall jumps in at t = 6 (both jump factors count)."""
+    upper = fxjax.PiecewiseWall(jnp.array([6.0]), [upper_early, upper_late])
+    return fxjax.Corridor(lower, upper, t_on=1.0)
+
+
+# One hazard of each family (the wall-flux hazards "paper" / "rice", the spectral "vanmarcke",
+# the look-back "envelope" = "auto"): they see only `WallState`, so the shift is theirs too.
+@pytest.mark.parametrize("method", ["paper", "vanmarcke", "envelope"])
+def test_drift_equals_the_zero_mean_solve_with_explicitly_shifted_walls(method):
+    # m_y in closed form; the zero-mean plant against FunctionWalls `d - m_y` (velocities by
+    # autodiff) is the same problem, hazard, switch-on and jump factors included. Both at
+    # tight tolerances: they agree to the solver's accuracy.
+    m_y = oscillator_mean(ZETA, F, *M0)
+    ts = jnp.array([0.5, 1.0, 3.0, 6.0, 10.0])
+    drift = fxjax.first_excursion(oscillator(ZETA, drift=jnp.array([0.0, F])),
+                                  _corridor(-3.0, 3.0, 2.5), 0.0, 10.0, ts=ts,
+                                  cov0=jnp.eye(2), mean0=M0, method=method, **TIGHT)
+
+    def shifted(d):
+        return fxjax.FunctionWall(lambda t: d - m_y(t))
+
+    walls = fxjax.first_excursion(oscillator(ZETA), _corridor(shifted(-3.0), shifted(3.0),
+                                                              shifted(2.5)),
+                                  0.0, 10.0, ts=ts, cov0=jnp.eye(2), method=method, **TIGHT)
+    np.testing.assert_allclose(drift.log_reliability, walls.log_reliability, rtol=1e-6,
+                               atol=1e-12)
+    assert float(drift.p_hit[0]) == 0.0 and float(drift.p_hit[-1]) > 0.05
+    np.testing.assert_allclose(drift.mean_y, m_y(ts), rtol=1e-8, atol=1e-10)
+    np.testing.assert_array_equal(walls.mean_y, np.zeros(5))
+
+
+def test_mean_y_follows_the_closed_form_of_a_time_varying_drift():
+    # b(t) = [0, f (1 - e^{-t})] on the double integrator: m_y'' = f (1 - e^{-t}), so
+    # m_y = m0 + v0 t + f (t²/2 - t + 1 - e^{-t}).
+    system = double_integrator(noise=0.3, drift=Push(jnp.asarray(2.0)))
+    ts = jnp.array([0.5, 1.0, 2.0])
+    sol = fxjax.first_excursion(system, fxjax.Corridor(-20.0, 20.0), 0.0, 2.0, ts=ts,
+                                mean0=jnp.array([0.1, -0.2]), **TIGHT)
+    t = np.asarray(ts)
+    exact = 2.0 * (t**2 / 2 - t + 1 - np.exp(-t)) + 0.1 - 0.2 * t
+    np.testing.assert_allclose(sol.mean_y, exact, rtol=1e-8)
+
+
+def test_zero_drift_and_zero_mean0_change_nothing():
+    corridor = fxjax.Corridor(-2.5, 2.5)
+    ts = jnp.array([5.0, 10.0])
+    base = fxjax.first_excursion(oscillator(ZETA), corridor, 0.0, 10.0, ts=ts, **TIGHT)
+    zero = fxjax.first_excursion(oscillator(ZETA, drift=jnp.zeros(2)), corridor, 0.0, 10.0,
+                                 ts=ts, mean0=jnp.zeros(2), **TIGHT)
+    np.testing.assert_allclose(zero.log_reliability, base.log_reliability, rtol=1e-9)
+    # No mean state at all without a drift or mean0 (the paper's problems pay nothing).
+    assert base.mean_y.shape == (2,) and not np.any(np.asarray(base.mean_y))
+
+
+def test_small_noise_p_hit_jumps_to_one_where_the_mean_crosses_the_wall():
+    # ÿ = 2 + ε w from rest: m_y = t² reaches the upper wall 0.9 at t* = 0.9487 while
+    # σ_y = ε t^{3/2} / √3 ≈ 0.027 there (ε = 0.05). P_hit ≈ 0 before, 1 after, and about
+    # one half at t* (the Gaussian's mass beyond the wall; Monte Carlo with 2e4 paths:
+    # 0.493 ± 0.004). The shifted wall moves at ṁ_y ≈ 1.9 against a conditional velocity
+    # spread σ_c ≈ 0.03: far outside the paper's first-order-in-wall-speed regime, so this
+    # limit needs the exact moving-wall flux ("rice"; "paper" stays near 0 here).
+    system = double_integrator(noise=0.05, drift=jnp.array([0.0, 2.0]))
+    t_star = math.sqrt(0.9)
+    ts = jnp.array([0.5, 0.8, t_star, 1.1, 1.5])
+    sol = fxjax.first_excursion(system, fxjax.Corridor(-1.0, 0.9), 0.0, 1.5, ts=ts,
+                                method="rice")
+    p = np.asarray(sol.p_hit)
+    assert np.all(np.isfinite(p)) and np.all(np.diff(p) >= 0)
+    assert p[0] < 1e-12 and p[1] < 1e-12
+    assert 0.45 < p[2] < 0.55
+    assert p[3] > 1 - 1e-9 and p[4] > 1 - 1e-9
+
+
+def test_drift_toward_one_wall_agrees_with_monte_carlo():
+    # ζ = 0.3 from the stationary covariance, a push b = [0, 0.5] moves the mean to +0.5
+    # (σ∞ = 1) against walls ±3: most excursions go through the upper wall (P_hit(10) = 0.074
+    # against 0.036 without the push). Tolerance: K standard errors plus each method's model
+    # error, 5 % of P_hit: on this problem's drift-free twin the hazards are within +3.5 %
+    # (paper, rice) and ±1.3 % (envelope) of a 4e4-path Monte Carlo, and with the push within
+    # +3.2 % and -3.9 % (measured, docs in the report).
+    system = oscillator(ZETA, drift=jnp.array([0.0, F]))
+    corridor = fxjax.Corridor(-3.0, 3.0)
+    ts = jnp.array([5.0, 10.0])
+    kw = dict(ts=ts, cov0=jnp.eye(2))
+    mc = fxjax.monte_carlo(system, corridor, 0.0, 10.0, num_paths=20_000,
+                           key=jax.random.key(6), **kw)
+    assert 0.05 < float(mc.p_hit[-1]) < 0.1
+    for method in ("paper", "envelope"):
+        sol = fxjax.first_excursion(system, corridor, 0.0, 10.0, method=method, **kw)
+        err = np.abs(np.asarray(sol.p_hit) - np.asarray(mc.p_hit))
+        assert np.all(err <= K * np.asarray(mc.stderr) + 0.05 * np.asarray(sol.p_hit)), method
+    still = fxjax.first_excursion(oscillator(ZETA), corridor, 0.0, 10.0, **kw)
+    assert float(still.p_hit[-1]) < float(mc.p_hit[-1] - K * mc.stderr[-1])  # the push counts
+
+
+def test_gradients_wrt_drift_and_mean0_match_central_differences():
+    # d log P_a(t1) / d(b, mean0) by reverse mode through the one vector field, against
+    # central differences (h = 1e-5: truncation ~1e-10, solver noise ~1e-13 / h at TIGHT).
+    corridor = _corridor(-3.0, 3.0, 2.5)
+
+    def log_rel(theta):
+        b, m0 = theta[:2], theta[2:]
+        sol = fxjax.first_excursion(oscillator(ZETA, drift=b), corridor, 0.0, 8.0,
+                                    ts=jnp.array([8.0]), cov0=jnp.eye(2), mean0=m0,
+                                    method="rice", **TIGHT)
+        return sol.log_reliability[-1]
+
+    theta = jnp.array([0.0, F, *M0])
+    grad = jax.jit(jax.grad(log_rel))(theta)
+    f = jax.jit(log_rel)
+    h = 1e-5
+    fd = np.array([(float(f(theta.at[i].add(h))) - float(f(theta.at[i].add(-h)))) / (2 * h)
+                   for i in range(4)])
+    assert np.all(np.isfinite(np.asarray(grad)))
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
+    assert np.all(np.abs(fd) > 1e-3)

@@ -150,20 +150,35 @@ def _after(t, s, side):
     return t >= s if side == "right" else t > s
 
 
+def fluctuation_walls(corridor: Corridor, t, side: str = "right", mean_y=None,
+                      mean_y_rate=None) -> WallState:
+    """The walls at `t` as seen by the zero-mean fluctuation `y - m_y`: `d - m_y` moving at
+    `ḋ - ṁ_y` (a known drift or initial mean; `WallState.shifted`), or the walls themselves
+    when `mean_y` is `None` (the paper's zero-mean plant). The one place every ODE engine
+    shifts the walls: the hazard, `log n(t0)` and the jump factors all go through it."""
+    walls = corridor.walls_at(t, side)
+    if mean_y is None:
+        return walls
+    if mean_y_rate is None:
+        mean_y_rate = jnp.zeros_like(mean_y)
+    return walls.shifted(mean_y, mean_y_rate)
+
+
 def log_prob_inside_walls(walls: WallState, cov_y):
     """`log n` (Eq. 5) for the walls `walls`, in the dtype of `cov_y`."""
     dtype = jnp.result_type(cov_y)
     return log_prob_inside(walls.lower.astype(dtype), walls.upper.astype(dtype), cov_y)
 
 
-def log_jump_factor(corridor: Corridor, t, cov_y):
+def log_jump_factor(corridor: Corridor, t, cov_y, mean_y=None):
     """The log of the fraction of survivors that a jump of the walls at `t` keeps, under the
     truncated Gaussian of the survivors (paper, Remark 1 and 2): they lie inside the old walls,
     and must lie inside the new ones too, so the factor is
     `n(max(d_L−, d_L+), min(d_U−, d_U+)) / n(d_L−, d_U−)`. Switch-on is the jump from no
-    walls (`n(t_on)`), removal and outward jumps give exactly 0."""
-    left = corridor.walls_at(t, side="left")
-    right = corridor.walls_at(t, side="right")
+    walls (`n(t_on)`), removal and outward jumps give exactly 0. With an output mean `m_y`
+    (continuous at the jump) both sides are the walls of the fluctuation, `d∓ - m_y`."""
+    left = fluctuation_walls(corridor, t, "left", mean_y)
+    right = fluctuation_walls(corridor, t, "right", mean_y)
     both = WallState(jnp.maximum(left.lower, right.lower), jnp.minimum(left.upper, right.upper),
                      right.lower_velocity, right.upper_velocity)
     return log_prob_inside_walls(both, cov_y) - log_prob_inside_walls(left, cov_y)

@@ -1,5 +1,11 @@
 """`first_excursion`: the covariance Riccati equation and the log-survival of Eq. (1),
-integrated together as one jit-compiled diffrax vector field."""
+integrated together as one jit-compiled diffrax vector field.
+
+Beyond the paper, a known drift `dx = (A x + b) dt + G dw` or an initial mean `m(t0)` adds
+the mean `m' = A m + b` to the same vector field: the output is Gaussian with mean
+`m_y = C m`, and the first-excursion problem is the zero-mean one against the walls
+`d - m_y` moving at `ḋ - ṁ_y`, `ṁ_y = C (A m + b)` (`fxjax._corridor.fluctuation_walls`).
+`Σ` does not change. Without a drift or `mean0` the state carries no mean at all."""
 
 from __future__ import annotations
 
@@ -8,10 +14,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._corridor import Corridor, log_jump_factor, log_prob_inside_walls
+from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
 from ._hazard import AbstractHazard, hazard_rate, resolve_hazard
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
-from ._system import LinearSystem, covariance_rhs
+from ._system import LinearSystem, covariance_rhs, mean_rhs
 from ._validation import Problem, check_problem, default_tolerances, make_problem
 
 # The cumulative hazard is carried as `Λ / HAZARD_SCALE`: its absolute tolerance is then
@@ -21,14 +27,23 @@ HAZARD_SCALE = 1e-4
 
 
 def _vector_field(t, y, args):
-    """`(Σ', Λ' / HAZARD_SCALE)`: the Riccati equation and the hazard of Eq. (1)."""
+    """`(Σ', Λ' / HAZARD_SCALE)`: the Riccati equation and the hazard of Eq. (1); with a
+    mean, `(Σ', m', Λ' / HAZARD_SCALE)` and the hazard against the shifted walls."""
     system, corridor, hazard, state = args
-    cov, _ = y
     A = system.A(t)
     G = system.G(t)
+    if len(y) == 3:
+        cov, mean, _ = y
+        dmean = mean_rhs(A, system.drift_at(t), mean).astype(mean.dtype)
+        mean_y, mean_y_rate = system.C @ mean, system.C @ dmean  # ẏ = C (A x + b): C G = 0
+    else:
+        cov, _ = y
+        mean_y = mean_y_rate = None
     dcov = covariance_rhs(A, G, cov).astype(cov.dtype)
-    rate = hazard_rate(hazard, state, system, corridor, t, cov, dtype=cov.dtype)
-    return dcov, (rate / HAZARD_SCALE).astype(cov.dtype)
+    rate = hazard_rate(hazard, state, system, corridor, t, cov, dtype=cov.dtype,
+                       mean_y=mean_y, mean_y_rate=mean_y_rate)
+    drate = (rate / HAZARD_SCALE).astype(cov.dtype)
+    return (dcov, drate) if mean_y is None else (dcov, dmean, drate)
 
 
 def first_excursion(
@@ -39,6 +54,7 @@ def first_excursion(
     *,
     ts,
     cov0=None,
+    mean0=None,
     method: str | AbstractHazard = "paper",
     solver: diffrax.AbstractSolver | None = None,
     rtol: float | None = None,
@@ -62,6 +78,9 @@ def first_excursion(
     - `t0`, `t1`: the solve interval; the plant starts at `t0` with `Σ(t0) = cov0`.
     - `ts`: `(times,)` non-decreasing times in `[t0, t1]` at which to report.
     - `cov0`: `(q, q)` initial state covariance (default zero, the paper's examples).
+    - `mean0`: `(q,)` initial state mean `m(t0)` (default zero). With it or a `drift` on the
+      system, the mean `m' = A m + b` joins the vector field and the walls are those of the
+      zero-mean fluctuation, `d - m_y` (beyond the paper; `solution.mean_y` reports `m_y`).
     - `method`: `"paper"` (Eq. 1 as published), `"rice"` (exact moving-wall flux), any name
       registered with `fxjax.register_hazard`, or an `AbstractHazard` instance.
     - `solver`: a diffrax solver (default `diffrax.Dopri8()`: the hazard is smooth between
@@ -83,10 +102,7 @@ def first_excursion(
     end on them and gradients include their motion (checked against central differences).
     Works in the dtype of the system's arrays; float64 is recommended on CPU.
     """
-    problem = make_problem(system, corridor, t0, t1, ts, cov0)
-    if problem.system.has_drift:  # issue 14: not yet wired in
-        raise NotImplementedError("`first_excursion` does not support a `drift` yet; use "
-                                  "`monte_carlo` or `importance_sampling`")
+    problem = make_problem(system, corridor, t0, t1, ts, cov0, mean0)
     hazard = resolve_hazard(method)
     rtol, atol = default_tolerances(problem.dtype, rtol, atol)
     solver = diffrax.Dopri8() if solver is None else solver
@@ -117,23 +133,30 @@ def _solve(problem: Problem, hazard, *, solver, rtol, atol, stepsize_controller,
                                       diffrax.SubSaveAt(ts=jumps_in)])
     else:
         saveat = diffrax.SaveAt(ts=ts)
-    y0 = (cov0, jnp.zeros((), dtype))
+    zero = jnp.zeros((), dtype)
+    y0 = (cov0, problem.mean_at_start(), zero) if problem.has_mean else (cov0, zero)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(_vector_field), solver, t0, t1, dt0, y0,
         args=(system, corridor, hazard, state), saveat=saveat, stepsize_controller=controller,
         adjoint=adjoint, max_steps=max_steps, throw=throw,
     )
-    if has_jumps:
-        (covs, cum_hazard), (cov_jumps, _) = sol.ys
-        cov_jumps = 0.5 * (cov_jumps + jnp.swapaxes(cov_jumps, -1, -2))
-        cov_y = jnp.einsum("i,jik,k->j", system.C, cov_jumps, system.C)
-        log_factors = jax.vmap(lambda t, v: log_jump_factor(corridor, t, v))(
-            jumps_in, cov_y).astype(dtype)
-        cum_hazard = cum_hazard * HAZARD_SCALE
+    ys, ys_jumps = sol.ys if has_jumps else (sol.ys, None)
+    if problem.has_mean:
+        covs, means, cum_hazard = ys
+        mean_y = means @ system.C
     else:
-        covs, cum_hazard = sol.ys
-        cum_hazard = cum_hazard * HAZARD_SCALE
+        (covs, cum_hazard), mean_y = ys, None
+    cum_hazard = cum_hazard * HAZARD_SCALE
+    if has_jumps:
+        cov_jumps = 0.5 * (ys_jumps[0] + jnp.swapaxes(ys_jumps[0], -1, -2))
+        cov_y = jnp.einsum("i,jik,k->j", system.C, cov_jumps, system.C)
+        mean_y_jumps = ys_jumps[1] @ system.C if problem.has_mean else None
+        log_factors = jax.vmap(lambda t, v, m: log_jump_factor(corridor, t, v, m))(
+            jumps_in, cov_y, mean_y_jumps).astype(dtype)
+    else:
         log_factors = jnp.zeros((0,), dtype)
-    log_n0 = log_prob_inside_walls(corridor.walls_at(t0), system.C @ cov0 @ system.C)
+    mean_y0 = system.C @ problem.mean0 if problem.mean0 is not None else None
+    walls0 = fluctuation_walls(corridor, t0, "right", mean_y0)
+    log_n0 = log_prob_inside_walls(walls0, system.C @ cov0 @ system.C)
     log_rel = log_reliability_from_parts(ts, t0, log_n0, jumps, log_factors, cum_hazard)
-    return make_solution(system.C, ts, log_rel, covs, sol.stats, sol.result)
+    return make_solution(system.C, ts, log_rel, covs, sol.stats, sol.result, mean_y=mean_y)

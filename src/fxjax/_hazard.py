@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PyTree
 
-from ._corridor import Corridor, WallState
+from ._corridor import Corridor, WallState, fluctuation_walls
 from ._gaussian import (
     expected_positive_part,
     expected_positive_part_and_cdf,
@@ -176,14 +176,19 @@ def resolve_hazard(method) -> AbstractHazard:
 
 
 def hazard_rate(hazard: AbstractHazard, state, system: LinearSystem, corridor: Corridor, t,
-                cov, dtype=None, side: str = "right"):
+                cov, dtype=None, side: str = "right", mean_y=None, mean_y_rate=None):
     """`C(t)` for the corridor given `Σ(t)` and the hazard's `state = hazard.init(system)`
     (`side="left"`: with the walls just before `t`). The one place every engine evaluates
-    the hazard; where no wall exists (before `t_on`, after removal) it is 0."""
+    the hazard; where no wall exists (before `t_on`, after removal) it is 0.
+
+    With a known output mean `m_y(t)` and its rate `ṁ_y(t)` (a drift or an initial mean),
+    the hazard is that of the zero-mean fluctuation against the walls `d - m_y` moving at
+    `ḋ - ṁ_y` (`fluctuation_walls`): every hazard works unchanged, since it sees only
+    `WallState`."""
     A = system.A(t)
     cov = 0.5 * (cov + cov.T)
     inputs = HazardInputs.from_covariance(t, cov, A, system.C)
-    walls = corridor.walls_at(t, side)
+    walls = fluctuation_walls(corridor, t, side, mean_y, mean_y_rate)
     if dtype is not None:
         walls = WallState(*(jnp.asarray(x, dtype) for x in (
             walls.lower, walls.upper, walls.lower_velocity, walls.upper_velocity)))

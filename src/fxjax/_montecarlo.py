@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._corridor import Corridor
+from ._corridor import Corridor, fluctuation_walls
 from ._linalg import psd_factor
 from ._system import LinearSystem, covariance_rhs, mean_rhs, van_loan
 from ._validation import Problem, check_problem, make_problem
@@ -270,11 +270,12 @@ def _make_grid(system, corridor, grid, num_steps, rtol, atol, mean0=None) -> _Gr
     A = jnp.broadcast_to(A, grid.shape + A.shape[-2:])
     CA = jnp.einsum("i,tij->tj", system.C, A).astype(dtype)
     # The walls of the zero-mean fluctuation `y - m_y`: `d - m_y` moving at `ḋ - ṁ_y`
-    # (`WallState.shifted`; the mean is continuous, so the same shift applies on both sides
+    # (`fluctuation_walls`; the mean is continuous, so the same shift applies on both sides
     # of a jump). Absent walls stay ∓inf.
     m_y, v_y = _mean_on_grid(system, grid, mean0, rtol, atol)
-    walls = jax.vmap(lambda t, m, v: corridor.walls_at(t).shifted(m, v))(grid, m_y, v_y)
-    end = jax.vmap(lambda t, m, v: corridor.walls_at(t, side="left").shifted(m, v))(
+    walls = jax.vmap(lambda t, m, v: fluctuation_walls(corridor, t, "right", m, v))(
+        grid, m_y, v_y)
+    end = jax.vmap(lambda t, m, v: fluctuation_walls(corridor, t, "left", m, v))(
         grid[1:], m_y[1:], v_y[1:])
     point_pad = jnp.concatenate([jnp.zeros(1, bool), pad])
     lower = jnp.where(point_pad, -jnp.inf, walls.lower).astype(dtype)

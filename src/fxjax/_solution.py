@@ -21,6 +21,8 @@ class FirstExcursionSolution(eqx.Module):
       far (0 before `t_on`). Integrated in log space, so tiny `P_hit` keep full precision.
     - `cov_y`: `(times,)` the unconstrained output variance `Σ_y(t) = C Σ(t) Cᵀ` (Eq. 6).
     - `cov`: `(times, q, q)` the state covariance `Σ(t)`.
+    - `mean_y`: `(times,)` the output mean `m_y(t) = C m(t)` (beyond the paper: a `drift` or
+      `mean0`; zeros for the zero-mean plant).
     - `stats`: solver statistics (`num_steps`, ...), as diffrax reports them.
     - `result`: the diffrax `RESULTS` code.
     """
@@ -31,6 +33,7 @@ class FirstExcursionSolution(eqx.Module):
     cov: Float[Array, "times q q"]
     stats: dict
     result: object
+    mean_y: Float[Array, " times"]
 
     @property
     def p_hit(self) -> Float[Array, " times"]:
@@ -69,14 +72,18 @@ def log_reliability_from_parts(ts, t0, log_n0, jump_times, log_jump_factors, cum
     return jnp.minimum(log_n0 + jumps - cum_hazard, 0.0)
 
 
-def make_solution(C, ts, log_reliability, cov, stats, result) -> FirstExcursionSolution:
+def make_solution(C, ts, log_reliability, cov, stats, result, mean_y=None
+                  ) -> FirstExcursionSolution:
     """The one assembly of a `FirstExcursionSolution` from `log P_a` (`(..., times)`) and
-    `Σ` at the report times (`(times, q, q)`, symmetrised here); `ts` and `cov_y` are
-    broadcast to the shape of `log_reliability` (the batched engine shares `cov`)."""
+    `Σ` at the report times (`(times, q, q)`, symmetrised here); `ts`, `cov_y` and `mean_y`
+    (`(times,)`, zeros when `None`) are broadcast to the shape of `log_reliability` (the
+    batched engine shares `cov`)."""
     cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
     cov_y = jnp.einsum("i,tij,j->t", C, cov, C)
     shape = log_reliability.shape
+    if mean_y is None:
+        mean_y = jnp.zeros(shape[-1:], log_reliability.dtype)
     return FirstExcursionSolution(ts=jnp.broadcast_to(ts, shape),
                                   log_reliability=log_reliability,
                                   cov_y=jnp.broadcast_to(cov_y, shape), cov=cov, stats=stats,
-                                  result=result)
+                                  result=result, mean_y=jnp.broadcast_to(mean_y, shape))
