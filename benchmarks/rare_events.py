@@ -1,7 +1,9 @@
 """Rare-event accuracy of the ODE hazards against `fxjax.importance_sampling`.
 
 Writes `benchmarks/results/rare_events.json` and prints the markdown table of
-`docs/rare_events.md`. Run: `python benchmarks/rare_events.py` (float64, ~2 min on 2 cores).
+`docs/rare_events.md`. Run: `python benchmarks/rare_events.py` (float64, ~2 min on 2 cores);
+`--hazards-only` keeps the stored IS references and recomputes only the ODE hazards' columns
+(after a change of a hazard).
 
 - well damped: Example 1's plant and walls (Eq. 10-11) scaled by `s` about `y = 0`;
 - lightly damped: `ẍ + 2ζ ẋ + x = sqrt(4ζ) ξ` (`σ∞ = 1`), `ζ = 0.05, 0.02`, from rest,
@@ -14,6 +16,7 @@ estimates the grid event, below the continuous one); the reference is the `dt / 
 import json
 import math
 import pathlib
+import sys
 import time
 
 import equinox as eqx
@@ -93,6 +96,21 @@ def main():
     print(table(rows))
 
 
+def hazards_only():
+    """Recompute the ODE hazards' columns against the stored IS references."""
+    path = pathlib.Path(__file__).parent / "results" / "rare_events.json"
+    stored = json.loads(path.read_text())
+    rows = stored["rows"]
+    for row, (info, (system, corridor, t0, t1)) in zip(rows, cases(), strict=True):
+        assert row["plant"] == info["plant"] and row["param"] == info["param"]
+        for m in METHODS:
+            sol = fxjax.first_excursion(system, corridor, t0, t1, ts=jnp.array([t1]), method=m)
+            row[m] = float(sol.p_hit[0])
+        print(json.dumps(row), flush=True)
+    path.write_text(json.dumps(dict(stored, rows=rows), indent=1))
+    print(table(rows))
+
+
 def table(rows):
     head = ("| plant | walls | IS `P_hit` (dt/2) ± SE | IS at dt | "
             + " | ".join(f"`{m}`" for m in METHODS) + " |")
@@ -106,4 +124,4 @@ def table(rows):
 
 
 if __name__ == "__main__":
-    main()
+    hazards_only() if "--hazards-only" in sys.argv else main()

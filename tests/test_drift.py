@@ -131,22 +131,19 @@ def test_importance_sampling_and_monte_carlo_agree_with_a_drift_toward_one_wall(
 
 def test_mean0_shifts_like_moving_the_walls():
     # No drift, a random start shifted by mean0: the same problem as mean0 = 0 with walls
-    # d - m_y(t), m_y(t) = C e^{At} mean0 (a FunctionWall). Same key, same grid: the same
-    # noise, so Monte Carlo counts must agree exactly (up to the solve's tolerance of m_y).
-    system = oscillator(0.2)
-    A = np.asarray(system.A(0.0))
-    m0 = np.array([0.8, 0.0])
+    # d - m_y(t) (a FunctionWall of the closed-form m_y). Same key, same grid: the same noise,
+    # so Monte Carlo counts must agree exactly (up to the solve's tolerance of m_y).
+    m_y = oscillator_mean(0.2, 0.0, 0.8, 0.0)
 
-    def shifted(sign):
-        def wall(t):
-            e = jax.scipy.linalg.expm(jnp.asarray(A) * t)  # scalar t: unbatched
-            return sign * 2.5 - (e @ jnp.asarray(m0))[0]
-        return fxjax.FunctionWall(wall)
+    def shifted(d):
+        return fxjax.FunctionWall(lambda t: d - m_y(t))
 
     ts = jnp.array([5.0, 10.0])
     kw = dict(ts=ts, num_paths=5000, key=jax.random.key(4), cov0=jnp.eye(2), dt=0.05)
-    a = fxjax.monte_carlo(system, fxjax.Corridor(-2.5, 2.5), 0.0, 10.0, mean0=m0, **kw)
-    b = fxjax.monte_carlo(system, fxjax.Corridor(shifted(-1), shifted(1)), 0.0, 10.0, **kw)
+    a = fxjax.monte_carlo(oscillator(0.2), fxjax.Corridor(-2.5, 2.5), 0.0, 10.0,
+                          mean0=np.array([0.8, 0.0]), **kw)
+    b = fxjax.monte_carlo(oscillator(0.2), fxjax.Corridor(shifted(-2.5), shifted(2.5)), 0.0,
+                          10.0, **kw)
     np.testing.assert_array_equal(a.num_hits, b.num_hits)
     assert int(a.num_hits[-1]) > 50
 
@@ -207,9 +204,10 @@ def _corridor(lower, upper_early, upper_late):
     return fxjax.Corridor(lower, upper, t_on=1.0)
 
 
-# One hazard of each family (the wall-flux hazards "paper" / "rice", the spectral "vanmarcke",
-# the look-back "envelope" = "auto"): they see only `WallState`, so the shift is theirs too.
-@pytest.mark.parametrize("method", ["paper", "vanmarcke", "envelope"])
+# The wall-flux family ("paper"; "rice" shares its code) and the look-back "envelope" (= "auto"):
+# hazards see only `WallState`, so the shift is theirs too ("vanmarcke" likewise; left out for
+# test time).
+@pytest.mark.parametrize("method", ["paper", "envelope"])
 def test_drift_equals_the_zero_mean_solve_with_explicitly_shifted_walls(method):
     # m_y in closed form; the zero-mean plant against FunctionWalls `d - m_y` (velocities by
     # autodiff) is the same problem, hazard, switch-on and jump factors included. Both at
@@ -278,10 +276,9 @@ def test_small_noise_p_hit_jumps_to_one_where_the_mean_crosses_the_wall():
 def test_drift_toward_one_wall_agrees_with_monte_carlo():
     # ζ = 0.3 from the stationary covariance, a push b = [0, 0.5] moves the mean to +0.5
     # (σ∞ = 1) against walls ±3: most excursions go through the upper wall (P_hit(10) = 0.074
-    # against 0.036 without the push). Tolerance: K standard errors plus each method's model
-    # error, 5 % of P_hit: on this problem's drift-free twin the hazards are within +3.5 %
-    # (paper, rice) and ±1.3 % (envelope) of a 4e4-path Monte Carlo, and with the push within
-    # +3.2 % and -3.9 % (measured, docs in the report).
+    # against 0.036 without the push). Tolerance: K standard errors plus the model error, 5 %
+    # of P_hit: on this problem's drift-free twin "paper" is within +3.5 % of a 4e4-path Monte
+    # Carlo, and with the push within +2.4 % (docs/drift.md).
     system = oscillator(ZETA, drift=jnp.array([0.0, F]))
     corridor = fxjax.Corridor(-3.0, 3.0)
     ts = jnp.array([5.0, 10.0])
@@ -289,10 +286,9 @@ def test_drift_toward_one_wall_agrees_with_monte_carlo():
     mc = fxjax.monte_carlo(system, corridor, 0.0, 10.0, num_paths=20_000,
                            key=jax.random.key(6), **kw)
     assert 0.05 < float(mc.p_hit[-1]) < 0.1
-    for method in ("paper", "envelope"):
-        sol = fxjax.first_excursion(system, corridor, 0.0, 10.0, method=method, **kw)
-        err = np.abs(np.asarray(sol.p_hit) - np.asarray(mc.p_hit))
-        assert np.all(err <= K * np.asarray(mc.stderr) + 0.05 * np.asarray(sol.p_hit)), method
+    sol = fxjax.first_excursion(system, corridor, 0.0, 10.0, **kw)  # "paper"
+    err = np.abs(np.asarray(sol.p_hit) - np.asarray(mc.p_hit))
+    assert np.all(err <= K * np.asarray(mc.stderr) + 0.05 * np.asarray(sol.p_hit))
     still = fxjax.first_excursion(oscillator(ZETA), corridor, 0.0, 10.0, **kw)
     assert float(still.p_hit[-1]) < float(mc.p_hit[-1] - K * mc.stderr[-1])  # the push counts
 

@@ -81,6 +81,9 @@ def first_excursion(
     - `mean0`: `(q,)` initial state mean `m(t0)` (default zero). With it or a `drift` on the
       system, the mean `m' = A m + b` joins the vector field and the walls are those of the
       zero-mean fluctuation, `d - m_y` (beyond the paper; `solution.mean_y` reports `m_y`).
+      The shifted walls move at `ḋ - ṁ_y`: where the mean moves fast against the velocity
+      spread (e.g. a strong push carrying the mean across a wall), use `method="rice"`;
+      `"paper"` is first order in the wall speed (see `docs/drift.md`).
     - `method`: `"paper"` (Eq. 1 as published), `"rice"` (exact moving-wall flux), any name
       registered with `fxjax.register_hazard`, or an `AbstractHazard` instance.
     - `solver`: a diffrax solver (default `diffrax.Dopri8()`: the hazard is smooth between
