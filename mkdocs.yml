@@ -85,6 +85,8 @@ nav:
       - Switch-on, removal and jumps: switching.md
       - Low damping: low_damping.md
       - Log space, float32 and float64: numerics.md
+      - A known drift (nonzero mean): drift.md
+      - Rare events and importance sampling: rare_events.md
   - How-to guides:
       - Score many corridors: guides/batch.md
       - Optimise a path: guides/optimise.md
