@@ -40,16 +40,7 @@ import numpy as np
 from jax.scipy.special import ndtri
 from jaxtyping import Array, Float, Int
 
-from ._montecarlo import (
-    _STEP_BLOCK,
-    _build_grid,
-    _check_key,
-    _concrete_float,
-    _positive_int,
-    _prepare,
-    _times_in_dtype,
-    default_dt,
-)
+from ._montecarlo import _check_key, _positive_int, simulation_grid
 from ._validation import make_problem
 
 __all__ = ["ImportanceSamplingSolution", "importance_sampling"]
@@ -280,27 +271,8 @@ def importance_sampling(
     num_paths = _positive_int(num_paths, "num_paths")
     chunk_size = _positive_int(chunk_size, "chunk_size")
     key = _check_key(key)
-    corridor = _times_in_dtype(corridor, dtype)
-    problem = problem.replace(corridor=corridor)
-    if rtol is None:
-        rtol = max(1e-10, 100 * float(jnp.finfo(dtype).eps))
-    if atol is None:
-        atol = 1e-3 * rtol
-    t0f = float(_concrete_float(t0, "t0"))
-    t1f = float(_concrete_float(t1, "t1"))
-    if dt is None:
-        dt = default_dt(system, t0f, t1f)
-    else:
-        dt = float(_concrete_float(dt, "dt"))
-        if not (np.isfinite(dt) and dt > 0):
-            raise ValueError(f"`dt` must be a positive finite step, got {dt}")
-    grid_np, ts_index = _build_grid(t0, t1, ts, corridor, dt, dtype)
-    num_steps = grid_np.shape[0] - 1
-    # Padded like monte_carlo's grid (identity steps, no noise, no walls) so that grids of
-    # similar length share a compilation.
-    padded = np.pad(grid_np, (0, -num_steps % _STEP_BLOCK), mode="edge")
-    g, init_factor = _prepare(problem, jnp.asarray(padded, dtype),
-                              num_steps=jnp.asarray(num_steps), rtol=rtol, atol=atol)
+    # monte_carlo's grid and exact transitions (padded identity steps: no noise, no walls).
+    grid_np, ts_index, num_steps, g, init_factor = simulation_grid(problem, dt, rtol, atol)
 
     # Output covariance on the grid, and the elementary events against the walls of the
     # zero-mean fluctuation (`g.lower`, `g.upper` are `d - m_y`).
@@ -309,7 +281,7 @@ def importance_sampling(
     sigma = np.sqrt(np.maximum(np.diag(S), 0.0))
     lower, upper = f64(g.lower), f64(g.upper)
     log_p = np.concatenate([_log_prob_beyond(upper, sigma), _log_prob_beyond(-lower, sigma)])
-    n_grid = padded.shape[0]
+    n_grid = g.lower.shape[0]  # padded grid points
     log_p_sum = np.logaddexp.accumulate(
         np.logaddexp(log_p[:n_grid], log_p[n_grid:]))[ts_index]
     p_sum = np.exp(log_p_sum)

@@ -406,6 +406,36 @@ def _times_in_dtype(corridor: Corridor, dtype) -> Corridor:
     return jax.tree.map(cast, corridor)
 
 
+def simulation_grid(problem: Problem, dt, rtol, atol):
+    """The exact-transition grid shared by `monte_carlo` and `importance_sampling`:
+    `(grid, ts_index, num_steps, grid data, initial noise factor)`. The corridor's times are
+    cast to the dtype, the grid (steps `<= dt`, default `default_dt`) is padded to a multiple
+    of `_STEP_BLOCK` steps so that grids of similar length share a compilation, and the
+    transitions use `rtol, atol` (default `max(1e-10, 100 eps)`, `1e-3 rtol`)."""
+    dtype = problem.dtype
+    assert problem.corridor is not None  # both validators take a corridor
+    corridor = _times_in_dtype(problem.corridor, dtype)
+    problem = problem.replace(corridor=corridor)
+    if rtol is None:
+        rtol = max(1e-10, 100 * float(jnp.finfo(dtype).eps))
+    if atol is None:
+        atol = 1e-3 * rtol
+    t0f = float(_concrete_float(problem.t0, "t0"))
+    t1f = float(_concrete_float(problem.t1, "t1"))
+    if dt is None:
+        dt = default_dt(problem.system, t0f, t1f)
+    else:
+        dt = float(_concrete_float(dt, "dt"))
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"`dt` must be a positive finite step, got {dt}")
+    grid_np, ts_index = _build_grid(problem.t0, problem.t1, problem.ts, corridor, dt, dtype)
+    num_steps = grid_np.shape[0] - 1
+    padded = np.pad(grid_np, (0, -num_steps % _STEP_BLOCK), mode="edge")
+    g, init_factor = _prepare(problem, jnp.asarray(padded, dtype),
+                              num_steps=jnp.asarray(num_steps), rtol=rtol, atol=atol)
+    return grid_np, ts_index, num_steps, g, init_factor
+
+
 def monte_carlo(
     system: LinearSystem,
     corridor: Corridor,
@@ -479,25 +509,7 @@ def monte_carlo(
     if crossing not in ("hermite", "grid"):
         raise ValueError(f"`crossing` must be 'hermite' or 'grid', got {crossing!r}")
     key = _check_key(key)
-    corridor = _times_in_dtype(corridor, dtype)
-    problem = problem.replace(corridor=corridor)
-    if rtol is None:
-        rtol = max(1e-10, 100 * float(jnp.finfo(dtype).eps))
-    if atol is None:
-        atol = 1e-3 * rtol
-    t0f = float(_concrete_float(t0, "t0"))
-    t1f = float(_concrete_float(t1, "t1"))
-    if dt is None:
-        dt = default_dt(system, t0f, t1f)
-    else:
-        dt = float(_concrete_float(dt, "dt"))
-        if not (np.isfinite(dt) and dt > 0):
-            raise ValueError(f"`dt` must be a positive finite step, got {dt}")
-    grid_np, ts_index = _build_grid(t0, t1, ts, corridor, dt, dtype)
-    num_steps = grid_np.shape[0] - 1
-    padded = np.pad(grid_np, (0, -num_steps % _STEP_BLOCK), mode="edge")
-    g, init_factor = _prepare(problem, jnp.asarray(padded, dtype),
-                              num_steps=jnp.asarray(num_steps), rtol=rtol, atol=atol)
+    grid_np, ts_index, num_steps, g, init_factor = simulation_grid(problem, dt, rtol, atol)
     hermite = jnp.asarray(crossing == "hermite")
     C = system.C.astype(dtype)
 
