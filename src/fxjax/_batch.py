@@ -35,7 +35,7 @@ from jaxtyping import Array, Float
 from ._corridor import Corridor, log_jump_factor, log_prob_inside_walls
 from ._hazard import AbstractHazard, hazard_rate, resolve_hazard
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
-from ._system import LinearSystem, covariance_rhs, van_loan
+from ._system import LinearSystem, covariance_rhs, van_loan_fractions
 from ._validation import (
     Problem,
     check_corridor,
@@ -44,6 +44,12 @@ from ._validation import (
     default_tolerances,
     make_problem,
 )
+
+# The quadrature engine's defaults: 16 equal panels of 8 Gauss-Legendre nodes (P_hit to ~3e-9
+# on Example 1 from rest).
+DEFAULT_NUM_PANELS = 16
+DEFAULT_NODES_PER_PANEL = 8
+
 
 # ---------------------------------------------------------------------------------------------
 # Quadrature rule on [-1, 1]: Gauss-Legendre nodes, weights, Lagrange basis and its integrals.
@@ -86,28 +92,73 @@ def _local_coordinate(t, start, width):
     return jnp.clip(2.0 * (t - start) / width_safe - 1.0, -1.0, 1.0)
 
 
+def _panel_index(breaks, t):
+    """The panel of `breaks` that contains `t` (any shape); a time at a panel end belongs to
+    the panel on its right (the switch-on convention), `t1` to the last panel. By comparison
+    with every interior end: `breaks` is short, and this is one fused op where a binary
+    search would be a loop."""
+    return jnp.sum(t[..., None] >= breaks[1:-1], axis=-1)
+
+
 # ---------------------------------------------------------------------------------------------
-# The shared covariance Σ(t) at the panel nodes.
+# The shared covariance Σ(t) at the nodes of the covariance panels.
 # ---------------------------------------------------------------------------------------------
 
 
-def _covariance_closed_form(system, breaks, offsets, cov0):
-    """`Σ` at the nodes `breaks[p] + offsets[p, k]` of a time-invariant plant: `(P, K, q, q)`.
-    Panel ends are chained `Σ_{p+1} = Φ(h_p) Σ_p Φ(h_p)ᵀ + W(h_p)`, so each exponential is
-    over one short panel (no growth of `e^{-Aᵀs}` over long horizons)."""
-    A = system.A(breaks[0])
-    G = system.G(breaks[0])
-    widths = jnp.diff(breaks)
-    phi_h, W_h = jax.vmap(lambda s: van_loan(A, G, s))(widths)
+def _chain_uniform(phi, gain, cov0, num_panels):
+    """`Σ` at the starts of `num_panels` equal panels, `Σ_p = Φᵖ Σ₀ Φᵖᵀ + Q_p` with
+    `Q_p = Σ_{i<p} Φⁱ Q Φⁱᵀ` (the chain `Σ_{p+1} = Φ Σ_p Φᵀ + Q` unrolled), by doubling:
+    `Φ^{m+j} = Φ^m Φ^j`, `Q_{m+j} = Q_m + Φ^m Q_j Φ^mᵀ`: `⌈log₂ P⌉` batched steps, no loop."""
+    q = phi.shape[-1]
+    powers = jnp.eye(q, dtype=phi.dtype)[None]
+    gains = jnp.zeros((1, q, q), phi.dtype)
+    phi_m, gain_m, m = phi, gain, 1
+    while m < num_panels:
+        powers = jnp.concatenate([powers, phi_m @ powers])
+        gains = jnp.concatenate([gains, gain_m + phi_m @ gains @ phi_m.T])
+        if 2 * m < num_panels:
+            gain_m = gain_m + phi_m @ gain_m @ phi_m.T
+            phi_m = phi_m @ phi_m
+        m *= 2
+    powers, gains = powers[:num_panels], gains[:num_panels]
+    starts = powers @ cov0 @ jnp.swapaxes(powers, -1, -2) + gains
+    return 0.5 * (starts + jnp.swapaxes(starts, -1, -2))
 
-    def step(cov, xs):
-        phi, W = xs
-        nxt = phi @ cov @ phi.T + W
-        return 0.5 * (nxt + nxt.T), cov
 
-    _, starts = jax.lax.scan(step, cov0, (phi_h, W_h))
-    phi_s, W_s = jax.vmap(jax.vmap(lambda s: van_loan(A, G, s)))(offsets)
-    cov = jnp.einsum("pkij,pjl,pkml->pkim", phi_s, starts, phi_s) + W_s
+def _covariance_closed_form(system, t0, span, fractions, x, cov0):
+    """`Σ` at the nodes `t0 + span (u_p + ω_p (x_k + 1) / 2)` of a time-invariant plant, for
+    static panel ends `u = fractions` (`ω = diff(u)`): `(P, K, q, q)`.
+
+    Every node is `Σ(s + τ) = Φ(τ) Σ(s) Φ(τ)ᵀ + Q(τ)` from its panel's start `s`. The offsets
+    `τ` are static fractions of `span`, so all the exponentials come from one set of powers
+    (`van_loan_fractions`); with equal panels (the default) the offsets repeat, `K + 1`
+    exponentials serve every panel and the starts are chained by doubling. Each exponential is
+    over one panel at most (no growth of `e^{-Aᵀs}` over long horizons)."""
+    A = system.A(t0)
+    G = system.G(t0)
+    widths = np.diff(fractions)
+    num_panels, num_nodes = widths.shape[0], x.shape[0]
+    base = float(widths.max())
+    unit = (x + 1.0) / 2.0
+    if np.allclose(widths, base, rtol=1e-12, atol=0.0):
+        phi, gain = van_loan_fractions(A, G, span * base, np.concatenate([unit, [1.0]]))
+        starts = _chain_uniform(phi[-1], gain[-1], cov0, num_panels)
+        cov = jnp.einsum("kij,pjl,kml->pkim", phi[:-1], starts, phi[:-1]) + gain[:-1]
+    else:
+        offsets = (widths[:, None] * unit).reshape(-1) / base
+        phi, gain = van_loan_fractions(A, G, span * base,
+                                       np.concatenate([widths / base, offsets]))
+        phi_h, gain_h = phi[:num_panels], gain[:num_panels]
+        shape = (num_panels, num_nodes) + phi.shape[-2:]
+        phi_s, gain_s = phi[num_panels:].reshape(shape), gain[num_panels:].reshape(shape)
+
+        def step(cov, xs):
+            ph, W = xs
+            nxt = ph @ cov @ ph.T + W
+            return 0.5 * (nxt + nxt.T), cov
+
+        _, starts = jax.lax.scan(step, cov0, (phi_h, gain_h))
+        cov = jnp.einsum("pkij,pjl,pkml->pkim", phi_s, starts, phi_s) + gain_s
     return 0.5 * (cov + jnp.swapaxes(cov, -1, -2)), diffrax.RESULTS.successful, {}
 
 
@@ -128,7 +179,7 @@ def _covariance_ode(system, t0, t1, times, cov0, solver, rtol, atol, max_steps, 
 
 
 # ---------------------------------------------------------------------------------------------
-# One candidate.
+# The shared grid, and one candidate.
 # ---------------------------------------------------------------------------------------------
 
 
@@ -142,13 +193,71 @@ class _Rule(eqx.Module):
 
 
 class _SharedGrid(eqx.Module):
-    """The panels shared by every candidate, `Σ` at their nodes, and the report weights."""
+    """What every candidate shares: the covariance panels (`Σ` at their nodes, interpolated
+    from wherever else it is needed), the quadrature panels (the covariance panels split at
+    the jump times common to all candidates), `Σ` at their nodes, and the report weights."""
 
     rule: _Rule
+    cov_breaks: Float[Array, " Pc+1"]
+    cov_panels: Float[Array, "Pc K q q"]
     breaks: Float[Array, " P+1"]
     nodes: Float[Array, "P K"]
     cov: Float[Array, "P K q q"]
-    report_weights: Float[Array, "times P K"]
+    report_weights: Float[Array, "times PK"]
+
+
+def _interpolate(grid: _SharedGrid, t):
+    """`Σ(t)` (`t` of any shape) from the covariance panels' degree-`K-1` interpolants."""
+    x, denom = grid.rule.nodes, grid.rule.denominators
+    breaks = grid.cov_breaks
+    p = _panel_index(breaks, t)
+    u = _local_coordinate(t, breaks[p], breaks[p + 1] - breaks[p])
+    basis = _lagrange_basis(u, x, denom)
+    return jnp.einsum("...k,...kab->...ab", basis, grid.cov_panels[p])
+
+
+def _panel_nodes(breaks, x):
+    widths = jnp.diff(breaks)
+    return breaks[:-1, None] + 0.5 * widths[:, None] * (x + 1.0)
+
+
+def _split(grid: _SharedGrid, jumps, t0, t1):
+    """The panels `grid.breaks ∪ jumps` (jumps clipped to `[t0, t1]`; a jump outside it, or at
+    an end, gives an empty panel of zero weight), their nodes and `Σ` there."""
+    breaks = jnp.sort(jnp.concatenate([grid.breaks, jnp.clip(jumps, t0, t1)]))
+    nodes = _panel_nodes(breaks, grid.rule.nodes)
+    return breaks, nodes, _interpolate(grid, nodes)
+
+
+def _make_grid(problem: Problem, shared_jumps, *, num_panels, nodes_per_panel, grading,
+               covariance, solver, rtol, atol, max_steps, throw):
+    """The shared grid; `shared_jumps (J,)` (or `None`) become quadrature panel ends."""
+    system, t0, t1, ts, cov0, dtype = (problem.system, problem.t0, problem.t1, problem.ts,
+                                       problem.cov0, problem.dtype)
+    x_np, w_np, denom_np, coef_np = _rule(nodes_per_panel)
+    rule = _Rule(*(jnp.asarray(a, dtype) for a in (x_np, w_np, denom_np, coef_np)))
+    fractions = np.linspace(0.0, 1.0, num_panels + 1) ** grading
+    span = t1 - t0
+    cov_breaks = jnp.concatenate([t0 + span * jnp.asarray(fractions[:-1], dtype), t1[None]])
+    cov_nodes = _panel_nodes(cov_breaks, rule.nodes)
+    if covariance == "closed_form":
+        cov_panels, result, stats = _covariance_closed_form(system, t0, span, fractions, x_np,
+                                                            cov0)
+        cov_panels = cov_panels.astype(dtype)
+    else:
+        cov_panels, result, stats = _covariance_ode(system, t0, t1, cov_nodes.reshape(-1),
+                                                    cov0, solver, rtol, atol, max_steps, throw)
+        cov_panels = cov_panels.reshape(cov_nodes.shape + cov_panels.shape[-2:])
+    grid = _SharedGrid(rule, cov_breaks, cov_panels, cov_breaks, cov_nodes, cov_panels,
+                       jnp.zeros((0, 0), dtype))
+    if shared_jumps is not None and shared_jumps.shape[0]:
+        breaks, nodes, cov = _split(grid, shared_jumps.astype(dtype), t0, t1)
+    else:
+        breaks, nodes, cov = cov_breaks, cov_nodes, cov_panels
+    weights = _report_weights(breaks, ts, rule.weights, rule.integral_coefficients)
+    grid = _SharedGrid(rule, cov_breaks, cov_panels, breaks, nodes, cov,
+                       weights.reshape(ts.shape[0], -1))
+    return grid, result, stats
 
 
 def _traced_jump_groups(corridor: Corridor) -> tuple[int, ...]:
@@ -158,58 +267,44 @@ def _traced_jump_groups(corridor: Corridor) -> tuple[int, ...]:
                  if isinstance(g, jax.core.Tracer))
 
 
-def _candidate(p, *, corridor_fn, traced_groups, problem: Problem, hazard, state,
+def _candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state,
                grid: _SharedGrid, samples):
-    """`log P_a (times,)` for the candidate with parameters `p`."""
+    """`log P_a (times,)` of one corridor on the shared grid. `own_jumps (J,)` (or `None`):
+    this candidate's jump times that are not in the shared grid; they split its panels, and
+    `Σ` at the moved nodes comes from the covariance panels' interpolants. `samples`: the
+    check times of `check_corridor` (`None`: checked already)."""
     system, t0, t1, ts, dtype = problem.system, problem.t0, problem.t1, problem.ts, problem.dtype
     rule = grid.rule
-    x, w = rule.nodes, rule.weights
-    corridor = corridor_fn(p)
-    num_nodes = x.shape[0]
-    groups = corridor.jump_time_groups()
-
-    if traced_groups:
-        # This candidate's jump times split the shared panels; Σ at the moved nodes from the
-        # interpolant of Σ on the shared panel that contains them.
-        own = jnp.concatenate([groups[i] for i in traced_groups]).astype(dtype)
-        breaks = jnp.sort(jnp.concatenate([grid.breaks, jnp.clip(own, t0, t1)]))
-        widths = jnp.diff(breaks)
-        nodes = breaks[:-1, None] + 0.5 * widths[:, None] * (x + 1.0)
-        cov = _interpolate_shared(grid, nodes)
+    if own_jumps is not None and own_jumps.shape[0]:
+        breaks, nodes, cov = _split(grid, own_jumps.astype(dtype), t0, t1)
+        weights = _report_weights(breaks, ts, rule.weights, rule.integral_coefficients)
+        weights = weights.reshape(ts.shape[0], -1)
     else:
-        breaks = grid.breaks
-        widths = jnp.diff(breaks)
-        nodes = grid.nodes
-        cov = grid.cov
+        nodes, cov, weights = grid.nodes, grid.cov, grid.report_weights
 
-    # ---- the hazard at every node: the one shared implementation ----
-    num_panels = widths.shape[0]
+    # ---- the hazard at every node: the one shared implementation, one vectorised call ----
     rate = jax.vmap(lambda t, S: hazard_rate(hazard, state, system, corridor, t, S, dtype))(
-        nodes.reshape(-1), cov.reshape((-1,) + cov.shape[-2:]))
-    rate = rate.reshape(num_panels, num_nodes).astype(dtype)
+        nodes.reshape(-1), cov.reshape((-1,) + cov.shape[-2:])).astype(dtype)
 
     # ---- Λ at the report times: Gauss-Legendre on whole panels, the integrated interpolant
-    # on the panel containing the report time ----
-    if traced_groups:
-        weights = _report_weights(breaks, ts, w, rule.integral_coefficients)
-        cum_hazard = jnp.einsum("tpk,pk->t", weights, rate)
-    else:
-        # Shared weights: one (times, nodes) matrix for all candidates (a matmul under vmap).
-        cum_hazard = grid.report_weights.reshape(ts.shape[0], -1) @ rate.reshape(-1)
+    # on the panel containing the report time (one (times, nodes) matrix) ----
+    cum_hazard = weights @ rate
 
     # ---- start and jumps (switch-on, removal, wall jumps): the truncated-Gaussian law ----
     C = system.C
     log_n0 = log_prob_inside_walls(corridor.walls_at(t0), C @ problem.cov0 @ C)
     jumps = corridor.jump_times().astype(dtype)
     if jumps.shape[0]:
-        cov_jumps = _interpolate_shared(grid, jnp.clip(jumps, t0, t1))
-        cov_y = jnp.einsum("i,jik,k->j", C, cov_jumps, C)
+        at = jnp.clip(jumps, t0, t1)
+        cov_y = jnp.einsum("i,jik,k->j", C, _interpolate(grid, at), C)
         log_factors = jax.vmap(lambda t, v: log_jump_factor(corridor, t, v))(
-            jnp.clip(jumps, t0, t1), cov_y).astype(dtype)
+            at, cov_y).astype(dtype)
     else:
         log_factors = jnp.zeros((0,), dtype)
     log_rel = log_reliability_from_parts(ts, t0, log_n0, jumps, log_factors, cum_hazard)
-    return check_corridor(corridor, samples, t0, t1, log_rel)
+    if samples is not None:
+        log_rel = check_corridor(corridor, samples, t0, t1, log_rel)
+    return log_rel
 
 
 def _report_weights(breaks, ts, w, coef):
@@ -218,7 +313,7 @@ def _report_weights(breaks, ts, w, coef):
     widths = jnp.diff(breaks)
     num_panels = widths.shape[0]
     half = 0.5 * widths
-    idx = jnp.clip(jnp.searchsorted(breaks, ts, side="right") - 1, 0, num_panels - 1)
+    idx = _panel_index(breaks, ts)
     u_ts = _local_coordinate(ts, breaks[idx], widths[idx])
     panel = jnp.arange(num_panels)
     full = jnp.where((panel[None, :] < idx[:, None])[..., None], (half[:, None] * w)[None],
@@ -226,17 +321,6 @@ def _report_weights(breaks, ts, w, coef):
     partial = half[idx][:, None] * _basis_integral(u_ts, coef)  # (times, K)
     own = (panel[None, :] == idx[:, None])[..., None]
     return full + jnp.where(own, partial[:, None, :], 0.0)
-
-
-def _interpolate_shared(grid: _SharedGrid, t):
-    """`Σ(t)` from the shared panels' interpolants (`t` of any shape)."""
-    x, denom = grid.rule.nodes, grid.rule.denominators
-    breaks, cov = grid.breaks, grid.cov
-    # A time at a panel end belongs to the panel on its right (the switch-on convention).
-    p = jnp.clip(jnp.searchsorted(breaks, t, side="right") - 1, 0, breaks.shape[0] - 2)
-    u = _local_coordinate(t, breaks[p], breaks[p + 1] - breaks[p])
-    basis = _lagrange_basis(u, x, denom)
-    return jnp.einsum("...k,...kab->...ab", basis, cov[p])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -254,9 +338,9 @@ def first_excursion_batch(
     ts,
     cov0=None,
     method: str | AbstractHazard = "paper",
-    num_panels: int = 16,
-    nodes_per_panel: int = 8,
-    grading: float = 1.5,
+    num_panels: int = DEFAULT_NUM_PANELS,
+    nodes_per_panel: int = DEFAULT_NODES_PER_PANEL,
+    grading: float | None = None,
     covariance: str = "auto",
     solver: diffrax.AbstractSolver | None = None,
     rtol: float | None = None,
@@ -326,12 +410,9 @@ def first_excursion_batch(
             raise TypeError(f"`corridor_fn` must return a fxjax.Corridor, got "
                             f"{type(probe).__name__}")
         make_problem(system, probe, t0, t1, ts, cov0)
-    for name, val, lo, hi in (("num_panels", num_panels, 1, 100_000),
-                              ("nodes_per_panel", nodes_per_panel, 1, 32)):
-        if not isinstance(val, (int, np.integer)) or not lo <= val <= hi:
-            raise ValueError(f"`{name}` must be an integer in [{lo}, {hi}], got {val!r}")
-    if not isinstance(grading, (int, float)) or not 1.0 <= grading <= 4.0:
-        raise ValueError(f"`grading` must be a number in [1, 4], got {grading!r}")
+    num_panels, nodes_per_panel, grading = check_quadrature_options(
+        num_panels, nodes_per_panel, grading,
+        time_invariant=system.time_invariant and covariance != "ode")
     if covariance not in ("auto", "closed_form", "ode"):
         raise ValueError(f"`covariance` must be 'auto', 'closed_form' or 'ode', got "
                          f"{covariance!r}")
@@ -367,8 +448,7 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
                  nodes_per_panel, grading, covariance, solver, rtol, atol, max_steps,
                  chunk_size, mesh, throw, batch):
     problem = check_problem(problem)
-    system, t0, t1, ts, cov0, dtype = (problem.system, problem.t0, problem.t1, problem.ts,
-                                       problem.cov0, problem.dtype)
+    system, ts, dtype = problem.system, problem.ts, problem.dtype
     state = hazard.init(system)
     params = jax.tree.map(jnp.asarray, params)
 
@@ -379,29 +459,23 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
                         f"{type(probe).__name__}")
     traced_groups = _traced_jump_groups(probe)
     groups = probe.jump_time_groups()
-    shared_jumps = [groups[i] for i in range(len(groups)) if i not in traced_groups]
+    shared = [groups[i] for i in range(len(groups)) if i not in traced_groups]
+    shared_jumps = jnp.concatenate(shared).astype(dtype) if shared else None
 
-    # ---- the shared grid and Σ at its nodes ----
-    rule = _Rule(*(jnp.asarray(a, dtype) for a in _rule(nodes_per_panel)))
-    x = rule.nodes
-    breaks = t0 + (t1 - t0) * jnp.linspace(0.0, 1.0, num_panels + 1, dtype=dtype) ** grading
-    if shared_jumps:
-        jumps = jnp.clip(jnp.concatenate(shared_jumps).astype(dtype), t0, t1)
-        breaks = jnp.sort(jnp.concatenate([breaks, jumps]))
-    widths = jnp.diff(breaks)
-    offsets = 0.5 * widths[:, None] * (x + 1.0)
-    nodes = breaks[:-1, None] + offsets
-    if covariance == "closed_form":
-        cov, result, stats = _covariance_closed_form(system, breaks, offsets, cov0)
-    else:
-        cov, result, stats = _covariance_ode(system, t0, t1, nodes.reshape(-1), cov0, solver,
-                                             rtol, atol, max_steps, throw)
-        cov = cov.reshape(nodes.shape + cov.shape[-2:])
-    grid = _SharedGrid(rule, breaks, nodes, cov,
-                       _report_weights(breaks, ts, rule.weights, rule.integral_coefficients))
-    one = functools.partial(_candidate, corridor_fn=corridor_fn, traced_groups=traced_groups,
-                            problem=problem, hazard=hazard, state=state, grid=grid,
-                            samples=check_samples(problem))
+    grid, result, stats = _make_grid(problem, shared_jumps, num_panels=num_panels,
+                                     nodes_per_panel=nodes_per_panel, grading=grading,
+                                     covariance=covariance, solver=solver, rtol=rtol,
+                                     atol=atol, max_steps=max_steps, throw=throw)
+    samples = check_samples(problem)
+
+    def one(p):
+        corridor = corridor_fn(p)
+        own = None
+        if traced_groups:
+            own_groups = corridor.jump_time_groups()
+            own = jnp.concatenate([own_groups[i] for i in traced_groups])
+        return _candidate(corridor, own_jumps=own, problem=problem, hazard=hazard,
+                          state=state, grid=grid, samples=samples)
 
     # ---- chunks of candidates, each sharded over the devices ----
     num_chunks = -(-batch // chunk_size)
@@ -423,4 +497,49 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
     if mesh is not None:
         log_rel = jax.lax.with_sharding_constraint(log_rel, spec)
     log_rel = log_rel.reshape((padded,) + log_rel.shape[2:])[:batch]
-    return make_solution(system.C, ts, log_rel, _interpolate_shared(grid, ts), stats, result)
+    stats = dict(stats, **_quadrature_stats(grid))
+    return make_solution(system.C, ts, log_rel, _interpolate(grid, ts), stats, result)
+
+
+def _quadrature_stats(grid: _SharedGrid) -> dict:
+    num_panels, num_nodes = grid.nodes.shape
+    return {"quadrature_panels": jnp.asarray(num_panels),
+            "quadrature_nodes": jnp.asarray(num_panels * num_nodes)}
+
+
+def check_quadrature_options(num_panels, nodes_per_panel, grading, *, time_invariant):
+    """Validates the quadrature options; returns `(num_panels, nodes_per_panel, grading)`
+    with the defaults filled in (grading: 1 for a time-invariant plant, whose equal panels
+    share their node offsets, 1.5 otherwise)."""
+    num_panels = DEFAULT_NUM_PANELS if num_panels is None else num_panels
+    nodes_per_panel = DEFAULT_NODES_PER_PANEL if nodes_per_panel is None else nodes_per_panel
+    for name, val, lo, hi in (("num_panels", num_panels, 1, 100_000),
+                              ("nodes_per_panel", nodes_per_panel, 1, 32)):
+        if not isinstance(val, (int, np.integer)) or not lo <= val <= hi:
+            raise ValueError(f"`{name}` must be an integer in [{lo}, {hi}], got {val!r}")
+    if grading is None:
+        grading = 1.0 if time_invariant else 1.5
+    if not isinstance(grading, (int, float)) or not 1.0 <= grading <= 4.0:
+        raise ValueError(f"`grading` must be a number in [1, 4], got {grading!r}")
+    return int(num_panels), int(nodes_per_panel), float(grading)
+
+
+@eqx.filter_jit
+def _solve_single(problem: Problem, hazard, *, num_panels, nodes_per_panel, grading,
+                  covariance, solver, rtol, atol, max_steps, throw):
+    """The quadrature engine for one corridor (`first_excursion(engine="quadrature")`): the
+    batched engine's grid and `_candidate`, with every jump time of the corridor a panel end
+    of the grid."""
+    problem = check_problem(problem)
+    system, corridor, ts, dtype = problem.system, problem.corridor, problem.ts, problem.dtype
+    state = hazard.init(system)
+    jumps = corridor.jump_times().astype(dtype)
+    grid, result, stats = _make_grid(problem, jumps if jumps.shape[0] else None,
+                                     num_panels=num_panels, nodes_per_panel=nodes_per_panel,
+                                     grading=grading, covariance=covariance, solver=solver,
+                                     rtol=rtol, atol=atol, max_steps=max_steps, throw=throw)
+    log_rel = _candidate(corridor, own_jumps=None, problem=problem, hazard=hazard,
+                         state=state, grid=grid, samples=None)
+    stats = dict(stats, **_quadrature_stats(grid))
+    stats.setdefault("num_steps", stats["quadrature_panels"])
+    return make_solution(system.C, ts, log_rel, _interpolate(grid, ts), stats, result)

@@ -8,6 +8,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ._batch import _solve_single, check_quadrature_options
 from ._corridor import Corridor, log_jump_factor, log_prob_inside_walls
 from ._hazard import AbstractHazard, hazard_rate, resolve_hazard
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
@@ -48,12 +49,28 @@ def first_excursion(
     max_steps: int = 4096,
     dt0=None,
     throw: bool = True,
+    engine: str = "auto",
+    num_panels: int | None = None,
+    nodes_per_panel: int | None = None,
 ) -> FirstExcursionSolution:
     """Probability that `y = C x` has left `d_L(t) < y < d_U(t)` by each time in `ts`.
 
-    Integrates `Σ' = AΣ + ΣAᵀ + GGᵀ` and the cumulative hazard `Λ' = C(t)` together in one
-    diffrax vector field; `log P_a(t) = log n(t_on) - Λ(t)` (paper, Eq. 1 and Remark 1),
-    `P_hit = -expm1(log P_a)`.
+    `log P_a(t) = log n(t_on) - Λ(t)` with `Λ = ∫ C dt` the cumulative hazard of Eq. (1)
+    (paper, Eq. 1 and Remark 1), `P_hit = -expm1(log P_a)`, by one of two engines:
+
+    - `"joint"`: integrates `Σ' = AΣ + ΣAᵀ + GGᵀ` and `Λ' = C(t)` together in one adaptive
+      diffrax vector field (the reference; any plant).
+    - `"quadrature"`: the batched engine (`first_excursion_batch`) for this one corridor:
+      `Σ` in closed form at the nodes of equal Gauss-Legendre panels (the node offsets repeat,
+      so a handful of Van Loan exponentials serve all of them), the hazard evaluated at every
+      node in one vectorised call, `Λ` by quadrature weights; every jump time of the corridor
+      is a panel end. No adaptive loop: about 10× faster, and reverse mode is a plain
+      backward pass of a straight-line program. For a time-varying plant `Σ` comes from one
+      diffrax solve of the Riccati equation instead.
+    - `"auto"` (default): `"quadrature"` for a time-invariant plant when none of the joint
+      solve's options (`solver`, `rtol`, `atol`, `stepsize_controller`, `adjoint`, `dt0`)
+      is given, else `"joint"`. `stats` say which ran: the quadrature reports
+      `quadrature_panels` and `quadrature_nodes` (and `num_steps`, the panels).
 
     **Arguments:**
 
@@ -74,6 +91,9 @@ def first_excursion(
       `diffrax.ClipStepSizeController`).
     - `adjoint`: a diffrax adjoint (default `RecursiveCheckpointAdjoint`, reverse mode).
     - `max_steps`, `dt0`, `throw`: as in `diffrax.diffeqsolve`.
+    - `engine`: `"auto"`, `"quadrature"` or `"joint"` (above).
+    - `num_panels`, `nodes_per_panel`: of the quadrature engine (default 16 panels of 8
+      nodes: `P_hit` to ~3e-9 on Example 1 from rest; 32 of 12 to ~1e-13).
 
     **Returns:** a `FirstExcursionSolution`.
 
@@ -85,6 +105,28 @@ def first_excursion(
     """
     problem = make_problem(system, corridor, t0, t1, ts, cov0)
     hazard = resolve_hazard(method)
+    if engine not in ("auto", "quadrature", "joint"):
+        raise ValueError(f"`engine` must be 'auto', 'quadrature' or 'joint', got {engine!r}")
+    joint_options = {"solver": solver, "rtol": rtol, "atol": atol,
+                     "stepsize_controller": stepsize_controller, "adjoint": adjoint, "dt0": dt0}
+    given = sorted(k for k, v in joint_options.items() if v is not None)
+    if engine == "auto":
+        engine = "quadrature" if system.time_invariant and not given else "joint"
+    if engine == "quadrature":
+        if given:
+            raise ValueError(f"{given} are options of the joint solve, not of "
+                             "`engine='quadrature'` (use `num_panels`, `nodes_per_panel`)")
+        num_panels, nodes_per_panel, grading = check_quadrature_options(
+            num_panels, nodes_per_panel, None, time_invariant=system.time_invariant)
+        covariance = "closed_form" if system.time_invariant else "ode"
+        cov_rtol, cov_atol = default_tolerances(problem.dtype, kind="covariance")
+        return _solve_single(problem, hazard, num_panels=num_panels,
+                             nodes_per_panel=nodes_per_panel, grading=grading,
+                             covariance=covariance, solver=diffrax.Tsit5(), rtol=cov_rtol,
+                             atol=cov_atol, max_steps=max_steps, throw=throw)
+    if num_panels is not None or nodes_per_panel is not None:
+        raise ValueError("`num_panels` and `nodes_per_panel` are options of "
+                         "`engine='quadrature'`, not of the joint solve")
     rtol, atol = default_tolerances(problem.dtype, rtol, atol)
     solver = diffrax.Dopri8() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint

@@ -94,3 +94,46 @@ def is_positive_semidefinite(Q: Float[Array, "n n"], *, rtol: float = 1e-6) -> A
     scale = jnp.maximum(jnp.max(jnp.abs(Q)), jnp.finfo(dtype).tiny)
     L = psd_factor(Q)
     return jnp.max(jnp.abs(L @ L.T - Q)) <= rtol * scale
+
+
+def expm_fractions(X: Float[Array, "n n"], fractions, *,
+                   max_squarings: int = MAX_SQUARINGS) -> Float[Array, "m n n"]:
+    """`e^{f_i X}` for the static `fractions f_i ∈ [0, 1]` (`(m,)`), all from one set of
+    powers of `X`: `(m, n, n)`. Matmul-only, like `expm`.
+
+    One scaling `2^-s` with `s = ⌈log₂ ‖X‖₁⌉` serves every `f_i ≤ 1` (`‖f_i X 2^-s‖₁ ≤ 1`),
+    so the powers `Y, …, Y⁵` of `Y = X 2^-s` are formed once and each `e^{f_i Y}` is a
+    Paterson-Stockmeyer combination of them with coefficients `f_i^j / j!` (three batched
+    matmuls for all `i`); then the `s` squarings, batched. The cost of `m` exponentials is
+    then about that of two, which is what makes the quadrature engine's fixed panel offsets
+    cheap."""
+    fractions = np.asarray(fractions, dtype=np.float64)
+    if fractions.ndim != 1 or np.any(fractions < 0) or np.any(fractions > 1):
+        raise ValueError("`fractions` must be a 1-D array of numbers in [0, 1]")
+    n = X.shape[-1]
+    dtype = X.dtype
+    norm = jnp.max(jnp.sum(jnp.abs(X), axis=-2))
+    log2 = jnp.log2(jnp.where(norm > 1.0, norm, 1.0))
+    s = jnp.ceil(jax.lax.stop_gradient(log2)).astype(jnp.int32)
+    s = jnp.where(norm > 1.0, s, 0)
+    too_large = s > max_squarings
+    s = jnp.minimum(s, max_squarings)
+    Y = X * jnp.exp2(-s.astype(dtype))
+    eye = jnp.eye(n, dtype=dtype)
+    powers = [eye, Y]
+    for _ in range(3):
+        powers.append(powers[-1] @ Y)
+    P = jnp.stack(powers)  # (5, n, n): Y⁰ … Y⁴
+    Y5 = powers[-1] @ Y
+    # Block b of the Taylor sum in powers of (f_i Y)^5: Σ_j f_i^j Y^j / (5b+j)!.
+    k = np.arange(20).reshape(4, 5)
+    coef = fractions[:, None, None] ** np.arange(5)[None, None, :] * _TAYLOR[k][None]
+    blocks = jnp.einsum("mbj,jkl->bmkl", jnp.asarray(coef, dtype), P)  # (4, m, n, n)
+    f5 = jnp.asarray(fractions**5, dtype)[:, None, None]
+    Z = f5 * Y5  # (m, n, n): (f_i Y)^5
+    E = blocks[3]
+    for b in (2, 1, 0):
+        E = blocks[b] + Z @ E
+    for i in range(max_squarings):
+        E = jnp.where(i < s, E @ E, E)
+    return jnp.where(too_large, jnp.nan, E)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._linalg import expm
+from ._linalg import expm, expm_fractions
 
 
 class AbstractTimeFunction(eqx.Module):
@@ -177,6 +177,19 @@ def van_loan(A, G, h):
     Phi = E[q:, q:].T
     Q = Phi @ E[:q, q:]
     return Phi, 0.5 * (Q + Q.T)
+
+
+def van_loan_fractions(A, G, h, fractions):
+    """`(Φ(f_i h), Q(f_i h))`, `(m, q, q)` each, for static `fractions f_i ∈ [0, 1]`: Van
+    Loan's block exponential (as in `van_loan`) at every `f_i h` from one set of powers of
+    the block (`fxjax._linalg.expm_fractions`), so `m` offsets cost about two exponentials."""
+    q = A.shape[0]
+    GG = G @ G.T
+    block = jnp.block([[-A, 0.5 * (GG + GG.T)], [jnp.zeros_like(A), A.T]]) * h
+    E = expm_fractions(block, fractions)
+    Phi = jnp.swapaxes(E[:, q:, q:], -1, -2)
+    Q = Phi @ E[:, :q, q:]
+    return Phi, 0.5 * (Q + jnp.swapaxes(Q, -1, -2))
 
 
 def check_system_values(system: LinearSystem, ts: ArrayLike, token):
