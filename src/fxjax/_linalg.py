@@ -134,6 +134,26 @@ def expm_fractions(X: Float[Array, "n n"], fractions, *,
     E = blocks[3]
     for b in (2, 1, 0):
         E = blocks[b] + Z @ E
-    for i in range(max_squarings):
+    return jnp.where(too_large, jnp.nan, _square(E, s, max_squarings))
+
+
+# Squarings of `expm_fractions`: the first few unrolled and masked (the common case, cheap in
+# both modes), the rest in a `lax.scan` of `lax.cond`s run only when needed (a traced trip
+# count would rule out reverse mode; masked squarings all the way would cost 24 matmuls).
+_UNROLLED_SQUARINGS = 4
+
+
+def _square(E, s, max_squarings):
+    unrolled = min(_UNROLLED_SQUARINGS, max_squarings)
+    for i in range(unrolled):
         E = jnp.where(i < s, E @ E, E)
-    return jnp.where(too_large, jnp.nan, E)
+    if max_squarings <= unrolled:
+        return E
+
+    def tail(E):
+        def body(E, i):
+            return jax.lax.cond(i < s, lambda E: E @ E, lambda E: E, E), None
+
+        return jax.lax.scan(body, E, jnp.arange(unrolled, max_squarings))[0]
+
+    return jax.lax.cond(s > unrolled, tail, lambda E: E, E)

@@ -146,10 +146,13 @@ class LinearSystem(eqx.Module):
 
 def output_moments(A, C, cov):
     """`(Σ_y, Σ_ρ, Σ_ẏ)` from `A (q, q)`, `C (q,)`, `Σ (q, q)` (paper, Eq. 6 and Table 2)."""
+    # As sums of elementwise products with the outer products of the rows (not matrix-vector
+    # products): vectorised over many covariances (the quadrature engine's nodes) these fuse
+    # into one loop in both directions of autodiff, where batched tiny matvecs do not.
     CA = C @ A
-    cov_y = C @ cov @ C  # Eq. (6)
-    cov_rho = C @ cov @ CA
-    cov_ydot = CA @ cov @ CA
+    cov_y = jnp.sum(jnp.outer(C, C) * cov, axis=(-2, -1))  # Eq. (6)
+    cov_rho = jnp.sum(jnp.outer(C, CA) * cov, axis=(-2, -1))
+    cov_ydot = jnp.sum(jnp.outer(CA, CA) * cov, axis=(-2, -1))
     return cov_y, cov_rho, cov_ydot
 
 

@@ -1,0 +1,206 @@
+"""The quadrature engine (`first_excursion`'s default for a time-invariant plant) against the
+joint diffrax solve (`engine="joint"`, the design's one vector field and the reference here).
+
+"Tight" settings: the joint solve at rtol 1e-12, atol 1e-15 (its own error is below 1e-10,
+`tests/test_batch.py`); the quadrature at 32 panels of 12 nodes (measured 1e-13 to 2e-12
+against that reference on every case below). The contract is 1e-8 in `P_hit`. The default
+call (16 panels of 8 nodes) is held to the issue's 1e-6 (measured 3e-9 on Example 1, 1.4e-8
+on the one-sided case). Speed is measured in `benchmarks/run.py`, never here.
+"""
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+import fxjax
+
+EX1 = fxjax.examples.example1()
+EX2 = fxjax.examples.example2()
+TS = EX1.ts(21)
+TIGHT_JOINT = dict(engine="joint", rtol=1e-12, atol=1e-15, max_steps=100_000)
+TIGHT_QUAD = dict(engine="quadrature", num_panels=32, nodes_per_panel=12)
+S = fxjax.SinusoidWall
+A1 = np.asarray(EX1.system.A(0.0))
+G1 = np.asarray(EX1.system.G(0.0))
+COV_STATIONARY = scipy.linalg.solve_continuous_lyapunov(A1, -G1 @ G1.T)
+
+CASES = {
+    "example1": (EX1.corridor, None),
+    "switch_on_and_upper_removal": (
+        fxjax.Corridor(S(-0.55, 0.03, 25.0), S(0.6, -0.05, 40.0), t_on=7.3, t_off_upper=31.7),
+        None),
+    "removal": (fxjax.Corridor(S(-0.55, 0.03, 25.0), S(0.6, -0.05, 40.0), t_off=22.2), None),
+    "piecewise_wall_jumps": (
+        fxjax.Corridor(S(-0.55, 0.03, 25.0),
+                       fxjax.PiecewiseWall(jnp.array([12.5, 26.1]), [0.6, 0.45, 0.7])), None),
+    "many_jumps": (  # a jump every 1.5 s, as a planar corridor's obstacles make
+        fxjax.Corridor(-0.5, fxjax.PiecewiseWall(
+            jnp.arange(1.0, 39.0, 1.5), [0.55 + 0.05 * np.sin(k) for k in range(27)])), None),
+    "one_sided": (fxjax.Corridor(-jnp.inf, S(0.45, 0.05, 30.0)), None),
+    "stationary_start": (EX1.corridor, COV_STATIONARY),
+}
+
+
+def solve(case, method="paper", **kw):
+    corridor, cov0 = CASES[case]
+    return fxjax.first_excursion(EX1.system, corridor, EX1.t0, EX1.t1, ts=TS, cov0=cov0,
+                                 method=method, **kw)
+
+
+def max_error(a, b):
+    return float(np.max(np.abs(np.asarray(a.p_hit) - np.asarray(b.p_hit))))
+
+
+# ---- which engine runs ---------------------------------------------------------------------
+
+
+def test_default_engine_is_the_quadrature_for_a_time_invariant_plant():
+    sol = solve("example1")
+    assert int(sol.stats["quadrature_panels"]) == 16
+    assert int(sol.stats["quadrature_nodes"]) == 128
+    # Any option of the joint solve selects it; so does a time-varying plant.
+    assert "quadrature_panels" not in solve("example1", rtol=1e-8).stats
+    sol2 = fxjax.first_excursion(EX2.system, EX2.corridor, 0.0, 100.0, ts=EX2.ts(5))
+    assert "quadrature_panels" not in sol2.stats
+
+
+def test_engine_options_are_checked():
+    with pytest.raises(ValueError, match="engine"):
+        solve("example1", engine="fast")
+    with pytest.raises(ValueError, match="options of the joint solve"):
+        solve("example1", engine="quadrature", solver=diffrax.Tsit5())
+    with pytest.raises(ValueError, match="num_panels"):
+        solve("example1", engine="joint", num_panels=8)
+    with pytest.raises(ValueError, match="num_panels"):
+        solve("example1", num_panels=0)
+
+
+# ---- agreement with the joint solve --------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", ["paper", "rice"])
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_quadrature_matches_tight_joint_solve_to_1e8(case, method):
+    assert max_error(solve(case, method, **TIGHT_QUAD), solve(case, method, **TIGHT_JOINT)) < 1e-8
+
+
+@pytest.mark.parametrize("method", ["vanmarcke", "envelope", "auto"])
+@pytest.mark.parametrize("case", ["example1", "switch_on_and_upper_removal", "one_sided"])
+def test_low_damping_methods_match_tight_joint_solve(case, method):
+    # These hazards hold a `min` (Vanmarcke's cap), so C(t) is only piecewise smooth and
+    # Gauss-Legendre converges algebraically where the cap switches; 64 panels of 16 nodes.
+    quad = solve(case, method, engine="quadrature", num_panels=64, nodes_per_panel=16)
+    assert max_error(quad, solve(case, method, **TIGHT_JOINT)) < 1e-8
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_default_call_matches_tight_joint_solve_to_1e6(case):
+    sol = solve(case)
+    assert "quadrature_panels" in sol.stats
+    assert max_error(sol, solve(case, **TIGHT_JOINT)) < 1e-6
+
+
+def test_covariance_at_report_times_matches_joint_solve():
+    # Σ at the report times: the panels' interpolants of the closed form vs the joint Σ.
+    quad, joint = solve("removal", **TIGHT_QUAD), solve("removal", **TIGHT_JOINT)
+    np.testing.assert_allclose(quad.cov, joint.cov, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(quad.cov_y, joint.cov_y, rtol=0, atol=1e-11)
+
+
+def test_vmap_over_corridors_matches_one_at_a_time():
+    def p_hit(amp, t_on):
+        corridor = fxjax.Corridor(S(-0.55, amp, 25.0), S(0.6, -0.05, 40.0), t_on=t_on)
+        return fxjax.first_excursion(EX1.system, corridor, 0.0, 40.0, ts=TS).p_hit
+
+    amps, t_ons = jnp.array([0.01, 0.05]), jnp.array([0.0, 9.5])
+    batched = jax.vmap(p_hit)(amps, t_ons)
+    loop = np.stack([p_hit(a, t) for a, t in zip(amps, t_ons)])
+    np.testing.assert_allclose(batched, loop, rtol=1e-12, atol=1e-15)
+
+
+def test_float32_default_call():
+    ex32 = fxjax.examples.example1(jnp.float32)
+    sol = fxjax.first_excursion(ex32.system, ex32.corridor, 0.0, 40.0, ts=TS.astype(jnp.float32))
+    assert sol.p_hit.dtype == jnp.float32
+    assert "quadrature_panels" in sol.stats
+    # float32 resolves log P_a ~ 0.05 to a few 1e-9 per operation; measured ~1e-7 here.
+    np.testing.assert_allclose(np.asarray(sol.p_hit, np.float64),
+                               solve("example1", **TIGHT_JOINT).p_hit, atol=1e-6, rtol=0)
+
+
+# ---- gradients through the default call ----------------------------------------------------
+
+
+def central_difference(f, x, h):
+    out = []
+    for i in range(x.shape[0]):
+        e = jnp.zeros_like(x).at[i].set(h[i])
+        out.append((f(x + e) - f(x - e)) / (2 * h[i]))
+    return np.asarray(out)
+
+
+def check_gradient(f, x):
+    # Central differences of the same (fixed-node) function, step 1e-5 relative: truncation
+    # ~1e-10 relative, rounding ~1e-16 / 1e-5 of log J ~ 3 — far below the 1e-5 asked for.
+    f = jax.jit(f)
+    grad = jax.grad(f)(x)
+    assert np.all(np.isfinite(grad))
+    fd = central_difference(f, x, 1e-5 * jnp.maximum(1.0, jnp.abs(x)))
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-8)
+
+
+def test_gradient_in_wall_parameters_and_jump_times_matches_central_difference():
+    # Offsets and amplitudes of both walls, the switch-on time and a PiecewiseWall break
+    # (moving jump times move panel ends: the Leibniz terms come from the node positions).
+    def log_j(p):
+        upper = fxjax.PiecewiseWall(p[4:5], [S(p[2], p[3], 40.0), S(p[2] - 0.1, p[3], 40.0)])
+        corridor = fxjax.Corridor(S(p[0], p[1], 25.0), upper, t_on=p[5])
+        sol = fxjax.first_excursion(EX1.system, corridor, 0.0, 40.0, ts=TS)
+        return fxjax.risk_cost(sol, log=True)
+
+    check_gradient(log_j, jnp.array([-0.55, 0.03, 0.60, -0.05, 21.3, 4.2]))
+
+
+def test_gradient_in_plant_parameters_matches_central_difference():
+    # Two entries of A (Eq. 10's yaw row) and the noise intensity: through Van Loan's
+    # exponentials and the doubling chain of Σ.
+    def log_j(a):
+        A = jnp.asarray(A1).at[1, 0].set(a[0]).at[1, 1].set(a[1])
+        system = fxjax.LinearSystem(A, jnp.asarray(G1) * a[2], EX1.system.C)
+        return fxjax.risk_cost(fxjax.first_excursion(system, EX1.corridor, 0.0, 40.0, ts=TS),
+                               log=True)
+
+    check_gradient(log_j, jnp.array([-0.39, -0.69, 1.0]))
+
+
+def test_batch_gradient_in_traced_t1_and_per_candidate_jumps():
+    # The planning use: the arrival time T is `t1`, a report time and a removal time, and the
+    # walls jump at per-candidate times.
+    def corridor_fn(p):
+        upper = fxjax.PiecewiseWall(p[1:3], [0.6, 0.5, 0.62])
+        return fxjax.Corridor(S(-0.55, p[0], 25.0), upper, t_off=p[3])
+
+    def log_j(x):
+        T = x[0]
+        params = jnp.stack([jnp.array([x[1], 9.0, 17.5, T]), jnp.array([0.02, x[2], 30.0, T])])
+        sol = fxjax.first_excursion_batch(EX1.system, corridor_fn, params, 0.0, T,
+                                          ts=T[None])
+        return jnp.sum(fxjax.risk_cost(sol, log=True))
+
+    check_gradient(log_j, jnp.array([35.0, 0.03, 11.0]))
+
+
+def test_batch_with_traced_t1_matches_joint_solve():
+    T = 33.3
+    corridor = fxjax.Corridor(S(-0.55, 0.03, 25.0),
+                              fxjax.PiecewiseWall(jnp.array([9.0, 17.5]), [0.6, 0.5, 0.62]),
+                              t_off=T)
+    sol = jax.jit(lambda T: fxjax.first_excursion_batch(
+        EX1.system, lambda p: corridor, jnp.zeros((1,)), 0.0, T, ts=jnp.linspace(0.0, T, 5),
+        num_panels=32, nodes_per_panel=12))(T)
+    ref = fxjax.first_excursion(EX1.system, corridor, 0.0, T, ts=jnp.linspace(0.0, T, 5),
+                                **TIGHT_JOINT)
+    np.testing.assert_allclose(sol.p_hit[0], ref.p_hit, rtol=0, atol=1e-8)
