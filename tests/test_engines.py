@@ -161,7 +161,8 @@ def test_gradient_in_wall_parameters_and_jump_times_matches_central_difference()
         sol = fxjax.first_excursion(EX1.system, corridor, 0.0, 40.0, ts=TS)
         return fxjax.risk_cost(sol, log=True)
 
-    check_gradient(log_j, jnp.array([-0.55, 0.03, 0.60, -0.05, 21.3, 4.2]))
+    # 20 and 5 are panel ends of the default grid (ties of a jump and a panel end).
+    check_gradient(log_j, jnp.array([-0.55, 0.03, 0.60, -0.05, 20.0, 5.0]))
 
 
 def test_gradient_in_plant_parameters_matches_central_difference():

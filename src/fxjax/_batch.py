@@ -223,9 +223,25 @@ def _panel_nodes(breaks, x):
 
 def _split(grid: _SharedGrid, jumps, t0, t1):
     """The panels `grid.breaks ∪ jumps` (jumps clipped to `[t0, t1]`; a jump outside it, or at
-    an end, gives an empty panel of zero weight), their nodes and `Σ` there."""
-    breaks = jnp.sort(jnp.concatenate([grid.breaks, jnp.clip(jumps, t0, t1)]))
+    an end, gives an empty panel of zero weight), the times at which to evaluate the hazard
+    on them, and `Σ` there.
+
+    An empty panel has zero weight but not zero derivative: when a jump `J` ties with a panel
+    end `b` that moves (a break of `[t0, t1]` with a traced `t1`, another jump), the panel
+    `[b, J]` stands for a sliver just before `J`, and its Leibniz term must see the walls of
+    that side. So the nodes of an empty panel whose right end is a jump are evaluated one ulp
+    before it (the walls from the left); every other node lies inside its panel."""
+    jumps = jnp.clip(jumps, t0, t1)
+    points = jnp.concatenate([grid.breaks, jumps])
+    order = jnp.argsort(points)
+    breaks = points[order]
+    is_jump = jnp.concatenate([jnp.zeros(grid.breaks.shape, bool),
+                               jnp.ones(jumps.shape, bool)])[order]
     nodes = _panel_nodes(breaks, grid.rule.nodes)
+    before_jump = (jnp.diff(breaks) == 0) & is_jump[1:]
+    frozen = jax.lax.stop_gradient(nodes)
+    shift = frozen - jnp.nextafter(frozen, jnp.asarray(-jnp.inf, nodes.dtype))
+    nodes = jnp.where(before_jump[:, None], nodes - shift, nodes)
     return breaks, nodes, _interpolate(grid, nodes)
 
 
