@@ -142,27 +142,38 @@ def central_difference(f, x, h):
     return np.asarray(out)
 
 
-def check_gradient(f, x):
+def check_gradient(f, x, reference=None):
     # Central differences of the same (fixed-node) function, step 1e-5 relative: truncation
-    # ~1e-10 relative, rounding ~1e-16 / 1e-5 of log J ~ 3 — far below the 1e-5 asked for.
+    # ~1e-10 relative, rounding ~1e-16 / 1e-5 of log J ~ 3, far below the 1e-5 asked for.
+    # `reference`: difference that function instead (the tight joint solve).
     f = jax.jit(f)
     grad = jax.grad(f)(x)
     assert np.all(np.isfinite(grad))
-    fd = central_difference(f, x, 1e-5 * jnp.maximum(1.0, jnp.abs(x)))
-    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-8)
+    fd = central_difference(jax.jit(reference or f), x, 1e-5 * jnp.maximum(1.0, jnp.abs(x)))
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9)
+
+
+def wall_log_j(p, **kw):
+    """`log J` for the walls' offsets and amplitudes `p[:4]`, a PiecewiseWall break `p[4]`
+    (an inward jump) and the switch-on time `p[5]`."""
+    upper = fxjax.PiecewiseWall(p[4:5], [S(p[2], p[3], 40.0), S(p[2] - 0.1, p[3], 40.0)])
+    corridor = fxjax.Corridor(S(p[0], p[1], 25.0), upper, t_on=p[5])
+    return fxjax.risk_cost(fxjax.first_excursion(EX1.system, corridor, 0.0, 40.0, ts=TS, **kw),
+                           log=True)
 
 
 def test_gradient_in_wall_parameters_and_jump_times_matches_central_difference():
-    # Offsets and amplitudes of both walls, the switch-on time and a PiecewiseWall break
-    # (moving jump times move panel ends: the Leibniz terms come from the node positions).
-    def log_j(p):
-        upper = fxjax.PiecewiseWall(p[4:5], [S(p[2], p[3], 40.0), S(p[2] - 0.1, p[3], 40.0)])
-        corridor = fxjax.Corridor(S(p[0], p[1], 25.0), upper, t_on=p[5])
-        sol = fxjax.first_excursion(EX1.system, corridor, 0.0, 40.0, ts=TS)
-        return fxjax.risk_cost(sol, log=True)
+    # Moving jump times move panel ends: the Leibniz terms come from the node positions.
+    check_gradient(wall_log_j, jnp.array([-0.55, 0.03, 0.60, -0.05, 21.3, 7.7]))
 
-    # 20 and 5 are panel ends of the default grid (ties of a jump and a panel end).
-    check_gradient(log_j, jnp.array([-0.55, 0.03, 0.60, -0.05, 20.0, 5.0]))
+
+def test_gradient_with_jumps_on_panel_ends_matches_the_joint_solve():
+    # 20 and 10 are panel ends of the default grid: a jump tied with a panel end. The
+    # quadrature is then only one-sidedly differentiable at the 1e-6 level (moving the jump
+    # left or right of the panel end changes the quadrature error), so its own central
+    # difference is no reference; the tight joint solve's is. Measured 4e-7 relative.
+    check_gradient(wall_log_j, jnp.array([-0.55, 0.03, 0.60, -0.05, 20.0, 10.0]),
+                   reference=lambda p: wall_log_j(p, **TIGHT_JOINT))
 
 
 def test_gradient_in_plant_parameters_matches_central_difference():

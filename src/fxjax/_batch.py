@@ -88,8 +88,12 @@ def _basis_integral(x, coef):
 
 
 def _local_coordinate(t, start, width):
+    """`t` in the panel's coordinate on `[-1, 1]`. Clamped with `where`, not `clip`: at a
+    panel end (`u = ±1` exactly: a jump time on a panel end) `clip`'s gradient would be
+    halved (the tie rule of `max`); here it passes whole."""
     width_safe = jnp.where(width > 0, width, 1.0)
-    return jnp.clip(2.0 * (t - start) / width_safe - 1.0, -1.0, 1.0)
+    u = 2.0 * (t - start) / width_safe - 1.0
+    return jnp.where(u < -1.0, -1.0, jnp.where(u > 1.0, 1.0, u))
 
 
 def _panel_index(breaks, t):
