@@ -72,7 +72,7 @@ def max_err(a, b):
 def single_solve(res, quick):
     p0 = jnp.array([-0.55, 0.03, 0.60, -0.05])
     ref = jax.jit(lambda p: joint(p, **TIGHT))(p0)
-    variants = {"jit": jax.jit(joint)}
+    variants = {"jit": jax.jit(joint), "joint": jax.jit(lambda p: joint(p, engine="joint"))}
     if not quick:
         variants["fast"] = jax.jit(lambda p: joint(p, rtol=1e-5, atol=1e-8))
         variants["tsit5"] = jax.jit(lambda p: joint(p, solver=diffrax.Tsit5(), rtol=1e-8,
@@ -92,6 +92,10 @@ def single_solve(res, quick):
         "latency_python_call_s": t["python"],
         "steps": steps(),
         "error": max_err(variants["jit"](p0), ref),
+        "joint_latency_s": t["joint"], "joint_steps": steps(engine="joint"),
+        "joint_error": max_err(variants["joint"](p0), ref),
+        "joint_compile_s": compile_time(lambda: jax.jit(
+            lambda p: joint(p + 0.0, engine="joint"))(p0)),
     }
     if not quick:
         res["single"].update({
@@ -110,7 +114,7 @@ REF_SUBSET = 200  # the tight reference is solved for at most this many candidat
 def batches(res, quick):
     sizes = [3] if quick else [1, 10, 100, 1000, 10000]
     out = []
-    f_joint = jax.jit(jax.vmap(joint))
+    f_joint = jax.jit(jax.vmap(lambda p: joint(p, engine="joint")))
     f_batch = jax.jit(batched)
     f_tight = jax.jit(jax.vmap(lambda p: joint(p, **TIGHT)))
     for n in sizes:
@@ -135,12 +139,26 @@ def batches(res, quick):
 def gradients(res, quick):
     p0 = jnp.array([-0.55, 0.03, 0.60, -0.05])
 
-    def log_j(p):
-        sol = fxjax.first_excursion(EX.system, corridor_of(p), 0.0, T1, ts=jnp.array([T1]))
+    def log_j(p, **kw):
+        sol = fxjax.first_excursion(EX.system, corridor_of(p), 0.0, T1, ts=TS, **kw)
         return fxjax.risk_cost(sol, log=True)
 
     fwd = jax.jit(log_j)
     grad = jax.jit(jax.grad(log_j))
+    fwd_joint = jax.jit(lambda p: log_j(p, engine="joint"))
+    grad_joint = jax.jit(jax.grad(lambda p: log_j(p, engine="joint")))
+    # Plant parameters: two entries of A (Eq. 10) and the noise scale.
+    A0, G0 = EX.system.A(0.0), EX.system.G(0.0)
+    a0 = jnp.array([-0.39, -0.69, 1.0])
+
+    def log_j_plant(a):
+        system = fxjax.LinearSystem(A0.at[1, 0].set(a[0]).at[1, 1].set(a[1]), G0 * a[2],
+                                    EX.system.C)
+        return fxjax.risk_cost(fxjax.first_excursion(system, EX.corridor, 0.0, T1, ts=TS),
+                               log=True)
+
+    fwd_plant = jax.jit(log_j_plant)
+    grad_plant = jax.jit(jax.grad(log_j_plant))
 
     def log_j_forward_mode(p):
         sol = fxjax.first_excursion(EX.system, corridor_of(p), 0.0, T1, ts=jnp.array([T1]),
@@ -158,22 +176,30 @@ def gradients(res, quick):
 
     fwd_b = jax.jit(log_j_batch)
     grad_b = jax.jit(jax.grad(log_j_batch))
-    for f, x in ((fwd, p0), (grad, p0), (jac_fwd, p0), (fwd_b, params), (grad_b, params)):
+    for f, x in ((fwd, p0), (grad, p0), (jac_fwd, p0), (fwd_b, params), (grad_b, params),
+                 (fwd_joint, p0), (grad_joint, p0), (fwd_plant, a0), (grad_plant, a0)):
         compile_time(lambda f=f, x=x: f(x))
     t = alternating({"fwd": lambda: fwd(p0), "grad": lambda: grad(p0),
+                     "fwd_joint": lambda: fwd_joint(p0), "grad_joint": lambda: grad_joint(p0),
+                     "fwd_plant": lambda: fwd_plant(a0), "grad_plant": lambda: grad_plant(a0),
                      "jac_fwd": lambda: jac_fwd(p0),
                      "fwd_b": lambda: fwd_b(params), "grad_b": lambda: grad_b(params)},
                     repeats=3 if quick else 7)
     # Gradient error against central differences of a tight solve (single candidate).
     tight = jax.jit(lambda p: fxjax.risk_cost(fxjax.first_excursion(
-        EX.system, corridor_of(p), 0.0, T1, ts=jnp.array([T1]), **TIGHT), log=True))
+        EX.system, corridor_of(p), 0.0, T1, ts=TS, **TIGHT), log=True))
     h = 1e-5
     fd = np.array([(float(tight(p0.at[i].add(h))) - float(tight(p0.at[i].add(-h)))) / (2 * h)
                    for i in range(4)])
     res["gradient"] = {
         "single_forward_s": t["fwd"], "single_grad_s": t["grad"],
         "single_ratio": t["grad"] / t["fwd"],
-        "single_forward_mode_s": t["jac_fwd"], "single_forward_mode_ratio": t["jac_fwd"] / t["fwd"],
+        "plant_forward_s": t["fwd_plant"], "plant_grad_s": t["grad_plant"],
+        "plant_ratio": t["grad_plant"] / t["fwd_plant"],
+        "joint_forward_s": t["fwd_joint"], "joint_grad_s": t["grad_joint"],
+        "joint_ratio": t["grad_joint"] / t["fwd_joint"],
+        "single_forward_mode_s": t["jac_fwd"],
+        "single_forward_mode_ratio": t["jac_fwd"] / t["fwd_joint"],
         "forward_mode_error_vs_fd": float(np.max(np.abs(np.asarray(jac_fwd(p0)) - fd)
                                                  / np.abs(fd))),
         "batch_n": n, "batch_forward_s": t["fwd_b"], "batch_grad_s": t["grad_b"],
@@ -292,21 +318,24 @@ def markdown(res):
         "",
         "| configuration | latency | steps | error |",
         "|---|---|---|---|",
-        f"| defaults (Dopri8, rtol 1e-7), jitted | {fmt_s(s['latency_s'])} | {s['steps']} "
-        f"| {s['error']:.1e} |",
+        f"| defaults (quadrature engine: 16 equal panels × 8 Gauss-Legendre nodes), jitted | "
+        f"{fmt_s(s['latency_s'])} | {s['steps']} panels | {s['error']:.1e} |",
+        f"| `engine=\"joint\"` (Dopri8, rtol 1e-7), jitted | {fmt_s(s['joint_latency_s'])} | "
+        f"{s['joint_steps']} | {s['joint_error']:.1e} |",
         f"| defaults, called from Python (wrapper + dispatch) | "
         f"{fmt_s(s['latency_python_call_s'])} | {s['steps']} | {s['error']:.1e} |",
     ]
     if "fast_latency_s" in s:
         lines += [
-            f"| Dopri8, rtol 1e-5, atol 1e-8, jitted | {fmt_s(s['fast_latency_s'])} | "
+            f"| joint, Dopri8, rtol 1e-5, atol 1e-8, jitted | {fmt_s(s['fast_latency_s'])} | "
             f"{s['fast_steps']} | {s['fast_error']:.1e} |",
-            f"| Tsit5, rtol 1e-8, atol 1e-12, jitted | {fmt_s(s['tsit5_latency_s'])} | "
+            f"| joint, Tsit5, rtol 1e-8, atol 1e-12, jitted | {fmt_s(s['tsit5_latency_s'])} | "
             f"{s['tsit5_steps']} | {s['tsit5_error']:.1e} |",
         ]
     lines += [
         "",
-        f"Compile time (first call, defaults): {fmt_s(s['compile_s'])}.",
+        f"Compile time (first call, trace + compile + run): defaults {fmt_s(s['compile_s'])}, "
+        f"joint engine {fmt_s(s['joint_compile_s'])}.",
         "",
         "## 2. Batches of corridors (random perturbations of Eq. 11)",
         "",
@@ -328,15 +357,21 @@ def markdown(res):
     mem = res["memory"]
     lines += [
         "",
-        "## 3. Gradient cost (`∇ log J` w.r.t. the 4 wall parameters, reverse mode)",
+        "## 3. Gradient cost (`∇ log J`, 41 report times, reverse mode unless said)",
         "",
         "| | forward | gradient | gradient / forward |",
         "|---|---|---|---|",
-        f"| single (joint solve), reverse mode (`jax.grad`, default adjoint) | "
+        f"| default call, 4 wall parameters (`jax.grad`) | "
         f"{fmt_s(g['single_forward_s'])} | {fmt_s(g['single_grad_s'])} | "
         f"{g['single_ratio']:.2f}× |",
-        f"| single (joint solve), forward mode (`jax.jacfwd`, `diffrax.ForwardMode()`) | "
-        f"{fmt_s(g['single_forward_s'])} | {fmt_s(g['single_forward_mode_s'])} | "
+        f"| default call, 3 plant parameters (2 entries of A, noise scale) | "
+        f"{fmt_s(g['plant_forward_s'])} | {fmt_s(g['plant_grad_s'])} | "
+        f"{g['plant_ratio']:.2f}× |",
+        f"| joint engine, 4 wall parameters (default adjoint) | "
+        f"{fmt_s(g['joint_forward_s'])} | {fmt_s(g['joint_grad_s'])} | "
+        f"{g['joint_ratio']:.2f}× |",
+        f"| joint engine, forward mode (`jax.jacfwd`, `diffrax.ForwardMode()`) | "
+        f"{fmt_s(g['joint_forward_s'])} | {fmt_s(g['single_forward_mode_s'])} | "
         f"{g['single_forward_mode_ratio']:.2f}× |",
         f"| batch of {g['batch_n']} (shared Σ) | {fmt_s(g['batch_forward_s'])} | "
         f"{fmt_s(g['batch_grad_s'])} | {g['batch_ratio']:.2f}× |",
@@ -351,7 +386,7 @@ def markdown(res):
         f"in {fmt_s(mc['mc_s'])} ({fmt_s(mc['mc_s_per_path'])} per path; MC gave "
         f"{mc['p_hit_mc']:.4f} ± {mc['stderr_mc']:.4f}); scaled to the target: "
         f"{fmt_s(mc['mc_s_scaled_to_target'])}, i.e. **{mc['ratio_mc_over_ode']:,.0f}×** one "
-        "jitted ODE solve.",
+        "jitted default solve.",
         "",
         "## 5. Against a plain scipy implementation",
         "",
