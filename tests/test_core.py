@@ -12,6 +12,7 @@ from scipy import integrate
 from scipy.stats import norm
 
 import fxjax
+from fxjax._batch import _solve_single
 from fxjax._first_excursion import _solve
 from reference import hazard_paper, reference_p_hit
 
@@ -361,7 +362,8 @@ def test_new_values_of_the_same_shapes_reuse_the_compiled_solve():
                                   fxjax.SinusoidWall(0.6, -0.05, 40.0), t_on=t_on)
         fxjax.first_excursion(EX1.system, corridor, 0.0, t1,
                               ts=jnp.linspace(0.0, t1, num_ts), cov0=cov_scale * jnp.eye(4))
-        return _solve._cached._cache_size()
+        # The default engine (quadrature) and the joint solve: whichever ran, no retrace.
+        return _solve._cached._cache_size() + _solve_single._cached._cache_size()
 
     first = run(0.01, 40.0, 1.0, 1e-4)
     assert run(0.02, 39.0, 2.0, 2e-4) == first
