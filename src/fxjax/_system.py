@@ -12,7 +12,7 @@ import numpy as np
 from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float
 
-from ._linalg import expm
+from ._linalg import expm, expm_fractions
 
 
 class AbstractTimeFunction(eqx.Module):
@@ -194,10 +194,13 @@ class LinearSystem(eqx.Module):
 
 def output_moments(A, C, cov):
     """`(Σ_y, Σ_ρ, Σ_ẏ)` from `A (q, q)`, `C (q,)`, `Σ (q, q)` (paper, Eq. 6 and Table 2)."""
+    # As sums of elementwise products with the outer products of the rows (not matrix-vector
+    # products): vectorised over many covariances (the quadrature engine's nodes) these fuse
+    # into one loop in both directions of autodiff, where batched tiny matvecs do not.
     CA = C @ A
-    cov_y = C @ cov @ C  # Eq. (6)
-    cov_rho = C @ cov @ CA
-    cov_ydot = CA @ cov @ CA
+    cov_y = jnp.sum(jnp.outer(C, C) * cov, axis=(-2, -1))  # Eq. (6)
+    cov_rho = jnp.sum(jnp.outer(C, CA) * cov, axis=(-2, -1))
+    cov_ydot = jnp.sum(jnp.outer(CA, CA) * cov, axis=(-2, -1))
     return cov_y, cov_rho, cov_ydot
 
 
@@ -230,6 +233,19 @@ def van_loan(A, G, h):
 def mean_rhs(A, b, mean):
     """`m' = A m + b`, the state mean of `dx = (A x + b) dt + G dw`."""
     return A @ mean + b
+
+
+def van_loan_fractions(A, G, h, fractions):
+    """`(Φ(f_i h), Q(f_i h))`, `(m, q, q)` each, for static `fractions f_i ∈ [0, 1]`: Van
+    Loan's block exponential (as in `van_loan`) at every `f_i h` from one set of powers of
+    the block (`fxjax._linalg.expm_fractions`), so `m` offsets cost about two exponentials."""
+    q = A.shape[0]
+    GG = G @ G.T
+    block = jnp.block([[-A, 0.5 * (GG + GG.T)], [jnp.zeros_like(A), A.T]]) * h
+    E = expm_fractions(block, fractions)
+    Phi = jnp.swapaxes(E[:, q:, q:], -1, -2)
+    Q = Phi @ E[:, :q, q:]
+    return Phi, 0.5 * (Q + jnp.swapaxes(Q, -1, -2))
 
 
 def check_system_values(system: LinearSystem, ts: Float[Array, " samples"], token):
