@@ -400,11 +400,17 @@ def test_float32_is_finite_and_close_to_float64():
 
 def test_p_hit_is_not_rounded_for_tiny_values():
     # Early in Example 1's build-up from rest P_hit is ~3e-11: the log-survival form keeps it
-    # to the solver's accuracy (reference: the same solve at tight tolerances).
+    # to the adaptive solver's relative accuracy (reference: the same solve at tight
+    # tolerances). The quadrature engine (the default) keeps it positive, to its absolute
+    # accuracy: Gauss-Legendre panels of fixed width integrate a hazard rising like
+    # exp(-c/t³) to ~1e-11 absolute on this plant (not relative, at 3e-11).
     ts = jnp.linspace(0.0, 4.0, 9)
     corridor = corridor_ex1(-0.3, 0.3, 0.0, 0.0)
-    sol = solve_ex1(corridor, ts=ts)
+    sol = solve_ex1(corridor, ts=ts, engine="joint")
     tight = solve_ex1(corridor, ts=ts, **TIGHT)
-    p = np.asarray(sol.p_hit)
+    p, p_tight = np.asarray(sol.p_hit), np.asarray(tight.p_hit)
     assert p[0] == 0.0 and 1e-12 < p[4] < 1e-9  # t = 2
-    np.testing.assert_allclose(p[4:], np.asarray(tight.p_hit)[4:], rtol=1e-3)
+    np.testing.assert_allclose(p[4:], p_tight[4:], rtol=1e-3)
+    quad = np.asarray(solve_ex1(corridor, ts=ts).p_hit)
+    assert quad[0] == 0.0 and np.all(quad[4:] > 0.0)
+    np.testing.assert_allclose(quad, p_tight, rtol=1e-3, atol=1e-10)

@@ -61,11 +61,20 @@ def max_error(a, b):
 
 def test_engines_report_which_ran():
     sol = solve("example1")
-    assert int(sol.stats["quadrature_panels"]) == 16
-    assert int(sol.stats["quadrature_nodes"]) == 128
-    # The default is the joint solve (tiny early P_hit from rest: see `first_excursion`).
-    assert "quadrature_panels" not in fxjax.first_excursion(
-        EX1.system, EX1.corridor, EX1.t0, EX1.t1, ts=TS).stats
+    # From rest: 16 panels, the first 4 halved and the first 2 of those quartered.
+    assert int(sol.stats["quadrature_panels"]) == 24
+    assert int(sol.stats["quadrature_nodes"]) == 24 * 8
+    # The default is the quadrature for a time-invariant plant without options of the joint
+    # solve; with one of them, or a time-varying plant, the joint solve.
+    default = fxjax.first_excursion(EX1.system, EX1.corridor, EX1.t0, EX1.t1, ts=TS)
+    assert int(default.stats["quadrature_panels"]) == 24
+    with_rtol = fxjax.first_excursion(EX1.system, EX1.corridor, EX1.t0, EX1.t1, ts=TS,
+                                      rtol=1e-8)
+    assert "quadrature_panels" not in with_rtol.stats
+    ex2 = fxjax.examples.example2()
+    tv = fxjax.first_excursion(ex2.system, ex2.corridor, ex2.t0, ex2.t1,
+                               ts=jnp.linspace(ex2.t0, ex2.t1, 5))
+    assert "quadrature_panels" not in tv.stats
 
 
 def test_engine_options_are_checked():

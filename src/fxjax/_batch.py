@@ -132,25 +132,53 @@ def _chain_uniform(phi, gain, cov0, num_panels):
     return 0.5 * (starts + jnp.swapaxes(starts, -1, -2))
 
 
+def _runs(widths):
+    """Consecutive runs of equal panel widths: `[(width, count), ...]`."""
+    runs: list[tuple[float, int]] = []
+    for w in widths:
+        if runs and np.isclose(w, runs[-1][0], rtol=1e-12, atol=0.0):
+            runs[-1] = (runs[-1][0], runs[-1][1] + 1)
+        else:
+            runs.append((float(w), 1))
+    return runs
+
+
+# A layout with at most this many runs of equal widths is chained run by run (doubling inside
+# each run); beyond it, panel by panel in a `lax.scan`.
+_MAX_UNROLLED_RUNS = 8
+
+
 def _covariance_closed_form(system, t0, span, fractions, x, cov0):
     """`Σ` at the nodes `t0 + span (u_p + ω_p (x_k + 1) / 2)` of a time-invariant plant, for
     static panel ends `u = fractions` (`ω = diff(u)`): `(P, K, q, q)`.
 
     Every node is `Σ(s + τ) = Φ(τ) Σ(s) Φ(τ)ᵀ + Q(τ)` from its panel's start `s`. The offsets
     `τ` are static fractions of `span`, so all the exponentials come from one set of powers
-    (`van_loan_fractions`); with equal panels (the default) the offsets repeat, `K + 1`
-    exponentials serve every panel and the starts are chained by doubling. Each exponential is
-    over one panel at most (no growth of `e^{-Aᵀs}` over long horizons)."""
+    (`van_loan_fractions`). Panels of equal width share their offsets: a layout made of a few
+    runs of equal widths (the defaults: one run, or three for the dyadic start from rest)
+    needs `K + 1` exponentials per run, and the starts inside a run are chained by doubling.
+    Each exponential is over one panel at most (no growth of `e^{-Aᵀs}` over long horizons)."""
     A = system.A(t0)
     G = system.G(t0)
     widths = np.diff(fractions)
     num_panels, num_nodes = widths.shape[0], x.shape[0]
     base = float(widths.max())
     unit = (x + 1.0) / 2.0
-    if np.allclose(widths, base, rtol=1e-12, atol=0.0):
-        phi, gain = van_loan_fractions(A, G, span * base, np.concatenate([unit, [1.0]]))
-        starts = _chain_uniform(phi[-1], gain[-1], cov0, num_panels)
-        cov = jnp.einsum("kij,pjl,kml->pkim", phi[:-1], starts, phi[:-1]) + gain[:-1]
+    runs = _runs(widths)
+    if len(runs) <= _MAX_UNROLLED_RUNS:
+        per_run = np.concatenate([unit, [1.0]])
+        phi, gain = van_loan_fractions(
+            A, G, span * base, np.concatenate([w / base * per_run for w, _ in runs]))
+        start, blocks = cov0, []
+        for i, (_, count) in enumerate(runs):
+            ph = phi[i * (num_nodes + 1):(i + 1) * (num_nodes + 1)]
+            ga = gain[i * (num_nodes + 1):(i + 1) * (num_nodes + 1)]
+            starts = _chain_uniform(ph[-1], ga[-1], start, count)
+            blocks.append(jnp.einsum("kij,pjl,kml->pkim", ph[:-1], starts, ph[:-1]) + ga[:-1])
+            if i + 1 < len(runs):
+                start = ph[-1] @ starts[-1] @ ph[-1].T + ga[-1]
+                start = 0.5 * (start + start.T)
+        cov = blocks[0] if len(blocks) == 1 else jnp.concatenate(blocks)
     else:
         offsets = (widths[:, None] * unit).reshape(-1) / base
         phi, gain = van_loan_fractions(A, G, span * base,
@@ -253,6 +281,24 @@ def _split(grid: _SharedGrid, jumps, t0, t1):
     return breaks, nodes, _interpolate(grid, nodes)
 
 
+def _panel_fractions(num_panels: int, grading: float | str) -> np.ndarray:
+    """Static panel ends on `[0, 1]`. A number: `(i / P) ** grading`. `"dyadic"` (the default
+    for a start from rest): `P` equal panels, the first `⌈P/4⌉` halved and the first `⌈P/8⌉` of
+    those quartered instead, so three runs of equal widths (`1/4P`, `1/2P`, `1/P`) that share
+    their node offsets. From rest the hazard rises like `exp(-c / t³)` over the first panels,
+    and polynomial quadrature needs the shorter panels there to keep the relative accuracy of
+    small `P_hit` (Example 1: 2e-7 relative for `P_hit > 1e-9`, against 4e-3 with 16 equal
+    panels; 192 nodes instead of 128)."""
+    if grading != "dyadic":
+        return np.linspace(0.0, 1.0, num_panels + 1) ** float(grading)
+    quarter, eighth = -(-num_panels // 4), -(-num_panels // 8)
+    pieces = [4 if i < eighth else 2 if i < quarter else 1 for i in range(num_panels)]
+    ends = [0.0]
+    for i, m in enumerate(pieces):
+        ends += [(i + k / m) / num_panels for k in range(1, m + 1)]
+    return np.asarray(ends)
+
+
 def _make_grid(problem: Problem, shared_jumps, *, num_panels, nodes_per_panel, grading,
                covariance, solver, rtol, atol, max_steps, throw):
     """The shared grid; `shared_jumps (J,)` (or `None`) become quadrature panel ends."""
@@ -260,7 +306,7 @@ def _make_grid(problem: Problem, shared_jumps, *, num_panels, nodes_per_panel, g
                                        problem.cov0, problem.dtype)
     x_np, w_np, denom_np, coef_np = _rule(nodes_per_panel)
     rule = _Rule(*(jnp.asarray(a, dtype) for a in (x_np, w_np, denom_np, coef_np)))
-    fractions = np.linspace(0.0, 1.0, num_panels + 1) ** grading
+    fractions = _panel_fractions(num_panels, grading)
     span = t1 - t0
     cov_breaks = jnp.concatenate([t0 + span * jnp.asarray(fractions[:-1], dtype), t1[None]])
     cov_nodes = _panel_nodes(cov_breaks, rule.nodes)
@@ -364,7 +410,7 @@ def first_excursion_batch(
     method: str | AbstractHazard = "paper",
     num_panels: int = DEFAULT_NUM_PANELS,
     nodes_per_panel: int = DEFAULT_NODES_PER_PANEL,
-    grading: float | None = None,
+    grading: float | str | None = None,
     covariance: str = "auto",
     solver: diffrax.AbstractSolver | None = None,
     rtol: float | None = None,
@@ -388,13 +434,16 @@ def first_excursion_batch(
     - `params`: a pytree of arrays with a leading batch axis `(batch, ...)`; candidate `i` is
       `corridor_fn(tree_map(lambda x: x[i], params))`. Differentiable.
     - `t0`, `t1`, `ts`, `cov0`, `method`: as in `first_excursion`.
-    - `num_panels`: Gauss-Legendre panels on `[t0, t1]`, with ends `t0 + (t1 - t0)(i/P)^grading`
-      (jump times add panel ends). The defaults (16 panels of 8 nodes, grading 1.5) agree with
-      a tight joint solve to ~1e-9 in `P_hit` on Example 1 and ~3e-8 on Example 2; 32 panels
-      give ~1e-11. For Example 1, 8 panels (half the cost) still give ~2e-7.
+    - `num_panels`: Gauss-Legendre panels on `[t0, t1]` (`P`; jump times add panel ends).
     - `nodes_per_panel`: Gauss-Legendre nodes per panel (`K`, 1 to 32).
-    - `grading`: `≥ 1`; shorter panels near `t0`, where a start from rest makes the hazard rise
-      like `exp(-c / t³)` (hard for polynomials). Use 1 for a stationary start.
+    - `grading`: the panel layout. `"dyadic"` (the default from rest, `cov0=None`, for a
+      time-invariant plant): `P` equal panels with the first quarter halved and the first
+      eighth quartered (`P + ⌈P/4⌉ + 2⌈P/8⌉` panels in three runs of equal widths that share
+      their node offsets). From rest the hazard rises like `exp(-c / t³)`, hard for
+      polynomials: with 16 equal panels Example 1's `P_hit` is 4e-3 off (relative) where it
+      is ~1e-9, with the dyadic start 2e-7 (and 8e-12 absolute everywhere). A number `g ≥ 1`:
+      ends `t0 + (t1 - t0)(i/P)^g` (default 1, equal panels, from a given `cov0`; 1.5 for a
+      time-varying plant, whose nodes are save times of one ODE solve).
     - `covariance`: `"auto"` (closed form for a time-invariant plant, else ODE), `"closed_form"`
       or `"ode"`.
     - `solver`, `rtol`, `atol`, `max_steps`, `throw`: for the covariance ODE (default
@@ -446,7 +495,7 @@ def first_excursion_batch(
         make_problem(system, probe, t0, t1, ts, cov0)
     num_panels, nodes_per_panel, grading = check_quadrature_options(
         num_panels, nodes_per_panel, grading,
-        time_invariant=system.time_invariant and covariance != "ode")
+        time_invariant=system.time_invariant and covariance != "ode", from_rest=cov0 is None)
     if covariance not in ("auto", "closed_form", "ode"):
         raise ValueError(f"`covariance` must be 'auto', 'closed_form' or 'ode', got "
                          f"{covariance!r}")
@@ -471,7 +520,7 @@ def first_excursion_batch(
     solver = diffrax.Tsit5() if solver is None else solver
     rtol, atol = default_tolerances(problem.dtype, rtol, atol, kind="covariance")
     return _solve_batch(problem, corridor_fn, params, hazard, num_panels=int(num_panels),
-                        nodes_per_panel=int(nodes_per_panel), grading=float(grading),
+                        nodes_per_panel=int(nodes_per_panel), grading=grading,
                         covariance=covariance, solver=solver, rtol=rtol, atol=atol,
                         max_steps=max_steps, chunk_size=int(chunk_size), mesh=mesh,
                         throw=throw, batch=batch)
@@ -541,10 +590,13 @@ def _quadrature_stats(grid: _SharedGrid) -> dict:
             "quadrature_nodes": jnp.asarray(num_panels * num_nodes)}
 
 
-def check_quadrature_options(num_panels, nodes_per_panel, grading, *, time_invariant):
+def check_quadrature_options(num_panels, nodes_per_panel, grading, *, time_invariant,
+                             from_rest):
     """Validates the quadrature options; returns `(num_panels, nodes_per_panel, grading)`
-    with the defaults filled in (grading: 1 for a time-invariant plant, whose equal panels
-    share their node offsets, 1.5 otherwise)."""
+    with the defaults filled in. Default grading: `"dyadic"` from rest (`cov0=None`) for a
+    time-invariant plant (three runs of equal panels that share their node offsets, see
+    `_panel_fractions`), `1` from a given `cov0` (equal panels), and `1.5` for a
+    time-varying plant (its nodes are save times of one ODE solve, nothing to share)."""
     num_panels = DEFAULT_NUM_PANELS if num_panels is None else num_panels
     nodes_per_panel = DEFAULT_NODES_PER_PANEL if nodes_per_panel is None else nodes_per_panel
     for name, val, lo, hi in (("num_panels", num_panels, 1, 100_000),
@@ -552,9 +604,12 @@ def check_quadrature_options(num_panels, nodes_per_panel, grading, *, time_invar
         if not isinstance(val, (int, np.integer)) or not lo <= val <= hi:
             raise ValueError(f"`{name}` must be an integer in [{lo}, {hi}], got {val!r}")
     if grading is None:
-        grading = 1.0 if time_invariant else 1.5
-    if not isinstance(grading, (int, float)) or not 1.0 <= grading <= 4.0:
-        raise ValueError(f"`grading` must be a number in [1, 4], got {grading!r}")
+        grading = ("dyadic" if from_rest else 1.0) if time_invariant else 1.5
+    if grading == "dyadic":
+        return int(num_panels), int(nodes_per_panel), "dyadic"
+    if (isinstance(grading, bool) or not isinstance(grading, (int, float))
+            or not 1.0 <= grading <= 4.0):
+        raise ValueError(f"`grading` must be 'dyadic' or a number in [1, 4], got {grading!r}")
     return int(num_panels), int(nodes_per_panel), float(grading)
 
 

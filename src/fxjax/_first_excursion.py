@@ -80,18 +80,19 @@ def first_excursion(
     - `"joint"`: integrates `Σ' = AΣ + ΣAᵀ + GGᵀ` and `Λ' = C(t)` together in one adaptive
       diffrax vector field (the reference; any plant).
     - `"quadrature"`: the batched engine (`first_excursion_batch`) for this one corridor:
-      `Σ` in closed form at the nodes of equal Gauss-Legendre panels (the node offsets repeat,
-      so a handful of Van Loan exponentials serve all of them), the hazard evaluated at every
-      node in one vectorised call, `Λ` by quadrature weights; every jump time of the corridor
-      is a panel end. No adaptive loop: about 10× faster, and reverse mode is a plain
-      backward pass of a straight-line program. For a time-varying plant `Σ` comes from one
-      diffrax solve of the Riccati equation instead.
-    - `"auto"` (default): `"joint"` for now. The quadrature engine is ~20× faster on
-      Example 1 and agrees to ~1e-8 in `P_hit`, but with equal panels a start from rest
-      (the hazard rises like `exp(-c/t³)`) loses the relative accuracy of tiny early
-      `P_hit`: 1.5e-8 instead of 3e-11 at t = 2 s on Example 1. It becomes the default once
-      its first panel is graded. `stats` say which ran: the quadrature reports
-      `quadrature_panels` and `quadrature_nodes` (and `num_steps`, the panels).
+      `Σ` in closed form at the nodes of Gauss-Legendre panels made of a few runs of equal
+      widths (the node offsets repeat within a run, so a handful of Van Loan exponentials
+      serve every node), the hazard evaluated at every node in one vectorised call, `Λ` by
+      quadrature weights; every jump time of the corridor is a panel end. No adaptive loop,
+      and reverse mode is a plain backward pass of a straight-line program. From rest
+      (`cov0=None`) the first quarter of the horizon has halved and quartered panels (the
+      hazard rises like `exp(-c/t³)` there; see `first_excursion_batch`'s `grading`).
+    - `"auto"` (default): `"quadrature"` for a time-invariant plant without drift or
+      `mean0` when no option of the joint solve (`solver`, `rtol`, `atol`,
+      `stepsize_controller`, `adjoint`, `dt0`) is given, else `"joint"`. On Example 1 the
+      two agree to ~1e-11 in `P_hit` (2e-7 relative wherever `P_hit > 1e-9`). `stats` say
+      which ran: the quadrature reports `quadrature_panels` and `quadrature_nodes` (and
+      `num_steps`, the panels).
 
     **Arguments:**
 
@@ -120,7 +121,7 @@ def first_excursion(
     - `max_steps`, `dt0`, `throw`: as in `diffrax.diffeqsolve`.
     - `engine`: `"auto"`, `"quadrature"` or `"joint"` (above).
     - `num_panels`, `nodes_per_panel`: of the quadrature engine (default 16 panels of 8
-      nodes: `P_hit` to ~3e-9 on Example 1 from rest; 32 of 12 to ~1e-13).
+      nodes, 24 panels after the dyadic start from rest: `P_hit` to ~1e-11 on Example 1).
 
     **Returns:** a `FirstExcursionSolution` at `ts`.
 
@@ -144,7 +145,8 @@ def first_excursion(
                      "stepsize_controller": stepsize_controller, "adjoint": adjoint, "dt0": dt0}
     given = sorted(k for k, v in joint_options.items() if v is not None)
     if engine == "auto":
-        engine = "joint"
+        quadrature_fits = system.time_invariant and not problem.has_mean and not given
+        engine = "quadrature" if quadrature_fits else "joint"
     if engine == "quadrature":
         if problem.has_mean:
             raise ValueError("a drift or `mean0` needs `engine='joint'`: the quadrature engine "
@@ -153,7 +155,8 @@ def first_excursion(
             raise ValueError(f"{given} are options of the joint solve, not of "
                              "`engine='quadrature'` (use `num_panels`, `nodes_per_panel`)")
         num_panels, nodes_per_panel, grading = check_quadrature_options(
-            num_panels, nodes_per_panel, None, time_invariant=system.time_invariant)
+            num_panels, nodes_per_panel, None, time_invariant=system.time_invariant,
+            from_rest=cov0 is None)
         covariance = "closed_form" if system.time_invariant else "ode"
         cov_rtol, cov_atol = default_tolerances(problem.dtype, kind="covariance")
         return _solve_single(problem, hazard, num_panels=num_panels,
