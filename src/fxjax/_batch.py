@@ -35,10 +35,17 @@ from jax.core import Tracer
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
-from ._corridor import Corridor, log_jump_factor, log_prob_inside_walls
+from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
 from ._hazard import AbstractHazard, hazard_rate, resolve_hazard
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
-from ._system import LinearSystem, covariance_rhs, van_loan_fractions
+from ._system import (
+    LinearSystem,
+    as_time_function,
+    covariance_rhs,
+    is_time_invariant,
+    mean_rhs,
+    van_loan_fractions,
+)
 from ._validation import (
     Problem,
     check_corridor,
@@ -129,7 +136,7 @@ def _chain_uniform(phi, gain, cov0, num_panels):
         m *= 2
     powers, gains = powers[:num_panels], gains[:num_panels]
     starts = powers @ cov0 @ jnp.swapaxes(powers, -1, -2) + gains
-    return 0.5 * (starts + jnp.swapaxes(starts, -1, -2))
+    return 0.5 * (starts + jnp.swapaxes(starts, -1, -2)), powers
 
 
 def _runs(widths):
@@ -148,37 +155,58 @@ def _runs(widths):
 _MAX_UNROLLED_RUNS = 8
 
 
-def _covariance_closed_form(system, t0, span, fractions, x, cov0):
+def _covariance_closed_form(system, t0, span, fractions, x, cov0, mean0=None):
     """`Σ` at the nodes `t0 + span (u_p + ω_p (x_k + 1) / 2)` of a time-invariant plant, for
-    static panel ends `u = fractions` (`ω = diff(u)`): `(P, K, q, q)`.
+    static panel ends `u = fractions` (`ω = diff(u)`): `(P, K, q, q)`; with `mean0` (a
+    constant drift `b`, or none) also the mean `m` there, `(P, K, q)` (else `None`).
 
     Every node is `Σ(s + τ) = Φ(τ) Σ(s) Φ(τ)ᵀ + Q(τ)` from its panel's start `s`. The offsets
     `τ` are static fractions of `span`, so all the exponentials come from one set of powers
     (`van_loan_fractions`). Panels of equal width share their offsets: a layout made of a few
     runs of equal widths (the defaults: one run, or three for the dyadic start from rest)
     needs `K + 1` exponentials per run, and the starts inside a run are chained by doubling.
-    Each exponential is over one panel at most (no growth of `e^{-Aᵀs}` over long horizons)."""
+    Each exponential is over one panel at most (no growth of `e^{-Aᵀs}` over long horizons).
+
+    The mean rides along in the same exponentials: the augmented plant `z = (x, 1)`,
+    `A_z = [[A, b], [0, 0]]`, `G_z = [G; 0]` has `Φ_z(τ) = [[Φ(τ), Γ(τ) b], [0, 1]]`
+    (`Γ(τ) = ∫₀^τ e^{Aσ} dσ`) and `Q_z = [[Q(τ), 0], [0, 0]]` exactly, so
+    `m(s + τ) = Φ(τ) m(s) + Γ(τ) b` is `Φ_z (m(s), 1)`, chained like `Σ`."""
     A = system.A(t0)
     G = system.G(t0)
+    q = A.shape[0]
+    with_mean = mean0 is not None
+    z0 = jnp.zeros((q,), A.dtype)
+    if with_mean:
+        b = system.drift_at(t0).astype(A.dtype)
+        A = jnp.block([[A, b[:, None]], [jnp.zeros((1, q + 1), A.dtype)]])
+        G = jnp.concatenate([G, jnp.zeros((1, G.shape[1]), G.dtype)])
+        cov0 = jnp.pad(cov0, ((0, 1), (0, 1)))
+        z0 = jnp.concatenate([mean0, jnp.ones((1,), mean0.dtype)])
     widths = np.diff(fractions)
     num_panels, num_nodes = widths.shape[0], x.shape[0]
     base = float(widths.max())
     unit = (x + 1.0) / 2.0
     runs = _runs(widths)
+    mean = None
     if len(runs) <= _MAX_UNROLLED_RUNS:
         per_run = np.concatenate([unit, [1.0]])
         phi, gain = van_loan_fractions(
             A, G, span * base, np.concatenate([w / base * per_run for w, _ in runs]))
-        start, blocks = cov0, []
+        start, z_start, blocks, mean_blocks = cov0, z0, [], []
         for i, (_, count) in enumerate(runs):
             ph = phi[i * (num_nodes + 1):(i + 1) * (num_nodes + 1)]
             ga = gain[i * (num_nodes + 1):(i + 1) * (num_nodes + 1)]
-            starts = _chain_uniform(ph[-1], ga[-1], start, count)
+            starts, powers = _chain_uniform(ph[-1], ga[-1], start, count)
             blocks.append(jnp.einsum("kij,pjl,kml->pkim", ph[:-1], starts, ph[:-1]) + ga[:-1])
+            if with_mean:
+                mean_blocks.append(jnp.einsum("kij,pjl,l->pki", ph[:-1], powers, z_start))
             if i + 1 < len(runs):
                 start = ph[-1] @ starts[-1] @ ph[-1].T + ga[-1]
                 start = 0.5 * (start + start.T)
+                z_start = ph[-1] @ (powers[-1] @ z_start)
         cov = blocks[0] if len(blocks) == 1 else jnp.concatenate(blocks)
+        if with_mean:
+            mean = mean_blocks[0] if len(mean_blocks) == 1 else jnp.concatenate(mean_blocks)
     else:
         offsets = (widths[:, None] * unit).reshape(-1) / base
         phi, gain = van_loan_fractions(A, G, span * base,
@@ -187,31 +215,65 @@ def _covariance_closed_form(system, t0, span, fractions, x, cov0):
         shape = (num_panels, num_nodes) + phi.shape[-2:]
         phi_s, gain_s = phi[num_panels:].reshape(shape), gain[num_panels:].reshape(shape)
 
-        def step(cov, xs):
+        def step(carry, xs):
+            cov, z = carry
             ph, W = xs
             nxt = ph @ cov @ ph.T + W
-            return 0.5 * (nxt + nxt.T), cov
+            return (0.5 * (nxt + nxt.T), ph @ z), (cov, z)
 
-        _, starts = jax.lax.scan(step, cov0, (phi_h, gain_h))
+        _, (starts, z_starts) = jax.lax.scan(step, (cov0, z0), (phi_h, gain_h))
         cov = jnp.einsum("pkij,pjl,pkml->pkim", phi_s, starts, phi_s) + gain_s
-    return 0.5 * (cov + jnp.swapaxes(cov, -1, -2)), diffrax.RESULTS.successful, {}
+        mean = jnp.einsum("pkij,pj->pki", phi_s, z_starts) if with_mean else None
+    cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
+    if mean is not None:
+        cov, mean = cov[..., :q, :q], mean[..., :q]
+    return cov, mean, diffrax.RESULTS.successful, {}
 
 
-def _covariance_rhs_field(t, cov, system):
-    return covariance_rhs(system.A(t), system.G(t), cov).astype(cov.dtype)
+def _covariance_rhs_field(t, y, system):
+    cov, mean = y
+    dcov = covariance_rhs(system.A(t), system.G(t), cov).astype(cov.dtype)
+    if mean is None:
+        return dcov, None
+    return dcov, mean_rhs(system.A(t), system.drift_at(t), mean).astype(mean.dtype)
 
 
-def _covariance_ode(system, t0, t1, times, cov0, solver, rtol, atol, max_steps, throw):
-    """`Σ` at `times (N,)` (non-decreasing) from one diffrax solve of the Riccati equation."""
+def _covariance_ode(system, t0, t1, times, cov0, solver, rtol, atol, max_steps, throw,
+                    mean0=None):
+    """`Σ` at `times (N,)` (non-decreasing) from one diffrax solve of the Riccati equation;
+    with `mean0`, the mean `m' = A m + b` joins the same solve (`(N, q)`, else `None`)."""
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_covariance_rhs_field), solver, t0, t1, None, cov0, args=system,
-        saveat=diffrax.SaveAt(ts=times),
+        diffrax.ODETerm(_covariance_rhs_field), solver, t0, t1, None, (cov0, mean0),
+        args=system, saveat=diffrax.SaveAt(ts=times),
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
         max_steps=max_steps, throw=throw,
     )
     assert sol.ys is not None  # saved at `times`
-    cov = 0.5 * (sol.ys + jnp.swapaxes(sol.ys, -1, -2))
-    return cov, sol.result, sol.stats
+    covs, means = sol.ys
+    cov = 0.5 * (covs + jnp.swapaxes(covs, -1, -2))
+    return cov, means, sol.result, sol.stats
+
+
+def _candidate_mean_field(t, mean, args):
+    system, drift = args
+    b = system.drift_at(t) + drift(t)
+    return mean_rhs(system.A(t), b, mean).astype(mean.dtype)
+
+
+def _candidate_mean_ode(system, drift, mean0, t0, t1, times, solver, rtol, atol, max_steps,
+                        throw):
+    """The mean `m' = A m + b + b_p` of one candidate (`b_p = drift`, its own drift) at
+    `times` (any order: sorted for the solve, and back), from `m(t0) = mean0`: a linear ODE
+    in `q` states, solved per candidate (vmapped)."""
+    order = jnp.argsort(times)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_candidate_mean_field), solver, t0, t1, None, mean0,
+        args=(system, drift), saveat=diffrax.SaveAt(ts=times[order]),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        max_steps=max_steps, throw=throw,
+    )
+    assert sol.ys is not None
+    return sol.ys[jnp.argsort(order)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -231,7 +293,9 @@ class _Rule(eqx.Module):
 class _SharedGrid(eqx.Module):
     """What every candidate shares: the covariance panels (`Σ` at their nodes, interpolated
     from wherever else it is needed), the quadrature panels (the covariance panels split at
-    the jump times common to all candidates), `Σ` at their nodes, and the report weights."""
+    the jump times common to all candidates), `Σ` at their nodes, and the report weights.
+    With a shared mean (a drift of the system or `mean0`, and no per-candidate drift), `m`
+    likewise (`None` otherwise)."""
 
     rule: _Rule
     cov_breaks: Float[Array, " Pc+1"]
@@ -240,16 +304,22 @@ class _SharedGrid(eqx.Module):
     nodes: Float[Array, "P K"]
     cov: Float[Array, "P K q q"]
     report_weights: Float[Array, "times PK"]
+    mean_panels: Float[Array, "Pc K q"] | None = None
+    mean: Float[Array, "P K q"] | None = None
 
 
-def _interpolate(grid: _SharedGrid, t):
-    """`Σ(t)` (`t` of any shape) from the covariance panels' degree-`K-1` interpolants."""
+def _interpolate(grid: _SharedGrid, t, values=None):
+    """`Σ(t)` (`t` of any shape) from the covariance panels' degree-`K-1` interpolants (or
+    those of `values`, `(Pc, K, ...)`, e.g. the shared mean)."""
+    values = grid.cov_panels if values is None else values
     x, denom = grid.rule.nodes, grid.rule.denominators
     breaks = grid.cov_breaks
     p = _panel_index(breaks, t)
     u = _local_coordinate(t, breaks[p], breaks[p + 1] - breaks[p])
     basis = _lagrange_basis(u, x, denom)
-    return jnp.einsum("...k,...kab->...ab", basis, grid.cov_panels[p])
+    panels = values[p]  # (..., K, ...)
+    extra = panels.ndim - basis.ndim
+    return jnp.sum(basis.reshape(basis.shape + (1,) * extra) * panels, axis=basis.ndim - 1)
 
 
 def _panel_nodes(breaks, x):
@@ -300,10 +370,13 @@ def _panel_fractions(num_panels: int, grading: float | str) -> np.ndarray:
 
 
 def _make_grid(problem: Problem, shared_jumps, *, num_panels, nodes_per_panel, grading,
-               covariance, solver, rtol, atol, max_steps, throw):
-    """The shared grid; `shared_jumps (J,)` (or `None`) become quadrature panel ends."""
+               covariance, solver, rtol, atol, max_steps, throw, shared_mean=False):
+    """The shared grid; `shared_jumps (J,)` (or `None`) become quadrature panel ends. With
+    `shared_mean`, the mean from `problem.mean_at_start()` under the system's drift joins the
+    covariance (closed form or the same ODE)."""
     system, t0, t1, ts, cov0, dtype = (problem.system, problem.t0, problem.t1, problem.ts,
                                        problem.cov0, problem.dtype)
+    mean0 = problem.mean_at_start() if shared_mean else None
     x_np, w_np, denom_np, coef_np = _rule(nodes_per_panel)
     rule = _Rule(*(jnp.asarray(a, dtype) for a in (x_np, w_np, denom_np, coef_np)))
     fractions = _panel_fractions(num_panels, grading)
@@ -311,22 +384,28 @@ def _make_grid(problem: Problem, shared_jumps, *, num_panels, nodes_per_panel, g
     cov_breaks = jnp.concatenate([t0 + span * jnp.asarray(fractions[:-1], dtype), t1[None]])
     cov_nodes = _panel_nodes(cov_breaks, rule.nodes)
     if covariance == "closed_form":
-        cov_panels, result, stats = _covariance_closed_form(system, t0, span, fractions, x_np,
-                                                            cov0)
+        cov_panels, mean_panels, result, stats = _covariance_closed_form(
+            system, t0, span, fractions, x_np, cov0, mean0)
         cov_panels = cov_panels.astype(dtype)
     else:
-        cov_panels, result, stats = _covariance_ode(system, t0, t1, cov_nodes.reshape(-1),
-                                                    cov0, solver, rtol, atol, max_steps, throw)
+        cov_panels, mean_panels, result, stats = _covariance_ode(
+            system, t0, t1, cov_nodes.reshape(-1), cov0, solver, rtol, atol, max_steps, throw,
+            mean0)
         cov_panels = cov_panels.reshape(cov_nodes.shape + cov_panels.shape[-2:])
+        if mean_panels is not None:
+            mean_panels = mean_panels.reshape(cov_nodes.shape + mean_panels.shape[-1:])
+    if mean_panels is not None:
+        mean_panels = mean_panels.astype(dtype)
     grid = _SharedGrid(rule, cov_breaks, cov_panels, cov_breaks, cov_nodes, cov_panels,
-                       jnp.zeros((0, 0), dtype))
+                       jnp.zeros((0, 0), dtype), mean_panels, mean_panels)
     if shared_jumps is not None and shared_jumps.shape[0]:
         breaks, nodes, cov = _split(grid, shared_jumps.astype(dtype), t0, t1)
+        mean = None if mean_panels is None else _interpolate(grid, nodes, mean_panels)
     else:
-        breaks, nodes, cov = cov_breaks, cov_nodes, cov_panels
+        breaks, nodes, cov, mean = cov_breaks, cov_nodes, cov_panels, mean_panels
     weights = _report_weights(breaks, ts, rule.weights, rule.integral_coefficients)
     grid = _SharedGrid(rule, cov_breaks, cov_panels, breaks, nodes, cov,
-                       weights.reshape(ts.shape[0], -1))
+                       weights.reshape(ts.shape[0], -1), mean_panels, mean)
     return grid, result, stats
 
 
@@ -337,44 +416,104 @@ def _traced_jump_groups(corridor: Corridor) -> tuple[int, ...]:
                  if isinstance(g, Tracer))
 
 
+class _MeanOptions(eqx.Module):
+    """How a candidate gets its mean: `shared` (from the grid, interpolated where its nodes
+    moved) or, with a per-candidate drift, its own ODE (`solver`, `rtol`, `atol`,
+    `max_steps`, `throw`)."""
+
+    solver: diffrax.AbstractSolver
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    throw: bool = eqx.field(static=True)
+
+
 def _candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state,
-               grid: _SharedGrid, samples):
-    """`log P_a (times,)` of one corridor on the shared grid. `own_jumps (J,)` (or `None`):
-    this candidate's jump times that are not in the shared grid; they split its panels, and
-    `Σ` at the moved nodes comes from the covariance panels' interpolants. `samples`: the
-    check times of `check_corridor` (`None`: checked already)."""
+               grid: _SharedGrid, samples, drift=None, mean_options=None):
+    """`(log P_a (times,), m_y (times,) or None)` of one corridor on the shared grid.
+    `own_jumps (J,)` (or `None`): this candidate's jump times that are not in the shared grid;
+    they split its panels, and `Σ` (and a shared mean) at the moved nodes comes from the
+    covariance panels' interpolants. `samples`: the check times of `check_corridor` (`None`:
+    checked already). `drift`: this candidate's own drift `b_p(t)` (added to the system's), or
+    `None`; its mean then comes from one small ODE solve at its nodes (`mean_options`)."""
     system, t0, t1, ts, dtype = problem.system, problem.t0, problem.t1, problem.ts, problem.dtype
     rule = grid.rule
     if own_jumps is not None and own_jumps.shape[0]:
         breaks, nodes, cov = _split(grid, own_jumps.astype(dtype), t0, t1)
         weights = _report_weights(breaks, ts, rule.weights, rule.integral_coefficients)
         weights = weights.reshape(ts.shape[0], -1)
+        moved = True
     else:
         nodes, cov, weights = grid.nodes, grid.cov, grid.report_weights
+        moved = False
+    C = system.C
+    jumps = corridor.jump_times().astype(dtype)
+    at = jnp.clip(jumps, t0, t1)
+    flat_nodes = nodes.reshape(-1)
 
-    # ---- the hazard at every node: the one shared implementation, one vectorised call ----
-    rate = jax.vmap(lambda t, S: hazard_rate(hazard, state, system, corridor, t, S, dtype))(
-        nodes.reshape(-1), cov.reshape((-1,) + cov.shape[-2:])).astype(dtype)
+    # ---- the mean (a drift or mean0): at the nodes, the jumps and the report times ----
+    with_mean = problem.has_mean or drift is not None
+    if not with_mean:
+        mean_nodes = mean_jumps = mean_ts = None
+    elif drift is not None:
+        assert mean_options is not None
+        o = mean_options
+        times = jnp.concatenate([flat_nodes, at, ts])
+        means = _candidate_mean_ode(system, drift, problem.mean_at_start(), t0, t1, times,
+                                    o.solver, o.rtol, o.atol, o.max_steps, o.throw)
+        n, j = flat_nodes.shape[0], at.shape[0]
+        mean_nodes, mean_jumps, mean_ts = means[:n], means[n:n + j], means[n + j:]
+    else:
+        assert grid.mean_panels is not None and grid.mean is not None
+        if moved:
+            mean_nodes = _interpolate(grid, flat_nodes, grid.mean_panels)
+        else:
+            mean_nodes = grid.mean.reshape(-1, grid.mean.shape[-1])
+        mean_jumps = _interpolate(grid, at, grid.mean_panels)
+        mean_ts = _interpolate(grid, ts, grid.mean_panels)
+
+    # ---- the hazard at every node: the one shared implementation, one vectorised call.
+    # With a mean, against the walls of the fluctuation, `d - m_y` moving at `ḋ - ṁ_y`,
+    # `ṁ_y = C (A m + b)` (C G = 0) ----
+    flat_cov = cov.reshape((-1,) + cov.shape[-2:])
+    if mean_nodes is None:
+        rate = jax.vmap(lambda t, S: hazard_rate(hazard, state, system, corridor, t, S, dtype))(
+            flat_nodes, flat_cov)
+    else:
+        def node_rate(t, S, m):
+            b = system.drift_at(t) if drift is None else system.drift_at(t) + drift(t)
+            dm = mean_rhs(system.A(t), b, m)
+            return hazard_rate(hazard, state, system, corridor, t, S, dtype,
+                               mean_y=C @ m, mean_y_rate=C @ dm)
+        rate = jax.vmap(node_rate)(flat_nodes, flat_cov, mean_nodes)
+    rate = rate.astype(dtype)
 
     # ---- Λ at the report times: Gauss-Legendre on whole panels, the integrated interpolant
     # on the panel containing the report time (one (times, nodes) matrix) ----
     cum_hazard = weights @ rate
 
-    # ---- start and jumps (switch-on, removal, wall jumps): the truncated-Gaussian law ----
-    C = system.C
-    log_n0 = log_prob_inside_walls(corridor.walls_at(t0), C @ problem.cov0 @ C)
-    jumps = corridor.jump_times().astype(dtype)
+    # ---- start and jumps (switch-on, removal, wall jumps): the truncated-Gaussian law, for
+    # the fluctuation's walls with a mean (as the joint engine) ----
+    mean_y0 = None if not with_mean else C @ problem.mean_at_start()
+    walls0 = fluctuation_walls(corridor, t0, "right", mean_y0)
+    log_n0 = log_prob_inside_walls(walls0, C @ problem.cov0 @ C)
     if jumps.shape[0]:
-        at = jnp.clip(jumps, t0, t1)
         cov_y = jnp.einsum("i,jik,k->j", C, _interpolate(grid, at), C)
-        log_factors = jax.vmap(lambda t, v: log_jump_factor(corridor, t, v))(
-            at, cov_y).astype(dtype)
+        mean_y_jumps = None if mean_jumps is None else mean_jumps @ C
+        log_factors = jax.vmap(lambda t, v, m: log_jump_factor(corridor, t, v, m))(
+            at, cov_y, mean_y_jumps).astype(dtype)
     else:
         log_factors = jnp.zeros((0,), dtype)
     log_rel = log_reliability_from_parts(ts, t0, log_n0, jumps, log_factors, cum_hazard)
     if samples is not None:
         log_rel = check_corridor(corridor, samples, t0, t1, log_rel)
-    return log_rel
+    if drift is not None:
+        assert mean_nodes is not None
+        b_nodes = jax.vmap(drift)(flat_nodes)
+        log_rel = eqx.error_if(log_rel, ~jnp.all(jnp.isfinite(b_nodes)),
+                               "a candidate's drift (`drift_fn(p)(t)`) contains NaN or inf")
+    mean_y = None if mean_ts is None else mean_ts @ C
+    return log_rel, mean_y
 
 
 def _report_weights(breaks, ts, w, coef):
@@ -407,6 +546,8 @@ def first_excursion_batch(
     *,
     ts: Float[ArrayLike, " times"],
     cov0: Float[ArrayLike, "q q"] | None = None,
+    mean0: Float[ArrayLike, " q"] | None = None,
+    drift_fn: Callable[[PyTree], Any] | None = None,
     method: str | AbstractHazard = "paper",
     num_panels: int = DEFAULT_NUM_PANELS,
     nodes_per_panel: int = DEFAULT_NODES_PER_PANEL,
@@ -434,6 +575,18 @@ def first_excursion_batch(
     - `params`: a pytree of arrays with a leading batch axis `(batch, ...)`; candidate `i` is
       `corridor_fn(tree_map(lambda x: x[i], params))`. Differentiable.
     - `t0`, `t1`, `ts`, `cov0`, `method`: as in `first_excursion`.
+    - `mean0`: `(q,)` the initial state mean `m(t0)` (default zero), shared by every
+      candidate. With it or a `drift` on `system`, the mean `m' = A m + b` is computed once
+      with `Σ` (in closed form for a time-invariant plant with a constant drift: the same
+      Van Loan exponentials, augmented by the drift; otherwise in the same ODE solve) and
+      every hazard, `n(t0)` and jump factor sees the walls of the fluctuation, `d - m_y`,
+      moving at `ḋ - ṁ_y`, `ṁ_y = C (A m + b)` (as `first_excursion`; `docs/drift.md`).
+    - `drift_fn`: `p -> b_p`, a drift of each candidate's own (a `(q,)` array or a callable
+      `t -> (q,)`, e.g. a current projected on a candidate path's normal), added to the
+      system's. `Σ` stays shared; each candidate's mean comes from one small ODE solve of
+      `m' = A m + b + b_p` (`q` states, vmapped; `solver`, `rtol`, `atol` as for the
+      covariance ODE) saved at its nodes. Like `corridor_fn`, a static argument: define it
+      once.
     - `num_panels`: Gauss-Legendre panels on `[t0, t1]` (`P`; jump times add panel ends).
     - `nodes_per_panel`: Gauss-Legendre nodes per panel (`K`, 1 to 32).
     - `grading`: the panel layout. `"dyadic"` (the default from rest, `cov0=None`, for a
@@ -456,7 +609,7 @@ def first_excursion_batch(
       is split over a one-axis `Mesh` with `NamedSharding`.
 
     **Returns:** a `FirstExcursionSolution` whose `log_reliability`, `p_hit`, `reliability`,
-    `ts` and `cov_y` have shape `(batch, times)`; `cov` is the shared `(times, q, q)` (it does
+    `ts`, `cov_y` and `mean_y` have shape `(batch, times)`; `cov` is the shared `(times, q, q)` (it does
     not depend on the walls, and a batch copy would cost `batch · times · q²`). `stats` are
     those of the covariance solve.
 
@@ -464,13 +617,12 @@ def first_excursion_batch(
     `cov0` (and, on the first candidate, its corridor); `TypeError` for a `corridor_fn` that is
     not callable or does not return a `Corridor`; `ValueError` for `params` without a common
     leading batch axis, out-of-range `num_panels`, `nodes_per_panel`, `grading`,
-    `chunk_size`, an unknown `covariance`, `"closed_form"` for a time-varying plant, or no
-    `devices`. Traced values are checked with `eqx.error_if`, for every candidate.
+    `chunk_size`, an unknown `covariance`, `"closed_form"` for a time-varying plant (or a
+    time-varying drift), a `drift_fn` that is not callable, or no `devices`. Traced values are checked with `eqx.error_if`, for every candidate.
     """
-    problem = make_problem(system, None, t0, t1, ts, cov0)
-    if problem.system.has_drift:  # issue 14: not yet wired in
-        raise NotImplementedError("`first_excursion_batch` does not support a `drift` yet; use "
-                                  "`first_excursion`, `monte_carlo` or `importance_sampling`")
+    problem = make_problem(system, None, t0, t1, ts, cov0, mean0)
+    if drift_fn is not None and not callable(drift_fn):
+        raise TypeError(f"`drift_fn` must be a callable `params -> drift`, got {drift_fn!r}")
     if not callable(corridor_fn):
         raise TypeError(f"`corridor_fn` must be a callable `params -> Corridor`, got "
                         f"{corridor_fn!r}")
@@ -492,18 +644,22 @@ def first_excursion_batch(
         if not isinstance(probe, Corridor):
             raise TypeError(f"`corridor_fn` must return a fxjax.Corridor, got "
                             f"{type(probe).__name__}")
-        make_problem(system, probe, t0, t1, ts, cov0)
+        make_problem(system, probe, t0, t1, ts, cov0, mean0)
+        if drift_fn is not None:
+            _candidate_drift(drift_fn, jax.tree.map(lambda x: jnp.asarray(x)[0], params),
+                             system)
+    closed_form_ok = closed_form_applies(system)
     num_panels, nodes_per_panel, grading = check_quadrature_options(
         num_panels, nodes_per_panel, grading,
-        time_invariant=system.time_invariant and covariance != "ode", from_rest=cov0 is None)
+        time_invariant=closed_form_ok and covariance != "ode", from_rest=cov0 is None)
     if covariance not in ("auto", "closed_form", "ode"):
         raise ValueError(f"`covariance` must be 'auto', 'closed_form' or 'ode', got "
                          f"{covariance!r}")
     if covariance == "auto":
-        covariance = "closed_form" if system.time_invariant else "ode"
-    if covariance == "closed_form" and not system.time_invariant:
+        covariance = "closed_form" if closed_form_ok else "ode"
+    if covariance == "closed_form" and not closed_form_ok:
         raise ValueError("`covariance='closed_form'` needs a time-invariant plant (constant "
-                         "`A` and `G`); use 'ode'")
+                         "`A`, `G` and drift); use 'ode'")
     devices = tuple(jax.devices()) if devices is None else tuple(devices)
     if not devices:
         raise ValueError("`devices` is empty")
@@ -523,13 +679,29 @@ def first_excursion_batch(
                         nodes_per_panel=int(nodes_per_panel), grading=grading,
                         covariance=covariance, solver=solver, rtol=rtol, atol=atol,
                         max_steps=max_steps, chunk_size=int(chunk_size), mesh=mesh,
-                        throw=throw, batch=batch)
+                        throw=throw, batch=batch, drift_fn=drift_fn)
+
+
+def closed_form_applies(system: LinearSystem) -> bool:
+    """Whether `Σ` (and the mean) have the closed form: constant `A`, `G` and drift."""
+    return system.time_invariant and (system.drift is None or is_time_invariant(system.drift))
+
+
+def _candidate_drift(drift_fn, p, system: LinearSystem):
+    """`drift_fn(p)` as a time function `t -> (q,)`, its shape checked."""
+    drift = as_time_function(drift_fn(p), name="drift_fn(p)")
+    shape = jax.eval_shape(drift, jnp.zeros((), system.C.dtype)).shape
+    q = system.num_states
+    if shape != (q,):
+        raise ValueError(f"`drift_fn(p)` must give a drift of shape ({q},) to match `C`, got "
+                         f"{shape}")
+    return drift
 
 
 @eqx.filter_jit
 def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
                  nodes_per_panel, grading, covariance, solver, rtol, atol, max_steps,
-                 chunk_size, mesh, throw, batch):
+                 chunk_size, mesh, throw, batch, drift_fn=None):
     problem = check_problem(problem)
     system, ts, dtype = problem.system, problem.ts, problem.dtype
     state = hazard.init(system)
@@ -548,8 +720,10 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
     grid, result, stats = _make_grid(problem, shared_jumps, num_panels=num_panels,
                                      nodes_per_panel=nodes_per_panel, grading=grading,
                                      covariance=covariance, solver=solver, rtol=rtol,
-                                     atol=atol, max_steps=max_steps, throw=throw)
+                                     atol=atol, max_steps=max_steps, throw=throw,
+                                     shared_mean=problem.has_mean and drift_fn is None)
     samples = check_samples(problem)
+    mean_options = _MeanOptions(solver, rtol, atol, max_steps, throw)
 
     def one(p):
         corridor = corridor_fn(p)
@@ -557,8 +731,10 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
         if traced_groups:
             own_groups = corridor.jump_time_groups()
             own = jnp.concatenate([own_groups[i] for i in traced_groups])
+        drift = None if drift_fn is None else _candidate_drift(drift_fn, p, system)
         return _candidate(corridor, own_jumps=own, problem=problem, hazard=hazard,
-                          state=state, grid=grid, samples=samples)
+                          state=state, grid=grid, samples=samples, drift=drift,
+                          mean_options=mean_options)
 
     # ---- chunks of candidates, each sharded over the devices ----
     num_chunks = -(-batch // chunk_size)
@@ -574,14 +750,18 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
         spec = NamedSharding(mesh, PartitionSpec(None, "batch"))
         chunks = jax.tree.map(lambda c: jax.lax.with_sharding_constraint(c, spec), chunks)
     if num_chunks == 1:
-        log_rel = jax.vmap(one)(jax.tree.map(lambda c: c[0], chunks))[None]
+        log_rel, mean_y = jax.vmap(one)(jax.tree.map(lambda c: c[0], chunks))
+        log_rel, mean_y = jax.tree.map(lambda x: x[None], (log_rel, mean_y))
     else:
-        log_rel = jax.lax.map(jax.vmap(one), chunks)
+        log_rel, mean_y = jax.lax.map(jax.vmap(one), chunks)
     if mesh is not None:
         log_rel = jax.lax.with_sharding_constraint(log_rel, spec)
     log_rel = log_rel.reshape((padded,) + log_rel.shape[2:])[:batch]
+    if mean_y is not None:
+        mean_y = mean_y.reshape((padded,) + mean_y.shape[2:])[:batch]
     stats = dict(stats, **_quadrature_stats(grid))
-    return make_solution(system.C, ts, log_rel, _interpolate(grid, ts), stats, result)
+    return make_solution(system.C, ts, log_rel, _interpolate(grid, ts), stats, result,
+                         mean_y=mean_y)
 
 
 def _quadrature_stats(grid: _SharedGrid) -> dict:
@@ -627,9 +807,11 @@ def _solve_single(problem: Problem, hazard, *, num_panels, nodes_per_panel, grad
     grid, result, stats = _make_grid(problem, jumps if jumps.shape[0] else None,
                                      num_panels=num_panels, nodes_per_panel=nodes_per_panel,
                                      grading=grading, covariance=covariance, solver=solver,
-                                     rtol=rtol, atol=atol, max_steps=max_steps, throw=throw)
-    log_rel = _candidate(corridor, own_jumps=None, problem=problem, hazard=hazard,
-                         state=state, grid=grid, samples=None)
+                                     rtol=rtol, atol=atol, max_steps=max_steps, throw=throw,
+                                     shared_mean=problem.has_mean)
+    log_rel, mean_y = _candidate(corridor, own_jumps=None, problem=problem, hazard=hazard,
+                                 state=state, grid=grid, samples=None)
     stats = dict(stats, **_quadrature_stats(grid))
     stats.setdefault("num_steps", stats["quadrature_panels"])
-    return make_solution(system.C, ts, log_rel, _interpolate(grid, ts), stats, result)
+    return make_solution(system.C, ts, log_rel, _interpolate(grid, ts), stats, result,
+                         mean_y=mean_y)

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._batch import _solve_single, check_quadrature_options
+from ._batch import _solve_single, check_quadrature_options, closed_form_applies
 from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
 from ._hazard import AbstractHazard, hazard_rate, resolve_hazard
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
@@ -148,16 +148,14 @@ def first_excursion(
         quadrature_fits = system.time_invariant and not problem.has_mean and not given
         engine = "quadrature" if quadrature_fits else "joint"
     if engine == "quadrature":
-        if problem.has_mean:
-            raise ValueError("a drift or `mean0` needs `engine='joint'`: the quadrature engine "
-                             "does not carry the mean yet")
         if given:
             raise ValueError(f"{given} are options of the joint solve, not of "
                              "`engine='quadrature'` (use `num_panels`, `nodes_per_panel`)")
+        closed_form = closed_form_applies(system)
         num_panels, nodes_per_panel, grading = check_quadrature_options(
-            num_panels, nodes_per_panel, None, time_invariant=system.time_invariant,
+            num_panels, nodes_per_panel, None, time_invariant=closed_form,
             from_rest=cov0 is None)
-        covariance = "closed_form" if system.time_invariant else "ode"
+        covariance = "closed_form" if closed_form else "ode"
         cov_rtol, cov_atol = default_tolerances(problem.dtype, kind="covariance")
         return _solve_single(problem, hazard, num_panels=num_panels,
                              nodes_per_panel=nodes_per_panel, grading=grading,
