@@ -148,23 +148,15 @@ def test_mean0_shifts_like_moving_the_walls():
     assert int(a.num_hits[-1]) > 50
 
 
-def test_the_batched_engine_refuses_a_drift_instead_of_ignoring_it():
-    # Until the mean joins the batched solve, a drift must not be dropped silently (that
-    # would report the zero-mean P_hit).
-    system = oscillator(0.2, drift=jnp.array([0.0, 0.25]))
-    corridor = fxjax.Corridor(-3.0, 3.0)
-    with pytest.raises(NotImplementedError, match="drift"):
-        fxjax.first_excursion_batch(system, lambda p: corridor, jnp.zeros((2,)), 0.0, 1.0,
-                                    ts=jnp.array([1.0]))
-
-
 def test_mean0_is_checked_at_the_front_door_of_every_engine():
     system = oscillator(0.2)
     corridor = fxjax.Corridor(-3.0, 3.0)
     kw = dict(ts=jnp.array([1.0]))
     mc = dict(num_paths=10, key=jax.random.key(0))
+    batch = lambda s, c, *a, **k: fxjax.first_excursion_batch(s, lambda p: c,  # noqa: E731
+                                                              jnp.zeros((1,)), *a, **k)
     for run, extra in ((fxjax.first_excursion, {}), (fxjax.monte_carlo, mc),
-                       (fxjax.importance_sampling, mc)):
+                       (fxjax.importance_sampling, mc), (batch, {})):
         with pytest.raises(ValueError, match="mean0"):
             run(system, corridor, 0.0, 1.0, mean0=jnp.zeros(3), **kw, **extra)
         with pytest.raises(ValueError, match="mean0"):
@@ -312,5 +304,145 @@ def test_gradients_wrt_drift_and_mean0_match_central_differences():
     fd = np.array([(float(f(theta.at[i].add(h))) - float(f(theta.at[i].add(-h)))) / (2 * h)
                    for i in range(4)])
     assert np.all(np.isfinite(np.asarray(grad)))
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
+    assert np.all(np.abs(fd) > 1e-3)
+
+
+# ---------------------------------------------------------------------------------------
+# The batched engine (first_excursion_batch) and the quadrature engine: the shared mean, and a
+# drift per candidate
+# ---------------------------------------------------------------------------------------
+
+
+def _batch_corridor(p):
+    """Walls `p[0]`, `p[1]` switched on at t = 1; the upper wall jumps in by 0.5 at t = 6
+    and both are removed at `p[2]` (a per-candidate jump: its panels split, `Σ` and the mean
+    interpolated at the moved nodes)."""
+    upper = fxjax.PiecewiseWall(jnp.array([6.0]), [p[1], p[1] - 0.5])
+    return fxjax.Corridor(p[0], upper, t_on=1.0, t_off=p[2])
+
+
+BATCH_PARAMS = jnp.array([[-3.0, 3.0, 10.0], [-2.5, 3.2, 8.3]])
+BATCH_TS = jnp.array([0.5, 1.0, 3.0, 6.0, 10.0])
+BATCH_KW = dict(ts=BATCH_TS, cov0=jnp.eye(2), mean0=M0, num_panels=32)
+JOINT_TIGHT = dict(rtol=1e-11, atol=1e-14, max_steps=100_000)
+
+
+def _joint_per_candidate(system, params, drifts=None, **kw):
+    out = []
+    for i in range(params.shape[0]):
+        s = system if drifts is None else fxjax.LinearSystem(system.A, system.G, system.C,
+                                                              drift=drifts[i])
+        out.append(fxjax.first_excursion(s, _batch_corridor(params[i]), 0.0, 10.0,
+                                         **JOINT_TIGHT, **kw))
+    return out
+
+
+def test_batch_with_a_constant_drift_equals_the_joint_solve_per_candidate():
+    # Time-invariant plant, constant push: Σ and m in closed form (the augmented Van Loan
+    # exponentials), against the tight joint solve of each candidate. The per-candidate
+    # removal moves nodes: the mean there is the panels' interpolant. The quadrature engine of
+    # first_excursion is the same code on one corridor.
+    system = oscillator(ZETA, drift=jnp.array([0.0, F]))
+    sol = fxjax.first_excursion_batch(system, _batch_corridor, BATCH_PARAMS, 0.0, 10.0,
+                                      **BATCH_KW)
+    assert sol.stats["quadrature_panels"] >= 32  # the closed form ran (no ODE stats)
+    assert "num_steps" not in sol.stats
+    for i, ref in enumerate(_joint_per_candidate(system, BATCH_PARAMS, ts=BATCH_TS,
+                                                 cov0=jnp.eye(2), mean0=M0)):
+        np.testing.assert_allclose(sol.p_hit[i], ref.p_hit, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(sol.mean_y[i], ref.mean_y, rtol=0, atol=1e-9)
+    assert float(sol.p_hit[0, -1]) > 0.05
+    np.testing.assert_allclose(sol.mean_y[0], oscillator_mean(ZETA, F, *M0)(BATCH_TS),
+                               atol=1e-10)
+    one = fxjax.first_excursion(system, _batch_corridor(BATCH_PARAMS[1]), 0.0, 10.0,
+                                engine="quadrature", num_panels=32, ts=BATCH_TS,
+                                cov0=jnp.eye(2), mean0=M0)
+    np.testing.assert_allclose(one.p_hit, sol.p_hit[1], rtol=0, atol=1e-9)
+    # The mean's ODE (covariance="ode") agrees with its closed form.
+    ode = fxjax.first_excursion_batch(system, _batch_corridor, BATCH_PARAMS, 0.0, 10.0,
+                                      covariance="ode", grading=1.0, **BATCH_KW)
+    np.testing.assert_allclose(ode.p_hit, sol.p_hit, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(ode.mean_y, sol.mean_y, rtol=0, atol=1e-10)
+
+
+def test_batch_with_a_time_varying_plant_and_drift_equals_the_joint_solve():
+    # A(t) of a mass-varying oscillator and the drift [0, f (1 - e^{-t})]: Σ and m from one
+    # shared ODE solve, against the joint solve per candidate.
+    A = fxjax.examples.MassVaryingOscillator(jnp.asarray(2.0), jnp.asarray(0.05),
+                                             jnp.asarray(0.6), jnp.asarray(1.0))
+    system = fxjax.LinearSystem(A, jnp.array([[0.0], [0.6]]), jnp.array([1.0, 0.0]),
+                                drift=Push(jnp.asarray(0.4)))
+    assert not system.time_invariant
+    sol = fxjax.first_excursion_batch(system, _batch_corridor, BATCH_PARAMS, 0.0, 10.0,
+                                      **BATCH_KW)
+    refs = _joint_per_candidate(system, BATCH_PARAMS, ts=BATCH_TS, cov0=jnp.eye(2),
+                                mean0=M0)
+    for i, ref in enumerate(refs):
+        np.testing.assert_allclose(sol.p_hit[i], ref.p_hit, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(sol.mean_y[i], ref.mean_y, rtol=0, atol=1e-9)
+    assert float(sol.p_hit[0, -1]) > 0.05
+
+
+def test_a_drift_per_candidate_equals_the_joint_solve_with_that_drift():
+    # `drift_fn`: candidate i pushes with its own f_i (p[3]); its mean comes from its own
+    # small ODE solve, Σ is shared. f = 0 must reproduce the shared zero-drift solve.
+    params = jnp.concatenate([BATCH_PARAMS, jnp.array([[0.5], [-0.3]])], axis=1)
+
+    def drift_fn(p):
+        return jnp.stack([jnp.zeros_like(p[3]), p[3]])
+
+    sol = fxjax.first_excursion_batch(oscillator(ZETA), _batch_corridor, params, 0.0, 10.0,
+                                      drift_fn=drift_fn, **BATCH_KW)
+    refs = _joint_per_candidate(oscillator(ZETA), params,
+                                drifts=[jnp.array([0.0, 0.5]), jnp.array([0.0, -0.3])],
+                                ts=BATCH_TS, cov0=jnp.eye(2), mean0=M0)
+    for i, ref in enumerate(refs):
+        np.testing.assert_allclose(sol.p_hit[i], ref.p_hit, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(sol.mean_y[i], ref.mean_y, rtol=0, atol=1e-9)
+    assert abs(float(sol.mean_y[0, -1] - sol.mean_y[1, -1])) > 0.5  # their means differ
+    with pytest.raises(ValueError, match="drift_fn"):
+        fxjax.first_excursion_batch(oscillator(ZETA), _batch_corridor, params, 0.0, 10.0,
+                                    drift_fn=lambda p: jnp.zeros(3), **BATCH_KW)
+    with pytest.raises(TypeError, match="drift_fn"):
+        fxjax.first_excursion_batch(oscillator(ZETA), _batch_corridor, params, 0.0, 10.0,
+                                    drift_fn=1.0, **BATCH_KW)
+
+
+def test_batch_gradients_wrt_drift_and_mean0_match_central_differences():
+    # d Σ_i log P_a,i(t1) / d(b, mean0) through the closed form (a straight-line program:
+    # central differences with h = 1e-5 are good to ~1e-10), and d/d f_i through the
+    # per-candidate mean ODE of `drift_fn` (tight tolerances).
+    ts = jnp.array([10.0])
+
+    def total(theta):
+        b, m0 = theta[:2], theta[2:]
+        sol = fxjax.first_excursion_batch(oscillator(ZETA, drift=b), _batch_corridor,
+                                          BATCH_PARAMS, 0.0, 10.0, ts=ts, cov0=jnp.eye(2),
+                                          mean0=m0, method="rice", num_panels=16)
+        return jnp.sum(sol.log_reliability[:, -1])
+
+    theta = jnp.array([0.0, F, *M0])
+    grad = jax.jit(jax.grad(total))(theta)
+    f = jax.jit(total)
+    h = 1e-5
+    fd = np.array([(float(f(theta.at[i].add(h))) - float(f(theta.at[i].add(-h)))) / (2 * h)
+                   for i in range(4)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8)
+    assert np.all(np.abs(fd) > 1e-3)
+
+    def per_candidate(forces):
+        params = jnp.concatenate([BATCH_PARAMS, forces[:, None]], axis=1)
+        sol = fxjax.first_excursion_batch(
+            oscillator(ZETA), _batch_corridor, params, 0.0, 10.0, ts=ts, cov0=jnp.eye(2),
+            mean0=M0, num_panels=16, rtol=1e-12, atol=1e-15,
+            drift_fn=lambda p: jnp.stack([jnp.zeros_like(p[3]), p[3]]))
+        return jnp.sum(sol.log_reliability[:, -1])
+
+    forces = jnp.array([0.5, -0.3])
+    grad = jax.jit(jax.grad(per_candidate))(forces)
+    g = jax.jit(per_candidate)
+    fd = np.array([(float(g(forces.at[i].add(h))) - float(g(forces.at[i].add(-h)))) / (2 * h)
+                   for i in range(2)])
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
     assert np.all(np.abs(fd) > 1e-3)
