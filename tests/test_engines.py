@@ -86,8 +86,7 @@ def test_engine_options_are_checked():
         solve("example1", engine="joint", num_panels=8)
     with pytest.raises(ValueError, match="num_panels"):
         solve("example1", num_panels=0)
-    with pytest.raises(ValueError, match="drift or `mean0`"):
-        solve("example1", mean0=jnp.ones(4))
+    # (A drift or `mean0` is carried by the quadrature engine too: tests/test_drift.py.)
 
 
 # ---- agreement with the joint solve --------------------------------------------------------
