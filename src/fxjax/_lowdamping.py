@@ -28,6 +28,7 @@ from ._corridor import WallState
 from ._gaussian import expected_positive_part, log_prob_inside, variance_floor
 from ._hazard import AbstractHazard, HazardInputs, RiceHazard, register_hazard
 from ._spectral import SpectralMoments, spectral_moments
+from ._linalg import expm
 from ._system import LinearSystem, covariance_rhs, van_loan
 
 _SQRT_2PI = float(np.sqrt(2.0 * np.pi))
@@ -178,6 +179,56 @@ def _look_back_time(moments: SpectralMoments, lag: float):
     return 2.0 * jnp.pi * lag / moments.centroid_frequency
 
 
+_NUM_TAU = 96
+
+
+def _coherent_look_back(A, G, C, moments: SpectralMoments, tau0):
+    """The first local maximum, at or after `tau0`, of the analytic signal's coherence
+    `|ρ(τ)| = |E[z(t) z̄(t-τ)]| / E|z|²`, `z = y + iŷ` (stationary): the look-back at which the
+    envelope remembers most; `tau0` itself where `|ρ|` decreases there (one mode)."""
+    from ._spectral import stationary_covariance
+
+    dtype = A.dtype
+    cov = stationary_covariance(A, G)
+    ell = moments.quadrature
+    span = 5.0 * tau0
+    fr = np.linspace(0.0, 1.0, _NUM_TAU)
+    taus = tau0 + span * jnp.asarray(fr, dtype)
+    Es = jax.vmap(lambda tt: expm(A * tt))(taus)
+    R = Es @ cov  # Cov(x(t), x(t-τ))
+    r_yy = jnp.einsum("i,kij,j->k", C, R, C)
+    r_hh = jnp.einsum("i,kij,j->k", ell, R, ell)
+    r_hy = jnp.einsum("i,kij,j->k", ell, R, C)
+    r_yh = jnp.einsum("i,kij,j->k", C, R, ell)
+    coh = (r_yy + r_hh) ** 2 + (r_hy - r_yh) ** 2
+    best = jnp.argmax(coh)
+    return jnp.where(moments.valid, taus[best], tau0)
+
+
+def _opportunity_lags(A, G, C, moments: SpectralMoments, num=_NUM_TAU):
+    """`(τ_o, τ_s)`: the look-backs to the previous crossing opportunity of the opposite wall
+    and of the same wall. On `τ ∈ [T/2, 3T]`, `T = 2π/ω_c`: `τ_o` maximises the analytic
+    signal's coherence `|E[z(t) z̄(t-τ)]|` (the envelope remembers most; half a period for one
+    mode, the next realignment of the modes' phases for several), `τ_s` the autocovariance
+    `E[y(t) y(t-τ)]` (the same sign: a full period for one mode)."""
+    from ._spectral import stationary_covariance
+
+    dtype = A.dtype
+    T = 2.0 * jnp.pi / moments.centroid_frequency
+    cov = stationary_covariance(A, G)
+    ell = moments.quadrature
+    taus = T * (0.5 + 2.5 * jnp.asarray(np.linspace(0.0, 1.0, num), dtype))
+    R = jax.vmap(lambda tt: expm(A * tt))(taus) @ cov  # Cov(x(t), x(t-τ))
+    r_yy = jnp.einsum("i,kij,j->k", C, R, C)
+    r_hh = jnp.einsum("i,kij,j->k", ell, R, ell)
+    r_hy = jnp.einsum("i,kij,j->k", ell, R, C)
+    r_yh = jnp.einsum("i,kij,j->k", C, R, ell)
+    coh = (r_yy + r_hh) ** 2 + (r_hy - r_yh) ** 2
+    tau_o = jnp.where(moments.valid, taus[jnp.argmax(coh)], 0.5 * T)
+    tau_s = jnp.where(moments.valid, taus[jnp.argmax(r_yy)], T)
+    return tau_o, tau_s
+
+
 def _backward_transition(A_fn, G_fn, t, tau, cov, num_steps):
     """`Σ(t - τ)` and `Φ(t, t - τ)` of a time-varying plant from `Σ(t)`: classical RK4 in
     `s` from `t` down to `t - τ` on `dΣ/ds = AΣ + ΣAᵀ + GGᵀ` and `∂Φ(t, s)/∂s = -Φ(t, s) A(s)`
@@ -265,6 +316,7 @@ class EnvelopeHazard(AbstractHazard):
     num_velocity_nodes: int = eqx.field(static=True, default=8)
     num_position_nodes: int = eqx.field(static=True, default=8)
     num_steps: int = eqx.field(static=True, default=8)
+    coherence: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if not self.lag > 0:
@@ -280,6 +332,8 @@ class EnvelopeHazard(AbstractHazard):
         G = system.G.value
         moments = spectral_moments(A, G, system.C)
         tau = _look_back_time(moments, self.lag)
+        if self.coherence:
+            tau = _coherent_look_back(A, G, system.C, moments, tau)
         Phi, Q = van_loan(A, G, tau)
         Psi, _ = van_loan(-A, jnp.zeros_like(G), tau)
         return _LookBack(moments, tau, Phi, Psi, Q)
@@ -376,3 +430,136 @@ class AutoHazard(AbstractHazard):
 
 
 register_hazard("auto", AutoHazard)
+
+
+
+
+# ======================================================================================
+# Look-back to the previous crossing opportunities (issue 12, round 2)
+# ======================================================================================
+
+
+def _ramp(M, dtype):
+    """A past covariance from its reconstruction `M` (PSD when the look-back stays after
+    the start, NSD from rest before it, where `Σ(t-τ) = 0`): `M (ρ + 1)/2` clipped to
+    `[0, 1]`, `ρ = tr M / |M|_F` (as in `EnvelopeHazard`)."""
+    M = 0.5 * (M + M.T)
+    norm2 = jnp.sum(M * M)
+    nonzero = norm2 > jnp.finfo(dtype).tiny
+    rho = jnp.trace(M) / jnp.sqrt(jnp.where(nonzero, norm2, 1.0))
+    return M * jnp.where(nonzero, jnp.clip(0.5 * (rho + 1.0), 0.0, 1.0), 0.0)
+
+
+class _OpportunityTI(eqx.Module):
+    """Time-invariant constants of `LookbackHazard`: moments and, per look-back
+    `τ_k ∈ (τ_o, τ_s)`, `Φ_k = e^{Aτ_k}`, `Ψ_k = e^{-Aτ_k}`, `Q_k = Q(τ_k)`."""
+
+    moments: SpectralMoments
+    tau: Float[Array, " 2"]
+    Phi: Float[Array, "2 q q"]
+    Psi: Float[Array, "2 q q"]
+    Q: Float[Array, "2 q q"]
+
+
+class LookbackHazard(AbstractHazard):
+    r"""PROTOTYPE: envelope look-back to the previous opportunity of each wall."""
+
+    num_velocity_nodes: int = eqx.field(static=True, default=8)
+    num_position_nodes: int = eqx.field(static=True, default=8)
+    num_steps: int = eqx.field(static=True, default=8)
+
+    def init(self, system: LinearSystem):
+        if not system.time_invariant:
+            return _TimeVaryingPlant(system.A, system.G)
+        A = system.A.value
+        G = system.G.value
+        moments = spectral_moments(A, G, system.C)
+        taus = jnp.stack(_opportunity_lags(A, G, system.C, moments))
+        Phi, Q = jax.vmap(lambda tt: van_loan(A, G, tt))(taus)
+        Psi = jax.vmap(lambda tt: expm(-A * tt))(taus)
+        return _OpportunityTI(moments, taus, Phi, Psi, Q)
+
+    def _pasts(self, inputs, state):
+        """`(moments, [(Σ(t-τ_k), Φ(t, t-τ_k))])`, `k = o, s`."""
+        dtype = inputs.cov_y.dtype
+        if isinstance(state, _OpportunityTI):
+            return state.moments, [
+                (_ramp(state.Psi[k] @ (inputs.cov - state.Q[k]) @ state.Psi[k].T, dtype),
+                 state.Phi[k]) for k in range(2)]
+        from ._spectral import solve_small  # noqa: F401
+
+        moments = spectral_moments(inputs.A, state.G(inputs.t), inputs.C)  # frozen at t
+        half = jnp.pi / moments.centroid_frequency
+        S1, P1 = _backward_transition(state.A, state.G, inputs.t, half, inputs.cov,
+                                      self.num_steps)
+        S2, P2 = _backward_transition(state.A, state.G, inputs.t - half, half, S1,
+                                      self.num_steps)
+        return moments, [(_ramp(S1, dtype), P1), (_ramp(S2, dtype), P1 @ P2)]
+
+    def __call__(self, inputs: HazardInputs, walls: WallState, state) -> Float[Array, ""]:
+        dtype = inputs.cov_y.dtype
+        floor = variance_floor(dtype)
+        reg = float(np.sqrt(np.finfo(dtype).eps)) * 1e-2
+        rice_l, rice_u = RiceHazard().wall_terms(inputs, walls)
+        C = inputs.C
+        CA = C @ inputs.A
+        moments, pasts = self._pasts(inputs, state)
+        Mz = jnp.stack([C, moments.quadrature])  # z = (y, ŷ) at t - τ
+        cov_y = jnp.where(inputs.degenerate, 1.0, inputs.cov_y)
+        sd_y = jnp.sqrt(cov_y)
+        cov_c = inputs.cov_c
+        c_ok = cov_c > floor * cov_y
+        sd_c = jnp.sqrt(jnp.where(c_ok, cov_c, cov_y))
+
+        def conditioned(past, Phi):
+            cov_z = Mz @ past @ Mz.T
+            cross = Mz @ past @ Phi.T  # Cov(z, x(t))
+            c_zy = cross @ C
+            c_zv = cross @ CA
+            cov_z1 = cov_z - jnp.outer(c_zy, c_zy) / cov_y
+            c_zv1 = c_zv - c_zy * inputs.cov_rho / cov_y
+            k = jnp.where(c_ok, c_zv1 / sd_c, 0.0)
+            return c_zy, k, cov_z1 - jnp.outer(k, k)
+
+        lags = [conditioned(*p) for p in pasts]  # opposite wall's, same wall's
+        xv, wv = _gauss_legendre(self.num_velocity_nodes)
+        xp, wp = _gauss_legendre(self.num_position_nodes)
+        xv, wv, xp, wp = (jnp.asarray(a, dtype) for a in (xv, wv, xp, wp))
+        big = 40.0 * sd_y
+
+        def level(d):
+            return jnp.where(jnp.isfinite(d), jnp.minimum(jnp.abs(d), big), big)
+
+        def fraction(d, velocity, sign, d_opp):
+            present = jnp.isfinite(d) & ~inputs.degenerate
+            d = jnp.where(present, d, 1.0)
+            h = d * inputs.cov_rho / cov_y
+            xi0 = jnp.where(c_ok, (velocity - h) / sd_c, 0.0)
+            t0 = jnp.maximum(sign * xi0, -6.0)
+            t1 = jnp.maximum(t0, 0.0) + 6.0
+            half = 0.5 * (t1 - t0)
+            t = 0.5 * (t1 + t0) + half * xv
+            weight = wv * half * (t - sign * xi0) * jnp.exp(-0.5 * t * t)
+            xi = sign * t
+            total = jnp.sum(weight)
+
+            def frac(lag, radius):
+                c_zy, k, cov_z2 = lag
+                means = (c_zy * d / cov_y)[None, :] + xi[:, None] * k[None, :]
+                radius = jnp.maximum(radius, floor)
+                inside = jax.vmap(
+                    lambda m: _disk_probability(m, cov_z2, radius, xp, wp, reg))(means)
+                return _safe_div(jnp.sum(weight * inside), total, floor)
+
+            # No crossing at either previous opportunity: the events are nearly comonotone
+            # (a slow envelope), so their joint probability is taken as the smaller one.
+            f = jnp.minimum(frac(lags[0], level(d_opp)), frac(lags[1], level(d)))
+            return jnp.where(present, jnp.clip(f, 0.0, 1.0), 0.0)
+
+        f_l = fraction(walls.lower, walls.lower_velocity, -1.0, walls.upper)
+        f_u = fraction(walls.upper, walls.upper_velocity, 1.0, walls.lower)
+        ok = moments.valid
+        return rice_l * jnp.where(ok, f_l, 1.0) + rice_u * jnp.where(ok, f_u, 1.0)
+
+
+register_hazard("lookback", LookbackHazard)
