@@ -7,9 +7,14 @@ Two parts, reported separately:
   `b ∈ {1.0, ..., 1.8}`, `T = 30`, and the unit family `ẍ + 2ζ ẋ + x = sqrt(4ζ) ξ` from rest,
   `|x| < k`, `k ∈ {2.5, 3, 3.5}`, `ζ ∈ {0.02, ..., 0.5}`, `T = 50`; plus a two-mode plant
   (far modes), asymmetric walls, a stationary start and a lightly damped mass-varying plant.
-- **held aside** (set up before, run once after the design was frozen): SDOF at other `ω`
-  and `ζ ∈ [0.01, 0.15]`, close and dominated two-mode plants, a one-sided wall, asymmetric
-  walls from stationarity, a second mass-varying plant.
+- **held aside** (set up before, run once after round 1's design was frozen): SDOF at other
+  `ω` and `ζ ∈ [0.01, 0.15]`, close and dominated two-mode plants, a one-sided wall,
+  asymmetric walls from stationarity, a second mass-varying plant. Round 2 (`"lookback"`)
+  saw these rows while designing, so they are design rows for it.
+- **held aside, round 2** (`held-aside-2`: chosen before any result, run once after
+  `"lookback"` was frozen): SDOF ω = 1.5, ζ = 0.01; two modes (1, 2.2) one dominating; three
+  modes from stationarity; a one-sided wall from stationarity; far modes with asymmetric
+  walls.
 
 Levels are in units of the stationary (or, for the mass-varying plants, initial frozen)
 standard deviation of `y`. Monte Carlo: `fxjax.monte_carlo` (exact discretisation, Hermite
@@ -48,7 +53,7 @@ import fxjax.examples  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 MC_CACHE = RESULTS / "low_damping_mc.json"
-METHODS = ("paper", "vanmarcke", "envelope")  # "auto" is "envelope"
+METHODS = ("paper", "vanmarcke", "envelope", "lookback")  # "auto" is "lookback"
 # Also reported: Vanmarcke without the envelope-growth term (the stationary formula).
 COLUMNS = METHODS + ("vanmarcke_g0",)
 METHOD_ARG = {m: m for m in METHODS} | {"vanmarcke_g0": fxjax.VanmarckeHazard(growth=False)}
@@ -151,6 +156,24 @@ def cases():
         dict(name="ho_massvar_b", family="mass-varying, growing mass", part="held-aside",
              plant="mass", mass=(0.6, -0.008, 0.03), zeta=0.02, lower=-5.0, upper=5.0,
              T=80.0),
+    ]
+    # ---- held aside in round 2 (issue 12): chosen before any result of them was seen, run
+    # once after `"lookback"` was frozen (round 2 looked at the "held-aside" rows above) ----
+    out += [
+        _sdof_case("fr_w1.5_z0.01_k3.2", "SDOF ω=1.5", 1.5, 0.01, -3.2, 3.2, 60.0,
+                   "held-aside-2"),
+        dict(name="fr_modes_1_2.2", family="two modes (1, 2.2), 0.7/0.3", part="held-aside-2",
+             plant="modes", modes=((1.0, 0.01, 0.7), (2.2, 0.015, 0.3)), zeta=0.01,
+             lower=-3.0, upper=3.0, T=60.0),
+        dict(name="fr_modes_three_stat", family="three modes (1, 1.6, 3.5), stationary",
+             part="held-aside-2", plant="modes",
+             modes=((1.0, 0.02, 0.4), (1.6, 0.02, 0.3), (3.5, 0.03, 0.3)), zeta=0.02,
+             lower=-3.2, upper=3.2, T=50.0, start="stationary"),
+        _sdof_case("fr_onesided_stat_w2_z0.03", "SDOF ω=2, one-sided y < 2.8, stationary",
+                   2.0, 0.03, -math.inf, 2.8, 30.0, "held-aside-2", start="stationary"),
+        dict(name="fr_modes_far_asym", family="two modes, far (1, 3), walls -3.5/+2.7",
+             part="held-aside-2", plant="modes", modes=((1.0, 0.02, 0.5), (3.0, 0.02, 0.5)),
+             zeta=0.02, lower=-3.5, upper=2.7, T=50.0),
     ]
     return out
 
@@ -259,7 +282,7 @@ def _walls(c):
 
 
 def write_outputs(rows, cache, timing):
-    parts = ("design", "held-aside")
+    parts = ("design", "held-aside", "held-aside-2")
     worst = {p: {m: _worst(rows, p, m) for m in COLUMNS} for p in parts}
     lines = [
         "# Low damping: first-excursion probability against Monte Carlo",
@@ -319,14 +342,15 @@ def plot(rows):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    markers = dict(paper="o", vanmarcke="s", envelope="^")
+    markers = dict(paper="o", vanmarcke="s", envelope="^", lookback="D")
     for mi, m in enumerate(METHODS):
-        for part, fill in (("design", True), ("held-aside", False)):
+        for part, fill in (("design", True), ("held-aside", False), ("held-aside-2", False)):
             rs = [r for r in rows if r["case"]["part"] == part and in_goal(r["mc"]["p"])]
             z = np.array([r["case"]["zeta"] for r in rs])
             e = np.array([r["rel_err"][m] for r in rs])
-            ax.scatter(z * (1.0 + 0.05 * (mi - 1)), 100 * e, marker=markers[m], s=36,
+            ax.scatter(z * (1.0 + 0.05 * (mi - 1.5)), 100 * e, marker=markers[m], s=36,
                        facecolors=f"C{mi}" if fill else "none", edgecolors=f"C{mi}",
+                       linewidths=1.8 if part == "held-aside-2" else 1.0,
                        label=f"{m} ({part})")
     ax.axhspan(-100 * GOAL, 100 * GOAL, color="0.9", zorder=-1)
     ax.set_xscale("log")
@@ -336,7 +360,7 @@ def plot(rows):
     ax.set_ylim(-60, 180)
     ax.set_xlabel("damping ratio ζ (lightest mode)")
     ax.set_ylabel("relative error of P(T) vs MC [%]")
-    ax.set_title("First-excursion probability, cases with 1e-3 ≤ P ≤ 0.3 (hollow: held aside)")
+    ax.set_title("Cases with 1e-3 ≤ P ≤ 0.3 (hollow: held aside; thick: round 2)", fontsize=10)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(RESULTS / "low_damping.png", dpi=120)
@@ -347,7 +371,7 @@ def main():
     parser.add_argument("--mc-only", action="store_true")
     parser.add_argument("--target-se", type=float, default=0.03)
     parser.add_argument("--max-paths", type=int, default=1_500_000)
-    parser.add_argument("--part", choices=("design", "held-aside"), default=None,
+    parser.add_argument("--part", choices=("design", "held-aside", "held-aside-2"), default=None,
                         help="only fill the MC cache of this part")
     args = parser.parse_args()
     cache = fill_mc(args.target_se, args.max_paths, args.part)

@@ -28,6 +28,7 @@ from ._importance import (
 from ._lowdamping import (
     AutoHazard as AutoHazard,
     EnvelopeHazard as EnvelopeHazard,
+    LookbackHazard as LookbackHazard,
     VanmarckeHazard as VanmarckeHazard,
 )
 from ._montecarlo import MonteCarloSolution as MonteCarloSolution, monte_carlo as monte_carlo

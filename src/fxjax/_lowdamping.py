@@ -7,7 +7,11 @@ crossing of a clump as a new excursion (paper, Remark 2). See `docs/low_damping.
   `|y + iŷ|` a look-back `τ` earlier was inside the wall's level, from the exact joint
   Gaussian of the state now and then (`ŷ`: the Hilbert partner of `y`, a linear functional of
   the state); no empirical constant; time-invariant and time-varying plants.
-- `"auto"`: the recommended method, `"envelope"` (see `AutoHazard`).
+- `"lookback"` (`LookbackHazard`): the envelope look-back made per wall and per mode: count
+  a crossing only if the envelope was inside at the previous crossing opportunity of the
+  opposite wall and of the same wall, look-backs from the analytic signal's coherence and
+  the autocovariance (several modes: where their phases realign); no empirical constant.
+- `"auto"`: the recommended method, `"lookback"` (see `AutoHazard`).
 
 All are pure functions of `(HazardInputs, WallState)` and the plant constants returned by
 `init(system)` (computed once per solve), so the joint and the batched solves use them
@@ -179,30 +183,7 @@ def _look_back_time(moments: SpectralMoments, lag: float):
     return 2.0 * jnp.pi * lag / moments.centroid_frequency
 
 
-_NUM_TAU = 96
-
-
-def _coherent_look_back(A, G, C, moments: SpectralMoments, tau0):
-    """The first local maximum, at or after `tau0`, of the analytic signal's coherence
-    `|ρ(τ)| = |E[z(t) z̄(t-τ)]| / E|z|²`, `z = y + iŷ` (stationary): the look-back at which the
-    envelope remembers most; `tau0` itself where `|ρ|` decreases there (one mode)."""
-    from ._spectral import stationary_covariance
-
-    dtype = A.dtype
-    cov = stationary_covariance(A, G)
-    ell = moments.quadrature
-    span = 5.0 * tau0
-    fr = np.linspace(0.0, 1.0, _NUM_TAU)
-    taus = tau0 + span * jnp.asarray(fr, dtype)
-    Es = jax.vmap(lambda tt: expm(A * tt))(taus)
-    R = Es @ cov  # Cov(x(t), x(t-τ))
-    r_yy = jnp.einsum("i,kij,j->k", C, R, C)
-    r_hh = jnp.einsum("i,kij,j->k", ell, R, ell)
-    r_hy = jnp.einsum("i,kij,j->k", ell, R, C)
-    r_yh = jnp.einsum("i,kij,j->k", C, R, ell)
-    coh = (r_yy + r_hh) ** 2 + (r_hy - r_yh) ** 2
-    best = jnp.argmax(coh)
-    return jnp.where(moments.valid, taus[best], tau0)
+_NUM_TAU = 64
 
 
 def _opportunity_lags(A, G, C, moments: SpectralMoments, num=_NUM_TAU):
@@ -316,7 +297,6 @@ class EnvelopeHazard(AbstractHazard):
     num_velocity_nodes: int = eqx.field(static=True, default=8)
     num_position_nodes: int = eqx.field(static=True, default=8)
     num_steps: int = eqx.field(static=True, default=8)
-    coherence: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if not self.lag > 0:
@@ -332,8 +312,6 @@ class EnvelopeHazard(AbstractHazard):
         G = system.G.value
         moments = spectral_moments(A, G, system.C)
         tau = _look_back_time(moments, self.lag)
-        if self.coherence:
-            tau = _coherent_look_back(A, G, system.C, moments, tau)
         Phi, Q = van_loan(A, G, tau)
         Psi, _ = van_loan(-A, jnp.zeros_like(G), tau)
         return _LookBack(moments, tau, Phi, Psi, Q)
@@ -415,21 +393,6 @@ class EnvelopeHazard(AbstractHazard):
 register_hazard("envelope", EnvelopeHazard)
 
 
-class AutoHazard(AbstractHazard):
-    r"""`"auto"`: the recommended clumping hazard, today `EnvelopeHazard()` with its
-    defaults. Round 1's blend of `"envelope"` and `"vanmarcke"` by bandwidth thresholds chosen
-    on its own validation cases is gone (it did not transfer to multi-mode plants)."""
-
-    envelope: EnvelopeHazard = EnvelopeHazard()
-
-    def init(self, system: LinearSystem):
-        return self.envelope.init(system)
-
-    def __call__(self, inputs: HazardInputs, walls: WallState, state) -> Float[Array, ""]:
-        return self.envelope(inputs, walls, state)
-
-
-register_hazard("auto", AutoHazard)
 
 
 
@@ -437,6 +400,31 @@ register_hazard("auto", AutoHazard)
 # ======================================================================================
 # Look-back to the previous crossing opportunities (issue 12, round 2)
 # ======================================================================================
+
+
+def _disk_probability_radial(means, cov, radius, reg):
+    """`P(|z| < radius)`, `z ~ N(mean, cov)` in 2-D, for a batch of `means` `(n, 2)`, in
+    closed form along the mean's direction `u`: `|z|² = z_u² + z_v²`, with `z_v²` replaced by
+    its mean, so `P ≈ Φ((ρ' - μ_u)/s_u) - Φ((-ρ' - μ_u)/s_u)`, `ρ' = sqrt(ρ² - E z_v²)`,
+    `μ_u = |mean|`. Exact for `cov → 0` (the look-back from rest) and along the axis; the
+    error is second order in the spread across the axis relative to the radius (which is
+    small here: the past envelope given the present lies near the radius, the past value of
+    `ŷ` near 0 at the previous extreme)."""
+    from jax.scipy.special import ndtr
+
+    dtype = means.dtype
+    r2 = radius * radius
+    norm2 = jnp.sum(means * means, axis=-1)
+    ok = norm2 > jnp.finfo(dtype).tiny * r2
+    inv = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, norm2, 1.0)), 0.0)
+    u = jnp.where(ok[:, None], means * inv[:, None], jnp.array([1.0, 0.0], dtype))
+    v = jnp.stack([-u[:, 1], u[:, 0]], axis=-1)
+    mu = jnp.sqrt(jnp.where(ok, norm2, 0.0))
+    var_u = jnp.maximum(jnp.einsum("ni,ij,nj->n", u, cov, u), 0.0) + reg * r2
+    var_v = jnp.maximum(jnp.einsum("ni,ij,nj->n", v, cov, v), 0.0)
+    rho = jnp.sqrt(jnp.maximum(r2 - var_v, reg * r2))
+    s = jnp.sqrt(var_u)
+    return jnp.clip(ndtr((rho - mu) / s) - ndtr((-rho - mu) / s), 0.0, 1.0)
 
 
 def _ramp(M, dtype):
@@ -462,11 +450,44 @@ class _OpportunityTI(eqx.Module):
 
 
 class LookbackHazard(AbstractHazard):
-    r"""PROTOTYPE: envelope look-back to the previous opportunity of each wall."""
+    r"""Count a crossing of wall `w` only if the path had no crossing at its *previous
+    crossing opportunities*: the opposite wall a look-back `τ_o` earlier and wall `w` itself
+    `τ_s` earlier, judged by the analytic-signal envelope `a = |y + iŷ|` there:
 
-    num_velocity_nodes: int = eqx.field(static=True, default=8)
+    $h = \sum_w \frac{1}{n} p_y(d_w) E[(u_w)^+ \min(P_o, P_s) | y = d_w]$,
+    $P_o = P(a(t-τ_o) < |d_{w'}| \mid x(t))$, $P_s = P(a(t-τ_s) < |d_w| \mid x(t))$,
+
+    from the exact joint Gaussian of `x(t)` and `x(t-τ)` (as `EnvelopeHazard`); `w'` the
+    other wall (none: `P_o = 1`), `u_w` the outward speed relative to the wall, so
+    `0 ≤ h ≤ "rice"`. The two events are nearly comonotone for a slowly varying envelope,
+    so their joint probability is taken as the smaller one (the Fréchet upper bound).
+
+    - Look-backs (time-invariant plant, once in `init`): on `τ ∈ [T/2, 3T]`, `T = 2π/ω_c`,
+      `τ_o` maximises the coherence `|E[z(t) z̄(t-τ)]|` of `z = y + iŷ` and `τ_s` the
+      autocovariance `E[y(t) y(t-τ)]`. One lightly damped mode: `τ_o = T/2` (the opposite
+      extreme), `τ_s = T` (the same extreme, one period back). Several modes: the lags at
+      which the modes' phases realign, so the envelope sample is that of the clump (the
+      Hilbert envelope of a sum of far modes beats, and half a mean period back samples a
+      beat minimum). No fitted constant.
+    - Time-varying plant: `τ_o = T/2`, `τ_s = T` of the frozen plant at `t`, `Σ(t-τ)` and
+      `Φ(t, t-τ)` by RK4 backwards with the true `A(s), G(s)` (`num_steps` per half period).
+    - The disk probability `P(a < ρ)` of the 2-D Gaussian `(y, ŷ)(t-τ) | x(t)` is taken in
+      closed form along its mean's direction (`radial=True`, `_disk_probability_radial`;
+      within 0.2 % in `P` of the 2-D quadrature `radial=False` on Au & Beck), the outward
+      speed by `num_velocity_nodes` Gauss-Laguerre nodes in `(u/σ)²/2`.
+
+    A (frozen) plant without a stationary spectrum (unstable) gets no correction (`"rice"`).
+    """
+
+    num_velocity_nodes: int = eqx.field(static=True, default=3)
     num_position_nodes: int = eqx.field(static=True, default=8)
     num_steps: int = eqx.field(static=True, default=8)
+    radial: bool = eqx.field(static=True, default=True)
+
+    def __check_init__(self):
+        for name in ("num_velocity_nodes", "num_position_nodes", "num_steps"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"`{name}` must be at least 1")
 
     def init(self, system: LinearSystem):
         if not system.time_invariant:
@@ -486,8 +507,6 @@ class LookbackHazard(AbstractHazard):
             return state.moments, [
                 (_ramp(state.Psi[k] @ (inputs.cov - state.Q[k]) @ state.Psi[k].T, dtype),
                  state.Phi[k]) for k in range(2)]
-        from ._spectral import solve_small  # noqa: F401
-
         moments = spectral_moments(inputs.A, state.G(inputs.t), inputs.C)  # frozen at t
         half = jnp.pi / moments.centroid_frequency
         S1, P1 = _backward_transition(state.A, state.G, inputs.t, half, inputs.cov,
@@ -522,9 +541,9 @@ class LookbackHazard(AbstractHazard):
             return c_zy, k, cov_z1 - jnp.outer(k, k)
 
         lags = [conditioned(*p) for p in pasts]  # opposite wall's, same wall's
-        xv, wv = _gauss_legendre(self.num_velocity_nodes)
+        xl, wl = np.polynomial.laguerre.laggauss(self.num_velocity_nodes)
         xp, wp = _gauss_legendre(self.num_position_nodes)
-        xv, wv, xp, wp = (jnp.asarray(a, dtype) for a in (xv, wv, xp, wp))
+        xl, wl, xp, wp = (jnp.asarray(a, dtype) for a in (xl, wl, xp, wp))
         big = 40.0 * sd_y
 
         def level(d):
@@ -535,11 +554,12 @@ class LookbackHazard(AbstractHazard):
             d = jnp.where(present, d, 1.0)
             h = d * inputs.cov_rho / cov_y
             xi0 = jnp.where(c_ok, (velocity - h) / sd_c, 0.0)
-            t0 = jnp.maximum(sign * xi0, -6.0)
-            t1 = jnp.maximum(t0, 0.0) + 6.0
-            half = 0.5 * (t1 - t0)
-            t = 0.5 * (t1 + t0) + half * xv
-            weight = wv * half * (t - sign * xi0) * jnp.exp(-0.5 * t * t)
+            # Outward speed u ∝ t - t0 > 0, t = sign ξ ~ N(0, 1): the weight (t - t0) φ(t)
+            # on t > t0 is, in s = (t - t0)²/2, e^{-s} e^{-t0 √(2s) - t0²/2}/√(2π) ds:
+            # Gauss-Laguerre in s (exact for a fixed wall at the stationary state, t0 = 0).
+            t0 = jnp.clip(sign * xi0, -6.0, 6.0)
+            t = t0 + jnp.sqrt(2.0 * xl)
+            weight = wl * jnp.exp(-t0 * (t - t0) - 0.5 * t0 * t0)
             xi = sign * t
             total = jnp.sum(weight)
 
@@ -547,8 +567,11 @@ class LookbackHazard(AbstractHazard):
                 c_zy, k, cov_z2 = lag
                 means = (c_zy * d / cov_y)[None, :] + xi[:, None] * k[None, :]
                 radius = jnp.maximum(radius, floor)
-                inside = jax.vmap(
-                    lambda m: _disk_probability(m, cov_z2, radius, xp, wp, reg))(means)
+                if self.radial:
+                    inside = _disk_probability_radial(means, cov_z2, radius, reg)
+                else:
+                    inside = jax.vmap(
+                        lambda m: _disk_probability(m, cov_z2, radius, xp, wp, reg))(means)
                 return _safe_div(jnp.sum(weight * inside), total, floor)
 
             # No crossing at either previous opportunity: the events are nearly comonotone
@@ -563,3 +586,20 @@ class LookbackHazard(AbstractHazard):
 
 
 register_hazard("lookback", LookbackHazard)
+
+
+class AutoHazard(AbstractHazard):
+    r"""`"auto"`: the recommended clumping hazard, today `LookbackHazard()` with its
+    defaults (the best worst case on both parts of `benchmarks/low_damping_accuracy.py`,
+    and no constant fitted to it)."""
+
+    lookback: LookbackHazard = LookbackHazard()
+
+    def init(self, system: LinearSystem):
+        return self.lookback.init(system)
+
+    def __call__(self, inputs: HazardInputs, walls: WallState, state) -> Float[Array, ""]:
+        return self.lookback(inputs, walls, state)
+
+
+register_hazard("auto", AutoHazard)
