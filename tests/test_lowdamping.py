@@ -18,10 +18,10 @@ import scipy.linalg
 
 import fxjax
 from fxjax._hazard import HazardInputs, hazard_rate
-from fxjax._lowdamping import EnvelopeHazard, VanmarckeHazard
+from fxjax._lowdamping import EnvelopeHazard, LookbackHazard, VanmarckeHazard, _opportunity_lags
 from fxjax._spectral import sdof_bandwidth, spectral_moments, stationary_covariance
 
-METHODS = ("vanmarcke", "envelope", "auto")
+METHODS = ("vanmarcke", "envelope", "lookback", "auto")
 _moments = jax.jit(spectral_moments)
 
 
@@ -173,19 +173,19 @@ def _hazard_fn(method):
 
 @jax.jit
 def _three_rates(system, cov, d, v):
-    """("rice", "vanmarcke", "envelope") at walls `d` moving at `v`."""
+    """("rice", "vanmarcke", "envelope", "lookback") at walls `d` moving at `v`."""
     inp = inputs_at(system, cov, 5.0)
     w = fxjax.WallState(d[0], d[1], v[0], v[1])
-    hazards = [fxjax.RiceHazard(), VanmarckeHazard(), EnvelopeHazard()]
+    hazards = [fxjax.RiceHazard(), VanmarckeHazard(), EnvelopeHazard(), LookbackHazard()]
     return jnp.stack([h(inp, w, h.init(system)) for h in hazards])
 
 
 @pytest.mark.parametrize("zeta", [0.02, 0.2])
 def test_clumping_hazards_between_zero_and_rice_symmetric_asymmetric_moving_walls(zeta):
-    # ("auto" is "envelope".) Moving walls enter through the exact Rice
+    # ("auto" is "lookback".) Moving walls enter through the exact Rice
     # flux (with the wall velocity); the clump factors use the current positions.
     system = sdof(zeta)
-    walls_ = [(-0.5, 0.5), (-2.0, 2.0), (-4.0, 4.0), (-3.5, 2.0), (-1.0, 4.0)]
+    walls_ = [(-0.5, 0.5), (-2.0, 2.0), (-4.0, 4.0), (-3.5, 2.0), (-1.0, 4.0), (-np.inf, 2.5)]
     for t in [0.3, 7.0, 60.0]:
         cov = jnp.asarray(from_rest_cov(system, t))
         for d in walls_:
@@ -199,16 +199,59 @@ def test_clumping_hazards_between_zero_and_rice_symmetric_asymmetric_moving_wall
     assert np.all(np.isfinite(g))
 
 
-def test_envelope_equals_rice_before_the_look_back_reaches_the_start():
+@pytest.mark.parametrize("method", ["envelope", "lookback"])
+def test_look_backs_equal_rice_before_the_look_back_reaches_the_start(method):
     # From rest, for t - t0 < τ = π the past state is the (deterministic, zero) initial one:
     # every crossing starts a clump.
     system = sdof(0.02)
     for t in [0.5, 1.5, 3.0]:
         cov = jnp.asarray(from_rest_cov(system, t))
-        env = _hazard_fn("envelope")(system, cov, -0.2, 0.2, t)
+        env = _hazard_fn(method)(system, cov, -0.2, 0.2, t)
         rice = _hazard_fn("rice")(system, cov, -0.2, 0.2, t)
-        # Gauss-Legendre in the probability coordinate is exact for the point mass.
+        # Exact for the point mass (Gauss-Legendre in the probability coordinate; radial).
         np.testing.assert_allclose(env, rice, rtol=1e-8)
+
+
+def test_lookback_lags_one_mode_and_two_far_modes():
+    # One light mode: the opposite extreme half a period back, the same one a period back.
+    system = sdof(0.02, omega=2.0)
+    A, G = system.A(0.0), system.G(0.0)
+    m = _moments(A, G, system.C)
+    T = 2 * np.pi / float(m.centroid_frequency)
+    tau_o, tau_s = (float(x) for x in _opportunity_lags(A, G, system.C, m))
+    step = 2.5 * T / 63  # the grid
+    assert tau_o == pytest.approx(0.5 * T, abs=1e-12)
+    assert tau_s == pytest.approx(2 * np.pi / 2.0, abs=step)
+    # Two far modes (1, 3): the modes realign (anti-phase) after π and (in phase) after 2π;
+    # half the mean period (π/2) would sample a beat minimum of the envelope.
+    A = np.zeros((4, 4))
+    A[0, 1] = A[2, 3] = 1.0
+    A[1, 0], A[1, 1], A[3, 2], A[3, 3] = -1.0, -0.04, -9.0, -0.12
+    G = np.zeros((4, 2))
+    G[1, 0], G[3, 1] = np.sqrt(0.5 * 0.08), np.sqrt(0.5 * 4 * 0.02 * 27)
+    C = np.array([1.0, 0.0, 1.0, 0.0])
+    m = _moments(A, G, C)
+    tau_o, tau_s = (float(x) for x in _opportunity_lags(jnp.asarray(A), jnp.asarray(G),
+                                                         jnp.asarray(C), m))
+    T = 2 * np.pi / float(m.centroid_frequency)
+    step = 2.5 * T / 63
+    assert tau_o == pytest.approx(np.pi, abs=step) and tau_s == pytest.approx(2 * np.pi, abs=step)
+
+
+def test_lookback_radial_disk_close_to_quadrature():
+    # The closed-form disk probability against the 2-D Gauss-Legendre one (16 nodes), and
+    # the 3 Gauss-Laguerre speed nodes against 12, on the build-up and in stationarity.
+    system = sdof(0.02)
+    fine = LookbackHazard(radial=False, num_velocity_nodes=12, num_position_nodes=16)
+    coarse = LookbackHazard()
+    for t in [8.0, 20.0, 200.0]:
+        cov = jnp.asarray(from_rest_cov(system, t))
+        for d in [(-2.5, 2.5), (-3.5, 2.0), (-np.inf, 3.0)]:
+            inp = inputs_at(system, cov, t)
+            w = walls(*d)
+            a = float(coarse(inp, w, coarse.init(system)))
+            b = float(fine(inp, w, fine.init(system)))
+            np.testing.assert_allclose(a, b, rtol=0.03)
 
 
 def _hilbert_reference(A, G, C):
@@ -316,7 +359,7 @@ def test_hazards_compile_without_lapack_calls():
     tv = fxjax.LinearSystem(lambda t: A * (1.0 + 0.01 * t), const.G(0.0), const.C)
     covs = jnp.stack([jnp.eye(2)] * 3)
     for system in (const, tv):
-        for hz in (EnvelopeHazard(), VanmarckeHazard()):
+        for hz in (EnvelopeHazard(), VanmarckeHazard(), LookbackHazard()):
             state = hz.init(system)
 
             def rates(covs, hz=hz, state=state, system=system):
@@ -348,7 +391,7 @@ def _solve_fn(method, forward=False):
     return fn
 
 
-@pytest.mark.parametrize("method", ["envelope", "vanmarcke"])
+@pytest.mark.parametrize("method", ["envelope", "vanmarcke", "lookback"])
 def test_hazard_gradients_finite_at_singular_start_and_along_build_up(method):
     # Gradients with respect to the plant through `init` are tested on the solves below.
     system = sdof(0.03)
@@ -367,7 +410,7 @@ def test_hazard_gradients_finite_at_singular_start_and_along_build_up(method):
     # (vmap: the batched solve below evaluates the hazard vmapped over candidates and nodes.)
 
 
-@pytest.mark.parametrize("method", ["envelope", "vanmarcke"])
+@pytest.mark.parametrize("method", ["envelope", "vanmarcke", "lookback"])
 def test_solve_gradients_from_singular_start_match_central_difference(method):
     fn = _solve_fn(method, forward=True)
     x = jnp.array([0.05, 2.5])  # (ζ, level)
@@ -391,10 +434,11 @@ def test_batched_path_agrees_with_joint_solve():
     np.testing.assert_allclose(batch.p_hit, np.stack(joint), rtol=2e-5, atol=1e-9)
 
 
-@pytest.mark.parametrize("method", ["vanmarcke", "envelope"])
+@pytest.mark.parametrize("method", ["vanmarcke", "envelope", "lookback"])
 def test_time_varying_form_of_a_constant_plant_matches_time_invariant_solve(method):
     # The same constant plant given as a callable: frozen-time moments equal stationary ones;
-    # the envelope's look-back is integrated (RK4, 8 steps over half a period: ~1e-4).
+    # the look-backs are integrated (RK4, 8 steps per half period: ~1e-4); "lookback"'s
+    # time-varying form uses T/2 and T, its time-invariant one the grid's argmax (≈ T).
     const = sdof(0.05)
     A = const.A(0.0)
     tv = fxjax.LinearSystem(lambda t: A + 0.0 * t, const.G(0.0), const.C)
@@ -403,17 +447,19 @@ def test_time_varying_form_of_a_constant_plant_matches_time_invariant_solve(meth
     a = _solve_fn(method, forward=True)(0.05, 2.5)
     b = fxjax.first_excursion(tv, corridor, 0.0, 50.0, ts=TS, method=method, rtol=1e-8,
                               atol=1e-12)
-    np.testing.assert_allclose(b.p_hit, a, rtol=1e-6 if method == "vanmarcke" else 2e-3)
+    rtol = dict(vanmarcke=1e-6, envelope=2e-3, lookback=1e-2)[method]
+    np.testing.assert_allclose(b.p_hit, a, rtol=rtol)
 
 
-def test_envelope_on_time_varying_example2_between_zero_and_rice_and_float32():
+@pytest.mark.parametrize("method", ["envelope", "lookback"])
+def test_look_backs_on_time_varying_example2_between_zero_and_rice_and_float32(method):
     # Example 2 (well damped, ζ ≈ 0.46-0.91): a mild correction; float32 agrees with float64.
     out = {}
     for dtype in (jnp.float64, jnp.float32):
         ex = fxjax.examples.example2(dtype)
         ts = jnp.asarray([20.0, 40.0], dtype)  # a shorter horizon than the example's: test time
         out[dtype] = [fxjax.first_excursion(ex.system, ex.corridor, ex.t0, 40.0, ts=ts,
-                                            method=m).p_hit for m in ("envelope", "rice")]
+                                            method=m).p_hit for m in (method, "rice")]
     env, rice = (np.asarray(x) for x in out[jnp.float64])
     assert np.all(env > 0) and np.all(env <= rice) and np.all(env > 0.7 * rice)
     np.testing.assert_allclose(out[jnp.float32][0], env, rtol=1e-2)
@@ -434,8 +480,65 @@ def test_auto_agrees_with_small_monte_carlo_and_paper_does_not():
     def p(method):
         return float(_solve_fn(method)(zeta, level)[-1])
 
-    # 3 MC standard errors plus the model error measured for "envelope" on this row in
+    # 3 MC standard errors plus the model error measured for "lookback" on this row in
     # benchmarks/results/low_damping.md (+13 %; rounded up to 15 %).
     assert abs(p("auto") - p_mc) < 3 * se + 0.15 * p_mc
     # Eq. (1) is ~+75 % off here: the tolerance discriminates.
     assert abs(p("paper") - p_mc) > 3 * se + 0.15 * p_mc
+
+
+def _cached_mc():
+    import json
+    import pathlib
+
+    path = pathlib.Path(__file__).parents[1] / "benchmarks/results/low_damping_mc.json"
+    return json.loads(path.read_text())
+
+
+def _two_modes(specs):
+    n = len(specs)
+    A = np.zeros((2 * n, 2 * n))
+    G = np.zeros((2 * n, n))
+    C = np.zeros(2 * n)
+    for k, (w, z, share) in enumerate(specs):
+        A[2 * k, 2 * k + 1] = 1.0
+        A[2 * k + 1, 2 * k], A[2 * k + 1, 2 * k + 1] = -w * w, -2.0 * z * w
+        G[2 * k + 1, k] = np.sqrt(share * 4.0 * z * w**3)
+        C[2 * k] = 1.0
+    return fxjax.LinearSystem(jnp.asarray(A), jnp.asarray(G), jnp.asarray(C))
+
+
+@pytest.mark.parametrize("row", ["modes_far_k3", "ho_onesided_z0.02"])
+def test_lookback_against_cached_monte_carlo_rows(row):
+    # Two rows of benchmarks/low_damping_accuracy.py (cached MC, SE ≤ 3 %), where "envelope"
+    # is +71 % (two far modes: its half-mean-period look-back samples a beat minimum) and
+    # -23 % (one-sided wall: the previous opportunity is a period back, not half).
+    mc = _cached_mc()[row]
+    if row == "modes_far_k3":
+        system = _two_modes(((1.0, 0.02, 0.5), (3.0, 0.02, 0.5)))
+        corridor = fxjax.Corridor(-3.0, 3.0)
+    else:
+        system = sdof(0.02)
+        corridor = fxjax.Corridor(-np.inf, 3.0)
+    p = fxjax.first_excursion(system, corridor, 0.0, 50.0, ts=jnp.array([50.0]),
+                              method="lookback", rtol=1e-6, atol=1e-10).p_hit[-1]
+    # The benchmark's errors: +16 % and +1 %; 20 % leaves room for the solver tolerance.
+    assert abs(float(p) / mc["p"] - 1.0) < 0.2
+
+
+def test_lookback_float32_and_batched_engine():
+    out = {}
+    for dtype in (jnp.float64, jnp.float32):
+        system = fxjax.LinearSystem(jnp.array([[0.0, 1.0], [-1.0, -0.04]], dtype),
+                                    jnp.array([[0.0], [np.sqrt(0.08)]], dtype),
+                                    jnp.array([1.0, 0.0], dtype))
+        corridor = fxjax.Corridor(jnp.asarray(-3.0, dtype), jnp.asarray(3.0, dtype))
+        out[dtype] = fxjax.first_excursion(system, corridor, 0.0, 50.0,
+                                           ts=jnp.asarray([10.0, 50.0], dtype),
+                                           method="lookback").p_hit
+        assert out[dtype].dtype == dtype
+    np.testing.assert_allclose(out[jnp.float32], out[jnp.float64], rtol=1e-2)
+    batch = fxjax.first_excursion_batch(sdof(0.02), lambda k: fxjax.Corridor(-k, k),
+                                        jnp.array([3.0]), 0.0, 50.0,
+                                        ts=jnp.asarray([10.0, 50.0]), method="lookback")
+    np.testing.assert_allclose(batch.p_hit[0], out[jnp.float64], rtol=1e-3)

@@ -419,7 +419,7 @@ def _disk_probability_radial(means, cov, radius, reg):
     inv = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, norm2, 1.0)), 0.0)
     u = jnp.where(ok[:, None], means * inv[:, None], jnp.array([1.0, 0.0], dtype))
     v = jnp.stack([-u[:, 1], u[:, 0]], axis=-1)
-    mu = jnp.sqrt(jnp.where(ok, norm2, 0.0))
+    mu = jnp.where(ok, jnp.sqrt(jnp.where(ok, norm2, 1.0)), 0.0)  # double-where: no sqrt'(0)
     var_u = jnp.maximum(jnp.einsum("ni,ij,nj->n", u, cov, u), 0.0) + reg * r2
     var_v = jnp.maximum(jnp.einsum("ni,ij,nj->n", v, cov, v), 0.0)
     rho = jnp.sqrt(jnp.maximum(r2 - var_v, reg * r2))
