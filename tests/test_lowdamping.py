@@ -427,11 +427,16 @@ def test_solve_gradients_from_singular_start_match_central_difference(method):
 def test_batched_path_agrees_with_joint_solve():
     system = sdof(0.05)
     levels = jnp.array([2.5, 3.0])
+    # A converged grid, so that what is compared is the hazard on the batched path, not the
+    # quadrature: the default grid (16 equal panels for a time-invariant plant) is off by
+    # -3.4e-8 at t = 2 (P = 4.5e-8, the exp(-c/t³) rise from rest) for every method, and by
+    # 4e-8 to 1.2e-7 at t = 10 for "lookback" and "paper" alike; 64 panels: ≤ 1e-11
+    # (measured against a joint solve at rtol 1e-10).
     batch = fxjax.first_excursion_batch(system, lambda k: fxjax.Corridor(-k, k), levels, 0.0,
-                                        50.0, ts=TS, method="auto")
+                                        50.0, ts=TS, method="auto", num_panels=64)
     joint = [_solve_fn("auto")(0.05, k) for k in levels]
-    # Quadrature of the batched path vs adaptive joint solve (rtol 1e-8).
-    np.testing.assert_allclose(batch.p_hit, np.stack(joint), rtol=2e-5, atol=1e-9)
+    # Adaptive joint solve at rtol 1e-8, atol 1e-12: P to ~1e-12 absolute.
+    np.testing.assert_allclose(batch.p_hit, np.stack(joint), rtol=1e-6, atol=1e-10)
 
 
 @pytest.mark.parametrize("method", ["vanmarcke", "envelope", "lookback"])
@@ -453,16 +458,26 @@ def test_time_varying_form_of_a_constant_plant_matches_time_invariant_solve(meth
 
 @pytest.mark.parametrize("method", ["envelope", "lookback"])
 def test_look_backs_on_time_varying_example2_between_zero_and_rice_and_float32(method):
-    # Example 2 (well damped, ζ ≈ 0.46-0.91): a mild correction; float32 agrees with float64.
+    # Example 2 (well damped, ζ ≈ 0.46-0.72 on [0, 80]): a mild correction; float32 agrees
+    # with float64.
+    # From rest a look-back that reaches before the start gives h = "rice" exactly (every
+    # crossing is new), and the frozen plant's T = 2π/ω_c is 88 at t = 0, 62 at t = 80: the
+    # look-backs (T/2, T) start to bite only from t ≈ 40, so the horizon runs to the walls'
+    # removal at t = 80 (both methods then correct "rice" by ~1.2 %).
     out = {}
     for dtype in (jnp.float64, jnp.float32):
         ex = fxjax.examples.example2(dtype)
-        ts = jnp.asarray([20.0, 40.0], dtype)  # a shorter horizon than the example's: test time
-        out[dtype] = [fxjax.first_excursion(ex.system, ex.corridor, ex.t0, 40.0, ts=ts,
+        ts = jnp.asarray([40.0, 60.0, 80.0], dtype)  # shorter than the example's: test time
+        out[dtype] = [fxjax.first_excursion(ex.system, ex.corridor, ex.t0, 80.0, ts=ts,
                                             method=m).p_hit for m in (method, "rice")]
     env, rice = (np.asarray(x) for x in out[jnp.float64])
-    assert np.all(env > 0) and np.all(env <= rice) and np.all(env > 0.7 * rice)
-    np.testing.assert_allclose(out[jnp.float32][0], env, rtol=1e-2)
+    # h ≤ "rice" pointwise; the two adaptive solves (rtol 1e-7) differ by round-off and step
+    # choice, so P ≤ P_rice up to 1e-6 relative (where h = "rice" they agree to ~1e-15).
+    assert np.all(env > 0) and np.all(env <= rice * (1 + 1e-6)) and np.all(env > 0.7 * rice)
+    assert env[-1] < (1 - 5e-3) * rice[-1]  # the correction is active by t = 80
+    # The library's float32 accuracy (1e-4 to 1e-3 relative on the paper's hazards; measured
+    # here ≤ 6e-5).
+    np.testing.assert_allclose(out[jnp.float32][0], env, rtol=1e-3)
 
 
 # --------------------------------------------------------------------------------------
@@ -537,8 +552,13 @@ def test_lookback_float32_and_batched_engine():
                                            ts=jnp.asarray([10.0, 50.0], dtype),
                                            method="lookback").p_hit
         assert out[dtype].dtype == dtype
-    np.testing.assert_allclose(out[jnp.float32], out[jnp.float64], rtol=1e-2)
+    # The library's float32 accuracy, 1e-4 to 1e-3 relative (measured here ≤ 8e-5).
+    np.testing.assert_allclose(out[jnp.float32], out[jnp.float64], rtol=1e-3)
     batch = fxjax.first_excursion_batch(sdof(0.02), lambda k: fxjax.Corridor(-k, k),
                                         jnp.array([3.0]), 0.0, 50.0,
-                                        ts=jnp.asarray([10.0, 50.0]), method="lookback")
-    np.testing.assert_allclose(batch.p_hit[0], out[jnp.float64], rtol=1e-3)
+                                        ts=jnp.asarray([10.0, 50.0]), method="lookback",
+                                        num_panels=32)
+    # The default grid is off by 1.1e-9 at t = 10 (P = 3.6e-7, the steep rise from rest:
+    # 0.3 %), identically for "paper" and "rice"; 32 panels: ≤ 1e-13. The joint solve here
+    # (default rtol 1e-7) is good to ~1e-7 relative.
+    np.testing.assert_allclose(batch.p_hit[0], out[jnp.float64], rtol=1e-6, atol=1e-12)

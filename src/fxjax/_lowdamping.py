@@ -31,8 +31,8 @@ from jaxtyping import Array, Float
 from ._corridor import WallState
 from ._gaussian import expected_positive_part, log_prob_inside, variance_floor
 from ._hazard import AbstractHazard, HazardInputs, RiceHazard, register_hazard
-from ._spectral import SpectralMoments, spectral_moments
 from ._linalg import expm
+from ._spectral import SpectralMoments, spectral_moments
 from ._system import LinearSystem, covariance_rhs, van_loan
 
 _SQRT_2PI = float(np.sqrt(2.0 * np.pi))
@@ -393,10 +393,6 @@ class EnvelopeHazard(AbstractHazard):
 register_hazard("envelope", EnvelopeHazard)
 
 
-
-
-
-
 # ======================================================================================
 # Look-back to the previous crossing opportunities (issue 12, round 2)
 # ======================================================================================
@@ -590,8 +586,10 @@ register_hazard("lookback", LookbackHazard)
 
 class AutoHazard(AbstractHazard):
     r"""`"auto"`: the recommended clumping hazard, today `LookbackHazard()` with its
-    defaults (the best worst case on both parts of `benchmarks/low_damping_accuracy.py`,
-    and no constant fitted to it)."""
+    defaults (the smallest worst case on the design and round-1 held-aside parts of
+    `benchmarks/low_damping_accuracy.py`, on a par with `"vanmarcke"` on the round-2
+    held-aside part, and no constant fitted to it). It does not meet the 15 % goal on
+    lightly damped two-wall plants near stationarity (see `docs/low_damping.md`)."""
 
     lookback: LookbackHazard = LookbackHazard()
 
