@@ -1,5 +1,43 @@
-"""Tests run in float64 (the library never turns it on itself; tests do, like diffrax's)."""
+"""Tests run in float64 (the library never turns it on itself; tests do, like diffrax's).
+
+Each compiled XLA CPU program holds a few hundred memory mappings (jaxlib 0.10: ~450 for a
+`first_excursion`), and Linux's default `vm.max_map_count` (65530) then allows only ~140
+live programs per process; past it the compiler segfaults (`mmap` fails inside LLVM). A test
+worker compiles many more than that over the suite, so after any test that leaves the process
+near the limit, the compilation caches are cleared (`jax.clear_caches()` releases the
+mappings; the next use of a shared compiled function recompiles it)."""
+
+import gc
+import os
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+_MAPS = "/proc/self/maps"
+
+
+def _map_limit():
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return None
+
+
+_LIMIT = _map_limit()
+
+
+def _num_maps():
+    with open(_MAPS) as f:
+        return sum(1 for _ in f)
+
+
+@pytest.fixture(autouse=True)
+def _release_compiled_programs_near_the_map_limit():
+    yield
+    if _LIMIT is not None and os.path.exists(_MAPS) and _num_maps() > 0.4 * _LIMIT:
+        gc.collect()
+        jax.clear_caches()
+        gc.collect()
