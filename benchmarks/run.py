@@ -318,7 +318,8 @@ def markdown(res):
         "",
         "| configuration | latency | steps | error |",
         "|---|---|---|---|",
-        f"| defaults (quadrature engine from rest: 24 dyadic-start panels × 8 Gauss-Legendre nodes), jitted | "
+        "| defaults (quadrature engine from rest: 24 dyadic-start panels × 8 Gauss-Legendre "
+        f"nodes), jitted | "
         f"{fmt_s(s['latency_s'])} | {s['steps']} panels | {s['error']:.1e} |",
         f"| `engine=\"joint\"` (Dopri8, rtol 1e-7), jitted | {fmt_s(s['joint_latency_s'])} | "
         f"{s['joint_steps']} | {s['joint_error']:.1e} |",

@@ -609,16 +609,17 @@ def first_excursion_batch(
       is split over a one-axis `Mesh` with `NamedSharding`.
 
     **Returns:** a `FirstExcursionSolution` whose `log_reliability`, `p_hit`, `reliability`,
-    `ts`, `cov_y` and `mean_y` have shape `(batch, times)`; `cov` is the shared `(times, q, q)` (it does
-    not depend on the walls, and a batch copy would cost `batch · times · q²`). `stats` are
-    those of the covariance solve.
+    `ts`, `cov_y` and `mean_y` have shape `(batch, times)`; `cov` is the shared
+    `(times, q, q)` (it does not depend on the walls, and a batch copy would cost
+    `batch · times · q²`). `stats` are those of the covariance solve.
 
     **Raises:** `TypeError` / `ValueError` as `first_excursion` for the plant, times and
     `cov0` (and, on the first candidate, its corridor); `TypeError` for a `corridor_fn` that is
     not callable or does not return a `Corridor`; `ValueError` for `params` without a common
     leading batch axis, out-of-range `num_panels`, `nodes_per_panel`, `grading`,
     `chunk_size`, an unknown `covariance`, `"closed_form"` for a time-varying plant (or a
-    time-varying drift), a `drift_fn` that is not callable, or no `devices`. Traced values are checked with `eqx.error_if`, for every candidate.
+    time-varying drift), a `drift_fn` that is not callable, or no `devices`. Traced values
+    are checked with `eqx.error_if`, for every candidate.
     """
     problem = make_problem(system, None, t0, t1, ts, cov0, mean0)
     if drift_fn is not None and not callable(drift_fn):
