@@ -91,3 +91,16 @@ def reference_p_hit(A_fn, G_fn, C, walls_fn, t0, t1, ts, cov0=None, t_on=None, r
                         method="DOP853", rtol=rtol, atol=atol, t_eval=ts[after])
         out[after] = 1.0 - sol.y[-1]
     return out
+
+
+def central_difference(f, x, h):
+    """`∂f/∂x_i ≈ (f(x + h_i e_i) - f(x - h_i e_i)) / (2 h_i)` for a scalar `f` of a 1-D `x`;
+    `h` is one step or one per entry. `(len(x),)` numpy array."""
+    x = np.asarray(x, dtype=np.float64)
+    steps = np.broadcast_to(np.asarray(h, dtype=np.float64), x.shape)
+    out = []
+    for i in range(x.shape[0]):
+        e = np.zeros_like(x)
+        e[i] = steps[i]
+        out.append((float(f(x + e)) - float(f(x - e))) / (2 * steps[i]))
+    return np.asarray(out)

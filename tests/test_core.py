@@ -14,7 +14,7 @@ from scipy.stats import norm
 import fxjax
 from fxjax._batch import _solve_single
 from fxjax._first_excursion import _solve
-from reference import hazard_paper, reference_p_hit
+from reference import central_difference, hazard_paper, reference_p_hit
 
 EX1 = fxjax.examples.example1()
 EX2 = fxjax.examples.example2()
@@ -350,9 +350,7 @@ def test_gradient_wrt_plant_matches_central_difference():
     theta = jnp.array([10.0, 1.0])
     grad = jax.jit(jax.grad(log_cost))(theta)
     f = jax.jit(log_cost)
-    h = 1e-5
-    fd = np.array([(float(f(theta.at[i].add(h))) - float(f(theta.at[i].add(-h)))) / (2 * h)
-                   for i in range(2)])
+    fd = central_difference(f, theta, 1e-5)
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
 
 

@@ -13,6 +13,7 @@ import pytest
 import scipy.linalg
 
 import fxjax
+from reference import central_difference
 
 K = 4.5
 
@@ -300,9 +301,7 @@ def test_gradients_wrt_drift_and_mean0_match_central_differences():
     theta = jnp.array([0.0, F, *M0])
     grad = jax.jit(jax.grad(log_rel))(theta)
     f = jax.jit(log_rel)
-    h = 1e-5
-    fd = np.array([(float(f(theta.at[i].add(h))) - float(f(theta.at[i].add(-h)))) / (2 * h)
-                   for i in range(4)])
+    fd = central_difference(f, theta, 1e-5)
     assert np.all(np.isfinite(np.asarray(grad)))
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
     assert np.all(np.abs(fd) > 1e-3)
@@ -425,9 +424,7 @@ def test_batch_gradients_wrt_drift_and_mean0_match_central_differences():
     theta = jnp.array([0.0, F, *M0])
     grad = jax.jit(jax.grad(total))(theta)
     f = jax.jit(total)
-    h = 1e-5
-    fd = np.array([(float(f(theta.at[i].add(h))) - float(f(theta.at[i].add(-h)))) / (2 * h)
-                   for i in range(4)])
+    fd = central_difference(f, theta, 1e-5)
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8)
     assert np.all(np.abs(fd) > 1e-3)
 
@@ -442,7 +439,6 @@ def test_batch_gradients_wrt_drift_and_mean0_match_central_differences():
     forces = jnp.array([0.5, -0.3])
     grad = jax.jit(jax.grad(per_candidate))(forces)
     g = jax.jit(per_candidate)
-    fd = np.array([(float(g(forces.at[i].add(h))) - float(g(forces.at[i].add(-h)))) / (2 * h)
-                   for i in range(2)])
+    fd = central_difference(g, forces, 1e-5)
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
     assert np.all(np.abs(fd) > 1e-3)

@@ -16,6 +16,7 @@ import pytest
 import scipy.linalg
 
 import fxjax
+from reference import central_difference
 
 EX1 = fxjax.examples.example1()
 EX2 = fxjax.examples.example2()
@@ -145,14 +146,6 @@ def test_float32_default_call():
 
 
 # ---- gradients through the default call ----------------------------------------------------
-
-
-def central_difference(f, x, h):
-    out = []
-    for i in range(x.shape[0]):
-        e = jnp.zeros_like(x).at[i].set(h[i])
-        out.append((f(x + e) - f(x - e)) / (2 * h[i]))
-    return np.asarray(out)
 
 
 def check_gradient(f, x, reference=None):

@@ -237,6 +237,12 @@ def _backward_transition(A_fn, G_fn, t, tau, cov, num_steps):
     return S, P
 
 
+def _disk_regulariser(dtype) -> float:
+    """`reg` of `_disk_probability(_radial)`: a variance floor relative to `radius²`,
+    `1e-2 · √eps` of the dtype (the envelope and look-back hazards share it)."""
+    return float(np.sqrt(np.finfo(dtype).eps)) * 1e-2
+
+
 def _disk_probability(mean, cov, radius, nodes, weights, reg):
     """`P(|z| < radius)` for `z ~ N(mean, cov)` in 2-D: `P = ∫ P(|z₂| < √(ρ² - z₁²) | z₁)
     dΦ(z₁)`, Gauss-Legendre in the probability coordinate `u = Φ((z₁ - mean₁)/sd₁)` over the
@@ -320,7 +326,7 @@ class EnvelopeHazard(AbstractHazard):
                  state: _LookBack | _TimeVaryingPlant) -> Float[Array, ""]:
         dtype = inputs.cov_y.dtype
         floor = variance_floor(dtype)
-        reg = float(np.sqrt(np.finfo(dtype).eps)) * 1e-2
+        reg = _disk_regulariser(dtype)
         rice_l, rice_u = RiceHazard().wall_terms(inputs, walls)
         C = inputs.C
         CA = C @ inputs.A
@@ -514,7 +520,7 @@ class LookbackHazard(AbstractHazard):
     def __call__(self, inputs: HazardInputs, walls: WallState, state) -> Float[Array, ""]:
         dtype = inputs.cov_y.dtype
         floor = variance_floor(dtype)
-        reg = float(np.sqrt(np.finfo(dtype).eps)) * 1e-2
+        reg = _disk_regulariser(dtype)
         rice_l, rice_u = RiceHazard().wall_terms(inputs, walls)
         C = inputs.C
         CA = C @ inputs.A
