@@ -16,6 +16,7 @@ from jaxtyping import Array, Float
 from .._corridor import Corridor
 from .._walls import AbstractSmoothWall
 from ._obstacles import AbstractObstacle, _cross
+from ._geometry import ray_clearance_walls
 from ._path import BSplinePath
 
 
@@ -112,27 +113,35 @@ def path_is_clear(path: BSplinePath, obstacles, *, num_samples: int = 512):
 
 
 def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, t_on=None,
-                       remove_at_end: bool = True) -> Corridor:
+                       remove_at_end: bool = True, walls: str = "exact",
+                       max_jumps: int = 16) -> Corridor:
     """The corridor of lateral clearances along `path` among `obstacles`.
 
     **Arguments:**
 
     - `path`: a `BSplinePath` (control points and speed `U`).
     - `obstacles`: a sequence of `Polyline`, `Polygon`, `Disc` (any `AbstractObstacle`).
-    - `num_samples`: samples of the path; the walls are `ClearanceWall`s on this arclength grid
-      (time knots `s_i / U`).
+    - `num_samples`: samples of the path (equal steps of the spline parameter, times
+      `t_i = s_i / U`). With `walls="exact"` they set the resolution at which changes of the
+      first obstacle hit are detected (at most one per sample interval) and the knots of the
+      `C²` time map `u(t)`; with `"interpolated"` they are the walls' interpolation knots.
     - `t_on`: switch-on time (default: from the start).
     - `remove_at_end`: remove both walls at arrival `T = L / U` (`t_off = T`), so `P_hit` is
       frozen afterwards and a solve to any `t1 ≥ T` reports `P_hit(T)`.
+    - `walls`: `"exact"` (default): `RayClearanceWall`s, the exact ray distance to the
+      primitive (segment or disc) hit first, which jumps where that primitive changes, the
+      jump times located to solver precision (bisection, then a Newton step that carries the
+      implicit-function gradient). `J` is then continuous in the control points wherever the
+      geometry is, and the engines apply the truncated-Gaussian jump law at each switch.
+      `"interpolated"`: the former `ClearanceWall`s, C¹ Hermite curves through the samples
+      that take each switch over one sample interval as a steep ramp.
+    - `max_jumps`: switch slots per wall (static; unused slots sit at `T`, where they do
+      nothing). A path with more switches on one side raises at run time.
 
     **Returns:** a `Corridor` that `first_excursion` and `first_excursion_batch` accept.
 
-    Differentiable almost everywhere in the control points and `U`. Where a ray switches from
-    one obstacle to another (it slides off a disc or round a polygon's corner) the clearance
-    is the hard minimum over obstacles, so it jumps; the wall interpolates the jump over one
-    grid step `L / (num_samples - 1)` with a steep but finite C¹ segment, and the gradient is
-    that of the obstacle hit at each sample. A path starting inside an obstacle, or entering
-    or crossing one, raises (`ValueError` for concrete inputs, else a runtime error).
+    A path starting inside an obstacle, or entering or crossing one, raises (`ValueError` for
+    concrete inputs, else a runtime error).
     """
     if not isinstance(path, BSplinePath):
         raise TypeError(f"`path` must be a fxjax.planar.BSplinePath, got {type(path).__name__}")
@@ -143,10 +152,17 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
                             f"{type(o).__name__}")
     if not isinstance(num_samples, (int, np.integer)) or num_samples < 4:
         raise ValueError(f"`num_samples` must be an integer >= 4, got {num_samples!r}")
+    if walls not in ("exact", "interpolated"):
+        raise ValueError(f"`walls` must be 'exact' or 'interpolated', got {walls!r}")
+    if not isinstance(max_jumps, (int, np.integer)) or max_jumps < 1:
+        raise ValueError(f"`max_jumps` must be a positive integer, got {max_jumps!r}")
     points, s, d_lower, d_upper = clearances(path, obstacles, num_samples)
     bad = _crossings(points, obstacles)
     speed = path.speed
     concrete = not any(isinstance(x, jax.core.Tracer) for x in (bad, speed))
+    if walls == "exact":
+        lower, upper, count = ray_clearance_walls(path, obstacles, num_samples, max_jumps)
+        concrete = concrete and not isinstance(count, jax.core.Tracer)
     if concrete:
         bad_np = np.asarray(bad)
         if bad_np[0]:
@@ -157,13 +173,20 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
                              f"{float(s[i]):.4g} (point {np.asarray(points[i])})")
         if not float(speed) > 0:
             raise ValueError(f"the speed U must be positive, got U = {float(speed)}")
+        if walls == "exact" and int(count) > max_jumps:
+            raise ValueError(f"a wall switches obstacle {int(count)} times, more than "
+                             f"`max_jumps` = {max_jumps}; raise `max_jumps`")
     else:
         s = eqx.error_if(s, bad[0], "the path starts inside an obstacle")
         s = eqx.error_if(s, jnp.any(bad), "the path enters or crosses an obstacle")
         s = eqx.error_if(s, ~(speed > 0), "the speed U must be positive")
+        if walls == "exact":
+            s = eqx.error_if(s, count > max_jumps, "a clearance wall switches obstacle more "
+                             "times than `max_jumps`; raise `max_jumps`")
     speed_safe = jnp.where(speed > 0, speed, 1.0)
     knots = s / speed_safe
-    lower = ClearanceWall(knots, d_lower, sign=-1.0)
-    upper = ClearanceWall(knots, d_upper, sign=1.0)
+    if walls == "interpolated":
+        lower = ClearanceWall(knots, d_lower, sign=-1.0)
+        upper = ClearanceWall(knots, d_upper, sign=1.0)
     t_off = knots[-1] if remove_at_end else None
     return Corridor(lower, upper, t_on=t_on, t_off=t_off)

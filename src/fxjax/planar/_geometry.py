@@ -1,0 +1,405 @@
+"""Exact planar clearance walls with located jumps.
+
+The wall `d_U(t)` is the distance along the left normal ray of the path point at time `t` to
+the first obstacle boundary it meets (`d_L(t)`: minus that along the right normal). It is the
+minimum over *primitives* (boundary segments of polylines and polygons, and discs) of their
+ray distances, so it jumps where the first primitive hit changes: a ray slides off a disc or
+round a polygon's corner, or starts to meet a new obstacle. Between such switches the wall is
+the exact ray distance of one primitive, a smooth function of `t`.
+
+The switches are found at the path samples (the index of the first primitive hit changes
+between samples `i` and `i + 1`) and located in that interval by bisection on the index, then
+one Newton step on a continuous condition (the two distances equal, or the ray tangent to a
+disc / through a segment's end) with the bisection point held fixed: the Newton step carries
+the implicit-function-theorem gradient `dτ/dθ = -∂_θ g / ∂_t g` of the switch time `τ` with
+respect to the control points and `U`.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from .._walls import AbstractWall
+from ._obstacles import AbstractObstacle, Disc, Polygon, Polyline, _cross
+from ._path import DEGREE, BSplinePath
+
+BISECTION_STEPS = 44  # interval / 2^44: below float64 resolution of t for any sane path
+
+
+# ---------------------------------------------------------------------------------------------
+# The clamped cubic B-spline at a traced parameter (Cox-de Boor with static knots).
+# ---------------------------------------------------------------------------------------------
+
+
+@functools.cache
+def _knots(num_control: int) -> np.ndarray:
+    inner = np.linspace(0.0, 1.0, num_control - DEGREE + 1)
+    return np.concatenate([np.zeros(DEGREE), inner, np.ones(DEGREE)])
+
+
+def bspline_basis(u, num_control: int):
+    """The `num_control` clamped cubic B-spline basis functions at a scalar `u ∈ [0, 1]`,
+    differentiable in `u` (the knots are static)."""
+    knots = _knots(num_control)
+    m = knots.shape[0] - 1
+    u = jnp.clip(u, 0.0, 1.0)
+    span = jnp.clip(jnp.searchsorted(jnp.asarray(knots, u.dtype), u, side="right") - 1, DEGREE,
+                    num_control - 1)
+    b = [(span == i).astype(u.dtype) for i in range(m)]
+    for d in range(1, DEGREE + 1):
+        nb = []
+        for i in range(m - d):
+            term = jnp.zeros_like(u)
+            left = knots[i + d] - knots[i]
+            right = knots[i + d + 1] - knots[i + 1]
+            if left > 0:
+                term = term + (u - knots[i]) / left * b[i]
+            if right > 0:
+                term = term + (knots[i + d + 1] - u) / right * b[i + 1]
+            nb.append(term)
+        b = nb
+    return jnp.stack(b)
+
+
+def _point(control_points, u):
+    return bspline_basis(u, control_points.shape[0]) @ control_points
+
+
+# ---------------------------------------------------------------------------------------------
+# Primitives: boundary segments and discs.
+# ---------------------------------------------------------------------------------------------
+
+
+# Near a tangency the distance to a disc is `-b - r sqrt(q)`, `q = (b² - c0) / r²` -> 0, whose
+# time derivative is infinite there (like `1/sqrt(t* - t)`): integrable, but no adaptive step
+# control meets a tolerance against it, and fixed panels converge slowly. For `q < TANGENT_Q`
+# (a window of about `TANGENT_Q · r / U` in time, where the distance is within
+# `0.2 r sqrt(TANGENT_Q)` of the exact one) `sqrt(q)` is replaced by the cubic that matches its
+# value and first two derivatives at `TANGENT_Q` and is 0 at 0: the wall is `C²` with a
+# bounded velocity, and the fast sweep over the last `r sqrt(TANGENT_Q)` is resolved by the
+# solvers instead of being singular.
+TANGENT_Q = 1e-3
+# Fixed panels meet the near-singular `sqrt(t - τ)` beside a disc tangency `τ` with a geometric
+# ladder of extra panel ends (soft breaks: no jump there): the window edge, then
+# `TANGENT_LAYERS` ends growing geometrically to `TANGENT_REACH` sample intervals from `τ`.
+TANGENT_LAYERS = 4
+TANGENT_REACH = 4.0
+
+
+def _tangent_root(q):
+    eps = TANGENT_Q
+    x = q / eps
+    cubic = jnp.sqrt(eps) * x * (15.0 / 8.0 + x * (-5.0 / 4.0 + x * 3.0 / 8.0))
+    big = q >= eps
+    return jnp.where(big, jnp.sqrt(jnp.where(big, q, 1.0)), cubic)
+
+
+class Primitives(eqx.Module):
+    """All obstacle boundaries as `S` segments `starts → ends` and `D` discs; primitive index
+    `k < S` is a segment, `S ≤ k < S + D` a disc, and `S + D` stands for 'nothing hit'."""
+
+    starts: Float[Array, "S 2"]
+    ends: Float[Array, "S 2"]
+    centres: Float[Array, "D 2"]
+    radii: Float[Array, " D"]
+
+    @property
+    def size(self) -> int:
+        return self.starts.shape[0] + self.centres.shape[0]
+
+    def ray(self, origin, direction):
+        """`(strict, exist, smooth)`, each `(S + D + 1,)`, for one ray (unit `direction`):
+        `strict` the distance to each primitive (`inf` if missed; last entry `inf`),
+        `exist` a continuous function positive where the ray meets the primitive and 0 on the
+        boundary of that set (`min(μ, 1 - μ)` along a segment, the discriminant for a disc),
+        `smooth` the distance continued smoothly past where the ray stops meeting it (the
+        segment's line; the disc's tangent distance)."""
+        dtype = origin.dtype
+        # Segments: origin + λ n = a + μ (b - a).
+        e = self.ends - self.starts
+        ap = self.starts - origin
+        denom = _cross(direction[None], e)
+        length = jnp.sqrt(jnp.sum(e * e, axis=-1))
+        parallel = jnp.abs(denom) <= 1e3 * jnp.finfo(dtype).eps * length
+        denom_safe = jnp.where(parallel, 1.0, denom)
+        lam = _cross(ap, e) / denom_safe
+        mu = _cross(ap, direction[None]) / denom_safe
+        seg_hit = ~parallel & (lam > 0) & (mu >= 0) & (mu <= 1)
+        seg_strict = jnp.where(seg_hit, lam, jnp.inf)
+        seg_exist = jnp.where(parallel, -1.0, jnp.minimum(mu, 1.0 - mu))
+        seg_smooth = jnp.where(parallel, jnp.inf, lam)
+        # Discs: |o + λ n - c|² = r²: λ = -b ± sqrt(b² - c0), b = n·(o - c).
+        oc = origin - self.centres
+        b = oc @ direction
+        c0 = jnp.sum(oc * oc, axis=-1) - self.radii**2
+        disc = b * b - c0
+        pos = disc > 0
+        root = jnp.where(pos, jnp.sqrt(jnp.where(pos, disc, 1.0)), 0.0)
+        near = -b - root
+        disc_strict = jnp.where(pos & (near > 0), near, jnp.inf)
+        r_safe = jnp.maximum(self.radii, jnp.finfo(dtype).tiny)
+        q = disc / r_safe**2
+        disc_smooth = -b - r_safe * _tangent_root(q)
+        one = jnp.ones((1,), dtype)
+        strict = jnp.concatenate([seg_strict, disc_strict, jnp.full((1,), jnp.inf, dtype)])
+        exist = jnp.concatenate([seg_exist, q, one])
+        smooth = jnp.concatenate([seg_smooth, disc_smooth, jnp.full((1,), jnp.inf, dtype)])
+        return strict, exist, smooth
+
+
+def primitives(obstacles, dtype) -> Primitives:
+    starts, ends, centres, radii = [], [], [], []
+    for o in obstacles:
+        if isinstance(o, (Polyline, Polygon)):
+            a, b = o.segments()
+            starts.append(jnp.asarray(a, dtype))
+            ends.append(jnp.asarray(b, dtype))
+        elif isinstance(o, Disc):
+            centres.append(jnp.asarray(o.centre, dtype)[None])
+            radii.append(jnp.asarray(o.radius, dtype)[None])
+        elif isinstance(o, AbstractObstacle):
+            raise TypeError(f"exact clearance walls support Polyline, Polygon and Disc, got "
+                            f"{type(o).__name__}")
+    cat = lambda xs, shape: jnp.concatenate(xs) if xs else jnp.zeros(shape, dtype)
+    return Primitives(cat(starts, (0, 2)), cat(ends, (0, 2)), cat(centres, (0, 2)),
+                      cat(radii, (0,)))
+
+
+# ---------------------------------------------------------------------------------------------
+# The path in time: u(t) by a quintic Hermite interpolant, so the walls are C² between jumps.
+# ---------------------------------------------------------------------------------------------
+
+
+class PathGeometry(eqx.Module):
+    """A path travelled at speed `U` among obstacle primitives: `frame(t)` gives the point and
+    the unit left normal at time `t`.
+
+    The spline parameter `u(t)` is the quintic Hermite interpolant of `u` and its first two
+    time derivatives (`U / |p'|` and `-U² p'·p'' / |p'|⁴`, exact) at the sample times
+    `t_i = s_i / U`, so the motion is `C²` and at speed `U` up to the interpolation error."""
+
+    control_points: Float[Array, "n 2"]
+    knots: Float[Array, " N"]
+    u: Float[Array, " N"]
+    du: Float[Array, " N"]
+    ddu: Float[Array, " N"]
+    prims: Primitives
+
+    def spline_parameter(self, t):
+        k = self.knots
+        i = jnp.clip(jnp.searchsorted(k, t, side="right") - 1, 0, k.shape[0] - 2)
+        h = k[i + 1] - k[i]
+        h = jnp.where(h > 0, h, 1.0)
+        s = jnp.clip((t - k[i]) / h, 0.0, 1.0)
+        s2, s3 = s * s, s * s * s
+        s4, s5 = s3 * s, s3 * s2
+        h0 = 1 - 10 * s3 + 15 * s4 - 6 * s5
+        h1 = s - 6 * s3 + 8 * s4 - 3 * s5
+        h2 = 0.5 * s2 - 1.5 * s3 + 1.5 * s4 - 0.5 * s5
+        h3 = 10 * s3 - 15 * s4 + 6 * s5
+        h4 = -4 * s3 + 7 * s4 - 3 * s5
+        h5 = 0.5 * s3 - s4 + 0.5 * s5
+        return (h0 * self.u[i] + h1 * h * self.du[i] + h2 * h * h * self.ddu[i]
+                + h3 * self.u[i + 1] + h4 * h * self.du[i + 1] + h5 * h * h * self.ddu[i + 1])
+
+    def frame(self, t):
+        u = self.spline_parameter(t)
+        p, dp = jax.jvp(lambda v: _point(self.control_points, v), (u,), (jnp.ones_like(u),))
+        norm2 = jnp.sum(dp * dp)
+        ok = norm2 > jnp.finfo(dp.dtype).tiny
+        tangent = jnp.where(ok, dp / jnp.sqrt(jnp.where(ok, norm2, 1.0)),
+                            jnp.array([1.0, 0.0], dp.dtype))
+        normal = jnp.stack([-tangent[1], tangent[0]])
+        return p, normal
+
+    def ray(self, t, sign):
+        p, normal = self.frame(t)
+        return self.prims.ray(p, sign * normal)
+
+
+def path_geometry(path: BSplinePath, obstacles, num_samples: int) -> PathGeometry:
+    cp = path.control_points
+    dtype = cp.dtype
+    n = cp.shape[0]
+    _, _, s = path.sample(num_samples)
+    u = jnp.linspace(0.0, 1.0, num_samples, dtype=dtype)
+
+    def derivs(v):
+        d1 = lambda w: jax.jvp(lambda x: _point(cp, x), (w,), (jnp.ones_like(w),))[1]
+        dp, ddp = jax.jvp(d1, (v,), (jnp.ones_like(v),))
+        return dp, ddp
+
+    dp, ddp = jax.vmap(derivs)(u)
+    speed = path.speed
+    norm2 = jnp.sum(dp * dp, axis=-1)
+    ok = norm2 > jnp.finfo(dtype).tiny
+    norm2_safe = jnp.where(ok, norm2, 1.0)
+    du = jnp.where(ok, speed / jnp.sqrt(norm2_safe), 0.0)
+    ddu = jnp.where(ok, -speed**2 * jnp.sum(dp * ddp, axis=-1) / norm2_safe**2, 0.0)
+    speed_safe = jnp.where(speed > 0, speed, 1.0)
+    del n
+    return PathGeometry(cp, s / speed_safe, u, du, ddu, primitives(obstacles, dtype))
+
+
+# ---------------------------------------------------------------------------------------------
+# The wall.
+# ---------------------------------------------------------------------------------------------
+
+
+class RayClearanceWall(AbstractWall):
+    """The exact clearance wall of a planar path on one side, with its jumps located.
+
+    `pieces[j]` is the primitive hit on `[breaks[j-1], breaks[j])` (`pieces[0]` before
+    `breaks[0]`); on a piece the wall is that primitive's exact ray distance (continued
+    smoothly to the piece's ends), so it is smooth between jumps, and `jump_times()` are the
+    `breaks`. Unused break slots sit at arrival `T` with the same piece on both sides (no
+    jump there). `sign = +1`: upper wall (left ray, `d_U = λ`); `-1`: lower (`d_L = -λ`).
+    """
+
+    geometry: PathGeometry
+    breaks: Float[Array, " J"]
+    soft_breaks: Float[Array, " L"]
+    pieces: Int[Array, " J+1"]
+    sign: float = eqx.field(static=True)
+
+    def _value(self, t, side):
+        t = jnp.asarray(t, self.breaks.dtype)
+        piece = self.pieces[jnp.searchsorted(self.breaks, t, side=side)]
+        _, _, smooth = self.geometry.ray(t, self.sign)
+        lam = jnp.take(smooth, piece)
+        return self.sign * lam
+
+    def __call__(self, t):
+        if jnp.ndim(t):
+            return jax.vmap(self.__call__)(t)
+        return self._value(t, "right")
+
+    def left_limit(self, t):
+        if jnp.ndim(t):
+            return jax.vmap(self.left_limit)(t)
+        return self._value(t, "left")
+
+    def jump_times(self):
+        # The soft breaks are panel ends for fixed quadrature; the wall is continuous there
+        # (same piece on both sides), so their jump factor is exactly 1.
+        return jnp.concatenate([self.breaks, self.soft_breaks])
+
+
+def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
+    """`(breaks (J,), pieces (J+1,), count)` of one side."""
+    knots = geometry.knots
+    N = knots.shape[0]
+    none = geometry.prims.size
+    frozen = jax.lax.stop_gradient(geometry)
+
+    def first_hit(g, t):
+        strict, _, _ = g.ray(t, sign)
+        return jnp.argmin(strict)  # ties and 'nothing': the first index; nothing = last
+
+    hits = jax.vmap(lambda t: first_hit(frozen, t))(jax.lax.stop_gradient(knots))
+    switch = hits[:-1] != hits[1:]
+    count = jnp.sum(switch)
+    (idx,) = jnp.nonzero(switch, size=max_jumps, fill_value=N - 2)
+    used = jnp.arange(max_jumps) < count
+    a = hits[idx]
+    b = jnp.where(used, hits[idx + 1], hits[-1])
+    lo0 = jax.lax.stop_gradient(knots)[idx]
+    hi0 = jax.lax.stop_gradient(knots)[idx + 1]
+
+    def bisect(lo, hi, a):
+        def body(_, bracket):
+            lo, hi = bracket
+            mid = 0.5 * (lo + hi)
+            still = first_hit(frozen, mid) == a
+            return jnp.where(still, mid, lo), jnp.where(still, hi, mid)
+        return jax.lax.fori_loop(0, BISECTION_STEPS, body, (lo, hi))
+
+    lo, hi = jax.vmap(bisect)(lo0, hi0, a)
+
+    def refine(lo, hi, a, b):
+        # Classify the switch at the bracket, then one Newton step on its condition g(t) = 0
+        # from the (constant) bisection point: exact gradient by the implicit function theorem.
+        strict_hi, _, _ = frozen.ray(hi, sign)
+        strict_lo, _, _ = frozen.ray(lo, sign)
+        a_at_hi = jnp.isfinite(strict_hi[a])
+        b_at_lo = jnp.isfinite(strict_lo[b])
+        crossing = a_at_hi & b_at_lo
+        vanish = ~crossing & (a != none) & ~a_at_hi
+
+        def g(t):
+            _, exist, smooth = geometry.ray(t, sign)
+            diff = smooth[a] - smooth[b]
+            diff = jnp.where(jnp.isfinite(diff), diff, 0.0)
+            return jnp.where(crossing, diff, jnp.where(vanish, exist[a], exist[b]))
+
+        t_star = 0.5 * (lo + hi)
+        value, slope = jax.jvp(g, (t_star,), (jnp.ones_like(t_star),))
+        ok = jnp.isfinite(slope) & (jnp.abs(slope) > 0) & jnp.isfinite(value)
+        step = jnp.where(ok, value / jnp.where(ok, slope, 1.0), 0.0)
+        # The bracket is already at solver precision: keep the step inside it.
+        width = hi - lo
+        step = jnp.clip(step, -width, width)
+        kind = jnp.where(crossing, 0, jnp.where(vanish, 1, 2))
+        return t_star - step, kind
+
+    tau, kind = jax.vmap(refine)(lo, hi, a, b)
+    T = knots[-1]
+    breaks = jnp.where(used, tau, T)
+    pieces = jnp.concatenate([hits[:1], b])
+    soft = jax.vmap(functools.partial(_tangent_ladder, geometry, sign, knots))(
+        jnp.where(used, tau, T), jnp.where(kind == 1, a, b), kind, used)
+    return breaks, soft.reshape(-1), pieces, count
+
+
+def _tangent_ladder(geometry: PathGeometry, sign, knots, tau, prim, kind, used):
+    """Soft breaks beside a switch at `tau` (`(1 + TANGENT_LAYERS,)`): where a disc `prim`
+    appears (`kind == 2`, after `tau`) or vanishes (`kind == 1`, before), the window edge
+    `q = TANGENT_Q` and a geometric ladder beyond it; all at `T` (harmless) otherwise."""
+    prims = geometry.prims
+    num_segments = prims.starts.shape[0]
+    is_disc = used & (kind > 0) & (prim >= num_segments) & (prim < prims.size)
+    side = jnp.where(kind == 1, -1.0, 1.0)
+    T = knots[-1]
+
+    def q(g, t):
+        return g.ray(t, sign)[1][prim]
+
+    frozen = jax.lax.stop_gradient(geometry)
+    t_frozen = jax.lax.stop_gradient(tau)
+    slope = jax.jvp(lambda t: q(frozen, t), (t_frozen,), (jnp.ones_like(t_frozen),))[1]
+    ok = jnp.isfinite(slope) & (jnp.abs(slope) > 0)
+    h = knots[1] - knots[0]
+    guess = jnp.clip(TANGENT_Q / jnp.where(ok, jnp.abs(slope), 1.0), 0.0, h)
+    edge = t_frozen + side * guess
+
+    def newton(g, t):
+        value, d = jax.jvp(lambda s: q(g, s) - TANGENT_Q, (t,), (jnp.ones_like(t),))
+        good = jnp.isfinite(d) & (jnp.abs(d) > 0) & jnp.isfinite(value)
+        return t - jnp.where(good, value / jnp.where(good, d, 1.0), 0.0)
+
+    for _ in range(2):
+        edge = newton(frozen, edge)
+    edge = newton(geometry, jax.lax.stop_gradient(edge))  # the IFT gradient of the edge
+    width = jnp.clip(side * (edge - tau), 1e-3 * guess, h)
+    width = jnp.where(is_disc & (width > 0), width, h)
+    ratio = (TANGENT_REACH * h / width) ** (1.0 / TANGENT_LAYERS)
+    ladder = tau + side * width * ratio ** jnp.arange(TANGENT_LAYERS + 1, dtype=tau.dtype)
+    return jnp.where(is_disc, ladder, T)
+
+
+def ray_clearance_walls(path: BSplinePath, obstacles, num_samples: int, max_jumps: int):
+    """`(lower, upper, count)`: the two `RayClearanceWall`s and the number of switches found
+    (for the check that `max_jumps` slots suffice)."""
+    geometry = path_geometry(path, obstacles, num_samples)
+    walls, counts = [], []
+    for sign in (-1.0, 1.0):
+        breaks, soft, pieces, count = _locate_switches(geometry, sign, max_jumps)
+        walls.append(RayClearanceWall(geometry, breaks, soft, pieces, sign))
+        counts.append(count)
+    return walls[0], walls[1], jnp.maximum(counts[0], counts[1])
