@@ -7,6 +7,7 @@ from ._corridor_from_path import (
     corridor_from_path as corridor_from_path,
     path_is_clear as path_is_clear,
 )
+from ._geometry import RayClearanceWall as RayClearanceWall
 from ._obstacles import (
     AbstractObstacle as AbstractObstacle,
     Disc as Disc,
@@ -16,7 +17,9 @@ from ._obstacles import (
 )
 from ._optimise import (
     PathOptimisation as PathOptimisation,
+    diverse_starts as diverse_starts,
     optimise_path as optimise_path,
+    optimise_paths as optimise_paths,
     path_risk_cost as path_risk_cost,
 )
 from ._path import BSplinePath as BSplinePath

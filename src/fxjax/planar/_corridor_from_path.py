@@ -114,7 +114,7 @@ def path_is_clear(path: BSplinePath, obstacles, *, num_samples: int = 512):
 
 def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, t_on=None,
                        remove_at_end: bool = True, walls: str = "exact",
-                       max_jumps: int = 16) -> Corridor:
+                       max_jumps: int = 8, _check: bool = True) -> Corridor:
     """The corridor of lateral clearances along `path` among `obstacles`.
 
     **Arguments:**
@@ -176,7 +176,7 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
         if walls == "exact" and int(count) > max_jumps:
             raise ValueError(f"a wall switches obstacle {int(count)} times, more than "
                              f"`max_jumps` = {max_jumps}; raise `max_jumps`")
-    else:
+    elif _check:
         s = eqx.error_if(s, bad[0], "the path starts inside an obstacle")
         s = eqx.error_if(s, jnp.any(bad), "the path enters or crosses an obstacle")
         s = eqx.error_if(s, ~(speed > 0), "the speed U must be positive")

@@ -1,17 +1,25 @@
-"""Risk-cost optimisation of a planar path: `J = T / (1 - P_hit(T))` (Greytak & Hover 2009)
-by gradient descent through geometry, walls and the joint solve, with optax."""
+"""Risk-cost optimisation of planar paths: `J = T / (1 - P_hit(T))` (Greytak & Hover 2009) by
+gradient descent through geometry, walls and the solve, with optax; one start or many at once.
+
+The default engine is the shared-covariance `first_excursion_batch`: the exact clearance walls
+(`corridor_from_path(walls="exact")`) have their jump times located, so fixed Gauss-Legendre
+panels split at them converge as fast as on smooth walls, and all starts share one `Σ` solve.
+"""
 
 from __future__ import annotations
+
+import functools
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from .._batch import first_excursion_batch
-from .._cost import risk_cost
 from .._first_excursion import first_excursion
-from ._corridor_from_path import corridor_from_path
+from .._system import LinearSystem
+from ._corridor_from_path import corridor_from_path, path_is_clear
 from ._path import BSplinePath
 
 
@@ -21,109 +29,298 @@ class _PathCorridor(eqx.Module):
 
     obstacles: tuple
     num_samples: int = eqx.field(static=True)
+    max_jumps: int = eqx.field(static=True)
+    check: bool = eqx.field(static=True, default=True)
 
     def __call__(self, p):
-        return corridor_from_path(BSplinePath(*p), self.obstacles,
-                                  num_samples=self.num_samples)
+        return corridor_from_path(BSplinePath(*p), self.obstacles, num_samples=self.num_samples,
+                                  max_jumps=self.max_jumps, _check=self.check)
 
 
-def _solve_path(path, obstacles, system, num_samples, cov0, method, engine, num_panels,
-                solve_kwargs):
+def _plant(system, speed):
+    """The plant at speed `U`: `system` itself, or `system(U)` for a speed-dependent plant."""
+    return system if isinstance(system, LinearSystem) else system(speed)
+
+
+def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0, method,
+                           engine, num_panels, nodes_per_panel, max_jumps, check,
+                           solve_kwargs):
+    """`(log P_a(T_i), T_i)` for the paths `cps (B, n, 2)` at speeds `(B,)`."""
+    corridor_fn = _PathCorridor(tuple(obstacles), num_samples, max_jumps, check)
+    T = jax.vmap(lambda cp, u: BSplinePath(cp, u).duration(num_samples))(cps, speeds)
     if engine == "joint":
-        corridor = corridor_from_path(path, obstacles, num_samples=num_samples)
-        T = corridor.t_off_upper
-        sol = first_excursion(system, corridor, 0.0, T, ts=T[None], cov0=cov0, method=method,
-                              **solve_kwargs)
-        return sol.log_reliability[-1], T
+        def one(cp, u, t):
+            sol = first_excursion(_plant(system, u), corridor_fn((cp, u)), 0.0, t, ts=t[None],
+                                  cov0=cov0, method=method, **solve_kwargs)
+            return sol.log_reliability[-1]
+        return jax.vmap(one)(cps, speeds, T), T
     if engine != "batch":
         raise ValueError(f"`engine` must be 'batch' or 'joint', got {engine!r}")
-    T = path.duration(num_samples)
-    sol = first_excursion_batch(
-        system, _PathCorridor(tuple(obstacles), num_samples),
-        (path.control_points[None], path.speed[None]), 0.0, T, ts=T[None], cov0=cov0,
-        method=method, num_panels=num_panels, **solve_kwargs)
-    return sol.log_reliability[0, -1], T
+    kw = dict(cov0=cov0, method=method, num_panels=num_panels,
+              nodes_per_panel=nodes_per_panel, **solve_kwargs)
+    if isinstance(system, LinearSystem):
+        # One plant: one shared Σ for every path, solved to the latest arrival (each corridor
+        # is removed at its own T_i, so P_hit(t1) = P_hit(T_i)).
+        t1 = jnp.max(T)
+        sol = first_excursion_batch(system, corridor_fn, (cps, speeds), 0.0, t1, ts=t1[None],
+                                    **kw)
+        return sol.log_reliability[:, -1], T
+
+    # A plant that depends on U: Σ differs per path, so one single-candidate solve each.
+    def one(cp, u, t):
+        sol = first_excursion_batch(system(u), corridor_fn, (cp[None], u[None]), 0.0, t,
+                                    ts=t[None], **kw)
+        return sol.log_reliability[0, -1]
+    return jax.vmap(one)(cps, speeds, T), T
 
 
 def path_risk_cost(path: BSplinePath, obstacles, system, *, num_samples: int = 256,
-                   cov0=None, method="paper", log: bool = True, engine: str = "joint",
-                   num_panels: int = 64, **solve_kwargs):
+                   cov0=None, method="paper", log: bool = True, engine: str = "batch",
+                   num_panels: int = 16, nodes_per_panel: int = 8, max_jumps: int = 8,
+                   **solve_kwargs):
     """`J` (or `log J`) of following `path` among `obstacles` with the plant `system`:
-    the corridor of lateral clearances, switched on at the start and removed at arrival
-    `T = L / U`, solved on `[0, T]`. Differentiable in the control points and `U`.
+    the corridor of lateral clearances (`corridor_from_path`, exact walls with located jumps),
+    switched on at the start and removed at arrival `T = L / U`, solved on `[0, T]`.
+    Differentiable in the control points and `U`.
 
-    `engine="joint"` (default) uses the adaptive `first_excursion`, which resolves the steep
-    wall segments where a ray slides onto or off an obstacle; `engine="batch"` uses
-    `first_excursion_batch` with one candidate and `num_panels` fixed panels (cheaper, but on
-    such steep walls it converges slowly: measured 2.4e-2 vs 5.7e-2 for `P_hit` at 64 panels
-    on the notebook's channel). `solve_kwargs` go to whichever is used."""
-    log_rel, T = _solve_path(path, obstacles, system, num_samples, cov0, method, engine,
-                             num_panels, solve_kwargs)
-    return risk_cost(T, log_rel, log=log)
+    **Arguments:**
+
+    - `path`: a `BSplinePath`; `obstacles`: `Polyline`, `Polygon`, `Disc`.
+    - `system`: a `LinearSystem`, or a callable `U -> LinearSystem` for a plant that depends
+      on the speed (e.g. `fxjax.examples.speed_dependent_plant`).
+    - `engine`: `"batch"` (default): `first_excursion_batch` with `num_panels` Gauss-Legendre
+      panels of `nodes_per_panel` nodes, split at every wall jump; agrees with a tight joint
+      solve to ~1e-10 in `P_hit` on the notebook's channel. `"joint"`: the adaptive
+      `first_excursion` (`solve_kwargs` such as `rtol`, `atol` go to the engine used).
+    - `num_samples`, `max_jumps`: as in `corridor_from_path`.
+    """
+    log_rel, T = _batch_log_reliability(
+        path.control_points[None], jnp.asarray(path.speed)[None], obstacles, system,
+        num_samples=num_samples, cov0=cov0, method=method, engine=engine,
+        num_panels=num_panels, nodes_per_panel=nodes_per_panel, max_jumps=max_jumps,
+        check=True, solve_kwargs=solve_kwargs)
+    log_j = jnp.log(T[0]) - log_rel[0]
+    return log_j if log else jnp.exp(log_j)
 
 
 class PathOptimisation(eqx.Module):
-    """The result of `optimise_path`: the best path found (iterate `best_step`), and `J`,
-    `P_hit(T)` and `T` per iteration (`(steps + 1,)`, entry 0 for the initial path)."""
+    """The result of `optimise_path` (one start) or `optimise_paths` (many).
+
+    - `path`: the best iterate of each start (`optimise_paths`: control points `(B, n, 2)`,
+      speeds `(B,)`).
+    - `cost`, `p_hit`, `duration`: `J`, `P_hit(T)` and `T` per iteration, `(steps + 1,)`
+      (`(B, steps + 1)` for many starts); entry 0 is the initial path. `inf` for a dropped start.
+    - `best_step`: the iteration of `path` (`(B,)` for many starts).
+    - `best`: the best path over all starts and steps; `best_start`: its start.
+    - `dropped`: `(B,)` starts not optimised because they enter or cross an obstacle.
+    - `rejected`: `(B,)` steps refused because they would have entered an obstacle (the start
+      then stays at its last clear iterate: projected back).
+    """
 
     path: BSplinePath
     cost: jax.Array
     p_hit: jax.Array
     duration: jax.Array
-    best_step: int = eqx.field(static=True)
+    best_step: jax.Array
+    best: BSplinePath
+    best_start: jax.Array
+    dropped: jax.Array
+    rejected: jax.Array
+
+
+@functools.cache
+def _adam(learning_rate):
+    return optax.adam(learning_rate)
+
+
+def optimise_paths(paths: BSplinePath, obstacles, system, *, steps: int = 60,
+                   learning_rate: float = 0.05,
+                   optimiser: optax.GradientTransformation | None = None,
+                   fix_ends: bool = True, optimise_speed: bool = False, speed_bounds=None,
+                   num_samples: int = 256, cov0=None, method="paper", engine: str = "batch",
+                   num_panels: int = 16, nodes_per_panel: int = 8, max_jumps: int = 8,
+                   **solve_kwargs) -> PathOptimisation:
+    """Descend `log J` from many starts at once: one compiled step updates every start (the
+    value and gradient of all of them from one batched solve), all steps in one `lax.scan`.
+
+    **Arguments:**
+
+    - `paths`: a `BSplinePath` whose `control_points` are `(B, n, 2)` (one path per start,
+      same `n`) and whose `speed` is a scalar or `(B,)`.
+    - `obstacles`, `system`, `num_samples`, `cov0`, `method`, `engine`, `num_panels`,
+      `nodes_per_panel`, `max_jumps`: as in `path_risk_cost`.
+    - `steps`: optimiser steps; `learning_rate` for the default `optax.adam`, or `optimiser`.
+    - `fix_ends`: keep the first and last control points (start and goal) fixed.
+    - `optimise_speed`: also descend in `U` (as `log U`, clipped to `speed_bounds`, default
+      `(U0 / 5, 5 U0)`). Useful only when the plant depends on `U` (`system` a callable
+      `U -> LinearSystem`): otherwise `J` falls as `U` grows and `U` runs to its bound.
+
+    The gradient of the sum of the starts' `log J` is each start's own gradient (the starts are
+    independent). A start that enters or crosses an obstacle is dropped (`dropped`, cost
+    `inf`); a step that would enter one is refused (`rejected`). Returns a `PathOptimisation`.
+    """
+    cps0 = jnp.asarray(paths.control_points)
+    if cps0.ndim != 3:
+        raise ValueError(f"`optimise_paths` needs control points of shape (B, n, 2), got "
+                         f"{cps0.shape}; use `optimise_path` for one start")
+    if not isinstance(steps, (int, np.integer)) or steps < 0:
+        raise ValueError(f"`steps` must be a non-negative integer, got {steps!r}")
+    batch = cps0.shape[0]
+    speeds0 = jnp.broadcast_to(jnp.asarray(paths.speed, cps0.dtype), (batch,))
+    obstacles = tuple(obstacles)
+    clear = np.asarray(jax.vmap(lambda cp, u: path_is_clear(BSplinePath(cp, u), obstacles,
+                                                            num_samples=num_samples))(
+        cps0, speeds0))
+    if not clear.any():
+        raise ValueError("every start enters or crosses an obstacle")
+    # Dropped starts ride along as copies of a clear one (their values are discarded).
+    stand_in = int(np.argmax(clear))
+    cps_in = jnp.where(clear[:, None, None], cps0, cps0[stand_in])
+    speeds_in = jnp.where(clear, speeds0, speeds0[stand_in])
+    if speed_bounds is None:
+        lo_u, hi_u = speeds_in / 5.0, speeds_in * 5.0
+    else:
+        lo_u = jnp.full((batch,), speed_bounds[0], cps0.dtype)
+        hi_u = jnp.full((batch,), speed_bounds[1], cps0.dtype)
+    opt = _adam(learning_rate) if optimiser is None else optimiser
+    config = dict(num_samples=int(num_samples), cov0=cov0, method=method, engine=engine,
+                  num_panels=int(num_panels), nodes_per_panel=int(nodes_per_panel),
+                  max_jumps=int(max_jumps), solve_kwargs=tuple(sorted(solve_kwargs.items())))
+    out = _run(cps_in, speeds_in, jnp.asarray(clear), jnp.log(lo_u), jnp.log(hi_u), obstacles,
+               system, opt, steps=int(steps), fix_ends=bool(fix_ends),
+               optimise_speed=bool(optimise_speed), **config)
+    costs, hits, durations, iter_cps, iter_speeds, rejected = out
+    costs = jnp.where(jnp.asarray(clear)[:, None], costs, jnp.inf)
+    best_step = jnp.argmin(costs, axis=1)
+    rows = jnp.arange(batch)
+    path = BSplinePath(iter_cps[rows, best_step], iter_speeds[rows, best_step])
+    flat = int(jnp.argmin(costs.reshape(-1)))
+    b, s = divmod(flat, costs.shape[1])
+    best = BSplinePath(iter_cps[b, s], iter_speeds[b, s])
+    return PathOptimisation(path, costs, hits, durations, best_step, best, jnp.asarray(b),
+                            jnp.asarray(~clear), rejected)
+
+
+@eqx.filter_jit
+def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, *, steps, fix_ends,
+         optimise_speed, num_samples, cov0, method, engine, num_panels, nodes_per_panel,
+         max_jumps, solve_kwargs):
+    n = cps0.shape[1]
+    mask = jnp.ones((n, 1), cps0.dtype)
+    if fix_ends:
+        mask = mask.at[0].set(0.0).at[-1].set(0.0)
+    kwargs = dict(solve_kwargs)
+
+    def costs(params):
+        cps, log_u = params
+        log_rel, T = _batch_log_reliability(
+            cps, jnp.exp(log_u), obstacles, system, num_samples=num_samples, cov0=cov0,
+            method=method, engine=engine, num_panels=num_panels,
+            nodes_per_panel=nodes_per_panel, max_jumps=max_jumps, check=False,
+            solve_kwargs=kwargs)
+        log_j = jnp.log(T) - log_rel
+        total = jnp.sum(jnp.where(valid, log_j, 0.0))
+        return total, (log_j, -jnp.expm1(log_rel), T)
+
+    def clear(cps, log_u):
+        return jax.vmap(lambda cp, u: path_is_clear(BSplinePath(cp, u), obstacles,
+                                                    num_samples=num_samples))(
+            cps, jnp.exp(log_u))
+
+    def body(carry, _):
+        params, state, rejected = carry
+        (_, (log_j, p_hit, T)), grads = jax.value_and_grad(costs, has_aux=True)(params)
+        g_cp, g_u = grads
+        g_cp = g_cp * mask
+        g_u = g_u if optimise_speed else jnp.zeros_like(g_u)
+        updates, new_state = opt.update((g_cp, g_u), state, params)
+        new_cp, new_u = optax.apply_updates(params, updates)
+        new_u = jnp.clip(new_u, log_lo, log_hi) if optimise_speed else params[1]
+        ok = clear(new_cp, new_u) & valid
+        ok = ok & jnp.all(jnp.isfinite(new_cp), axis=(1, 2)) & jnp.isfinite(new_u)
+        new_cp = jnp.where(ok[:, None, None], new_cp, params[0])
+        new_u = jnp.where(ok, new_u, params[1])
+        out = (jnp.exp(log_j), p_hit, T, params[0], jnp.exp(params[1]))
+        return ((new_cp, new_u), new_state, rejected + (valid & ~ok)), out
+
+    params = (cps0, jnp.log(speeds0))
+    state = opt.init(params)
+    init = (params, state, jnp.zeros(cps0.shape[:1], jnp.int32))
+    (_, _, rejected), outs = jax.lax.scan(body, init, None, length=steps + 1)
+    # The last step's update is never used: its evaluation is iterate `steps`.
+    costs_, hits, durations, iter_cps, iter_speeds = (jnp.swapaxes(x, 0, 1) for x in outs)
+    return costs_, hits, durations, iter_cps, iter_speeds, rejected
 
 
 def optimise_path(path: BSplinePath, obstacles, system, *, steps: int = 60,
                   learning_rate: float = 0.05,
                   optimiser: optax.GradientTransformation | None = None,
-                  fix_ends: bool = True, num_samples: int = 256, cov0=None, method="paper",
-                  engine: str = "joint", num_panels: int = 64,
+                  fix_ends: bool = True, optimise_speed: bool = False, speed_bounds=None,
+                  num_samples: int = 256, cov0=None, method="paper", engine: str = "batch",
+                  num_panels: int = 16, nodes_per_panel: int = 8, max_jumps: int = 8,
                   **solve_kwargs) -> PathOptimisation:
-    """Descend `log J` with respect to the control points (the speed `U` is kept: with a plant
-    that does not depend on `U`, `J` only falls as `U` grows; differentiate `path_risk_cost`
-    with respect to `U` when the plant depends on it).
+    """Descend `log J` from one start (`optimise_paths` with one start): the control points
+    (ends fixed with `fix_ends`) and, with `optimise_speed=True`, the speed `U` (only useful
+    for a plant that depends on `U`: pass `system` as a callable `U -> LinearSystem`).
 
-    **Arguments:**
-
-    - `path`: the initial `BSplinePath`; `obstacles`, `system`: as in `path_risk_cost`.
-    - `steps`: optimiser steps; `learning_rate`: for the default `optax.adam`;
-      `optimiser`: any optax transformation instead.
-    - `fix_ends`: keep the first and last control points (start and goal) fixed.
-    - `engine`, `num_panels`, `num_samples`, `cov0`, `method`: as in `path_risk_cost`.
-
-    Each step is one jit-compiled value-and-gradient of the solve.
+    Arguments as in `optimise_paths`. Returns a `PathOptimisation` without the batch axis:
+    `path` the best iterate, `cost`, `p_hit`, `duration` of shape `(steps + 1,)`, `best_step`
+    an int.
     """
-    if not isinstance(steps, int) or steps < 0:
-        raise ValueError(f"`steps` must be a non-negative integer, got {steps!r}")
-    opt = optax.adam(learning_rate) if optimiser is None else optimiser
-    n = path.control_points.shape[0]
-    mask = jnp.ones((n, 1), path.control_points.dtype)
-    if fix_ends:
-        mask = mask.at[0].set(0.0).at[-1].set(0.0)
+    cp = jnp.asarray(path.control_points)
+    if cp.ndim != 2:
+        raise ValueError(f"`optimise_path` takes one path (control points (n, 2)), got "
+                         f"{cp.shape}; use `optimise_paths` for many starts")
+    if not bool(path_is_clear(path, obstacles, num_samples=num_samples)):
+        # The same message as corridor_from_path, for concrete inputs.
+        corridor_from_path(path, obstacles, num_samples=num_samples)
+        raise ValueError("the initial path enters or crosses an obstacle")
+    res = optimise_paths(BSplinePath(cp[None], jnp.asarray(path.speed)[None]), obstacles,
+                         system, steps=steps, learning_rate=learning_rate,
+                         optimiser=optimiser, fix_ends=fix_ends,
+                         optimise_speed=optimise_speed, speed_bounds=speed_bounds,
+                         num_samples=num_samples, cov0=cov0, method=method, engine=engine,
+                         num_panels=num_panels, nodes_per_panel=nodes_per_panel,
+                         max_jumps=max_jumps, **solve_kwargs)
+    best = res.best
+    return PathOptimisation(best, res.cost[0], res.p_hit[0], res.duration[0],
+                            int(res.best_step[0]), best, res.best_start, res.dropped[0],
+                            res.rejected[0])
 
-    def loss(cp):
-        log_rel, T = _solve_path(BSplinePath(cp, path.speed), obstacles, system, num_samples,
-                                 cov0, method, engine, num_panels, solve_kwargs)
-        return risk_cost(T, log_rel, log=True), (-jnp.expm1(log_rel), T)
 
-    @eqx.filter_jit
-    def step(cp, state):
-        # One compiled function: the cost and P_hit, T of `cp`, and the updated iterate.
-        (log_j, (p_hit, T)), grad = jax.value_and_grad(loss, has_aux=True)(cp)
-        updates, state = opt.update(grad * mask, state, cp)
-        return optax.apply_updates(cp, updates), state, (jnp.exp(log_j), p_hit, T)
+def diverse_starts(start, goal, obstacles, *, num_starts: int, num_control: int = 9,
+                   spread: float = 1.0, speed=1.0, key=None, num_samples: int = 256,
+                   max_tries: int = 20) -> BSplinePath:
+    """`num_starts` clear paths from `start` to `goal`: straight-line control points with random
+    lateral offsets (normal, std `spread`, tapered to 0 at the ends), kept if
+    `path_is_clear`. Returns a `BSplinePath` with control points `(num_starts, n, 2)`.
 
-    cp = path.control_points
-    state = opt.init(cp)
-    costs, hits, durations, iterates = [], [], [], []
-    for _ in range(steps + 1):
-        new_cp, new_state, (j, ph, T) = step(cp, state)
-        costs.append(j)
-        hits.append(ph)
-        durations.append(T)
-        iterates.append(cp)
-        cp, state = new_cp, new_state
-    costs = jnp.stack(costs)
-    best = int(jnp.argmin(costs))
-    return PathOptimisation(BSplinePath(iterates[best], path.speed), costs, jnp.stack(hits),
-                            jnp.stack(durations), best)
+    Draws `num_starts` candidates at a time, up to `max_tries` times; raises if it cannot find
+    enough clear ones (lower `spread`)."""
+    key = jax.random.PRNGKey(0) if key is None else key
+    start = jnp.asarray(start, jnp.result_type(float))
+    goal = jnp.asarray(goal, start.dtype)
+    s = jnp.linspace(0.0, 1.0, num_control, dtype=start.dtype)
+    base = start + s[:, None] * (goal - start)
+    d = goal - start
+    normal = jnp.stack([-d[1], d[0]]) / jnp.sqrt(jnp.sum(d * d))
+    taper = jnp.sin(jnp.pi * s)
+    obstacles = tuple(obstacles)
+    check = jax.jit(jax.vmap(lambda cp: path_is_clear(BSplinePath(cp, speed), obstacles,
+                                                      num_samples=num_samples)))
+    found = []
+    count = 0
+    for _ in range(max_tries):
+        key, sub = jax.random.split(key)
+        z = spread * jax.random.normal(sub, (num_starts, num_control), start.dtype)
+        cps = base[None] + (z * taper)[..., None] * normal
+        ok = np.asarray(check(cps))
+        found.append(cps[ok])
+        count += int(ok.sum())
+        if count >= num_starts:
+            break
+    if count < num_starts:
+        raise ValueError(f"found only {count} clear starts of {num_starts}; lower `spread` "
+                         "or raise `max_tries`")
+    cps = jnp.concatenate(found)[:num_starts]
+    return BSplinePath(cps, jnp.full((num_starts,), speed, start.dtype))

@@ -82,8 +82,10 @@ class BSplinePath(eqx.Module):
 
     **Arguments:**
 
-    - `control_points`: `(n, 2)`, `n ≥ 4`; differentiable leaves.
-    - `speed`: `U > 0`; a differentiable leaf. Time along the path is `t = s / U`.
+    - `control_points`: `(n, 2)`, `n ≥ 4`; differentiable leaves. `(B, n, 2)` holds a batch
+      of paths (the starts of `optimise_paths`); the methods below take one path.
+    - `speed`: `U > 0`; a differentiable leaf (`(B,)` or scalar for a batch). Time along the
+      path is `t = s / U`.
     """
 
     control_points: Float[Array, "n 2"]
@@ -95,15 +97,18 @@ class BSplinePath(eqx.Module):
 
     def __check_init__(self):
         cp = self.control_points
-        if cp.ndim != 2 or cp.shape[1] != 2:
-            raise ValueError(f"`control_points` must have shape (n, 2), got {cp.shape}")
-        if cp.shape[0] < DEGREE + 1:
+        if cp.ndim not in (2, 3) or cp.shape[-1] != 2:
+            raise ValueError(f"`control_points` must have shape (n, 2) (or (B, n, 2) for a "
+                             f"batch of paths), got {cp.shape}")
+        if cp.shape[-2] < DEGREE + 1:
             raise ValueError(f"a cubic B-spline needs at least 4 control points, got "
-                             f"{cp.shape[0]}")
-        if self.speed.ndim != 0:
-            raise ValueError(f"`speed` must be a scalar, got shape {self.speed.shape}")
-        if not isinstance(self.speed, jax.core.Tracer) and not float(self.speed) > 0:
-            raise ValueError(f"the speed U must be positive, got U = {float(self.speed)}")
+                             f"{cp.shape[-2]}")
+        if self.speed.ndim > cp.ndim - 2 or (self.speed.ndim == 1
+                                              and self.speed.shape[0] != cp.shape[0]):
+            raise ValueError(f"`speed` must be a scalar (or (B,) for a batch of paths), got "
+                             f"shape {self.speed.shape}")
+        if not isinstance(self.speed, jax.core.Tracer) and not np.all(np.asarray(self.speed) > 0):
+            raise ValueError(f"the speed U must be positive, got U = {np.asarray(self.speed)}")
         if not isinstance(cp, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(cp))):
             raise ValueError("`control_points` contain NaN or inf")
 
