@@ -1,0 +1,125 @@
+"""Exact planar clearance walls (`planar.RayClearanceWall`): jump times located against dense
+sampling of the geometry, `J` continuous across a tangency, batched vs joint engine on planar
+corridors, gradients vs central differences, and many starts vs a loop of single starts."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import fxjax
+from fxjax import planar
+
+EX1 = fxjax.examples.example1()
+BANKS = [planar.Polyline([[-2.0, -2.0], [22.0, -2.0]]),
+         planar.Polyline([[-2.0, 2.0], [22.0, 2.0]])]
+ROCK = planar.Disc([10.0, 0.8], 0.5)
+LEDGE = planar.Polygon([[14.0, -2.0], [17.0, -2.0], [15.5, -1.2]])
+OBSTACLES = BANKS + [ROCK, LEDGE]
+STRAIGHT = jnp.stack([jnp.linspace(0.0, 20.0, 6), jnp.zeros(6)], -1)
+N = 48  # path samples: small, the walls are exact between them
+
+
+def test_jump_times_match_the_geometry():
+    # Straight path along y = 0 at U = 0.5: the left ray meets the disc (centre x = 10,
+    # r = 0.5) for |x - 10| < 0.5, the right ray the ledge's slanted edges for 14 < x < 17.
+    path = planar.BSplinePath(STRAIGHT, 0.5)
+    corridor = planar.corridor_from_path(path, OBSTACLES, num_samples=N)
+    up = np.sort(np.asarray(corridor.upper.breaks))
+    lo = np.sort(np.asarray(corridor.lower.breaks))
+    T = float(corridor.t_off_upper)
+    # Arrival: 40 s (collinear control points: L = 20); the Gauss-Legendre arclength meets
+    # the spline's knots inside sample intervals (|p'| kinks there): measured 1.8e-8 relative.
+    np.testing.assert_allclose(T, 40.0, rtol=1e-7)
+    # Located to solver precision in the path's own time map, whose error is that of the
+    # arclength (≤ 1e-6 s here).
+    np.testing.assert_allclose(up[:2], [2 * 9.5, 2 * 10.5], atol=2e-6)
+    np.testing.assert_allclose(lo[:3], [28.0, 31.0, 34.0], atol=2e-6)
+    assert np.all(up[2:] == T) and np.all(lo[3:] == T)  # unused slots parked at arrival
+    # Values: exact geometry between the jumps, a jump at each.
+    assert float(corridor.upper.left_limit(19.0)) == 2.0
+    np.testing.assert_allclose(corridor.upper(20.0), 0.3, atol=1e-9)  # 0.8 - 0.5
+    # (slope 0.27 m/s times the time-map error: measured 1.9e-7)
+    np.testing.assert_allclose(corridor.lower(31.5), -1.2 - 0.8 * 0.25 / 1.5, atol=1e-6)
+
+
+def test_jump_times_on_a_curved_path_match_dense_sampling():
+    cp = jnp.array([[0.0, 0.0], [4.0, 0.6], [8.0, -0.5], [12.0, 0.4], [16.0, -0.3],
+                    [20.0, 0.0]])
+    path = planar.BSplinePath(cp, 1.0)
+    corridor = planar.corridor_from_path(path, OBSTACLES, num_samples=N)
+    # Dense reference: the first primitive hit at 40001 samples of the same geometry.
+    lower, upper = corridor.lower, corridor.upper
+    geometry = upper.geometry
+    ts = jnp.linspace(0.0, float(corridor.t_off_upper), 40001)
+    for wall, sign in ((lower, -1.0), (upper, 1.0)):
+        hits = jax.vmap(lambda t: jnp.argmin(geometry.ray(t, sign)[0]))(ts)
+        dense = np.asarray(ts[1:][np.asarray(hits[1:] != hits[:-1])])
+        found = np.sort(np.asarray(wall.breaks))[:len(dense)]
+        assert len(dense) >= 1
+        np.testing.assert_allclose(found, dense, atol=float(ts[1] - ts[0]))
+
+
+@functools.cache
+def _cost(engine):
+    kw = dict(rtol=1e-11, atol=1e-14, max_steps=20_000) if engine == "joint" else {}
+
+    def cost(cp, U):
+        return planar.path_risk_cost(planar.BSplinePath(cp, U), OBSTACLES, EX1.system,
+                                     num_samples=N, engine=engine, **kw)
+    return jax.jit(cost)
+
+
+def test_batched_engine_at_its_defaults_matches_the_joint_engine():
+    # Straight route 0.3 from the rock: P_hit ~ 1e-2, with four disc/corner jumps.
+    cp, U = STRAIGHT, jnp.asarray(0.5)
+    p_batch = -jnp.expm1(-(_cost("batch")(cp, U) - jnp.log(40.0)))
+    p_joint = -jnp.expm1(-(_cost("joint")(cp, U) - jnp.log(40.0)))
+    assert float(p_joint) > 1e-3
+    # Fixed panels split at the located jumps and graded at the disc tangencies: measured
+    # 1e-10; 1e-6 is the contract.
+    np.testing.assert_allclose(p_batch, p_joint, rtol=0, atol=1e-6)
+
+
+def test_cost_is_continuous_across_a_tangency():
+    # Moving the rock's side of the path: the number of samples whose ray meets the disc
+    # changes, which made the interpolated walls (and J) jump; exact walls do not.
+    cost = _cost("batch")
+    ys = jnp.linspace(-0.02, 0.02, 9)
+    values = np.array([float(cost(STRAIGHT.at[2:4, 1].add(y), 0.5)) for y in ys])
+    second = np.abs(np.diff(values, 2))
+    first = np.abs(np.diff(values))
+    # Smooth: second differences a small fraction of first differences.
+    assert np.max(second) < 0.05 * np.max(first)
+
+
+def test_gradient_matches_central_differences_in_points_and_speed():
+    cp = STRAIGHT.at[1:-1, 1].set(jnp.array([0.1, -0.1, 0.05, -0.05]))
+    U = jnp.asarray(0.5)
+    cost = _cost("batch")
+    g_cp, g_u = jax.jit(jax.grad(lambda c, u: _cost("batch")(c, u), argnums=(0, 1)))(cp, U)
+    h = 1e-5  # truncation ~h², roundoff ~1e-16/h: ~1e-10
+    for idx in [(1, 1), (2, 1), (3, 0), (4, 1)]:
+        e = jnp.zeros_like(cp).at[idx].set(h)
+        fd = (cost(cp + e, U) - cost(cp - e, U)) / (2 * h)
+        np.testing.assert_allclose(g_cp[idx], fd, rtol=1e-5, atol=1e-8)
+    fd_u = (cost(cp, U + h) - cost(cp, U - h)) / (2 * h)
+    np.testing.assert_allclose(g_u, fd_u, rtol=1e-5, atol=1e-8)
+
+
+def test_many_starts_equal_a_loop_of_single_starts():
+    starts = planar.diverse_starts([0.0, 0.0], [20.0, 0.0], OBSTACLES, num_starts=2,
+                                   num_control=6, spread=0.3, speed=0.5, num_samples=N)
+    kw = dict(steps=2, num_samples=N, learning_rate=0.05)
+    many = planar.optimise_paths(starts, OBSTACLES, EX1.system, **kw)
+    assert many.cost.shape == (2, 3) and many.best.control_points.shape == (6, 2)
+    for i in range(2):
+        one = planar.optimise_path(planar.BSplinePath(starts.control_points[i], 0.5),
+                                   OBSTACLES, EX1.system, **kw)
+        # One batched solve (shared Σ to the latest arrival) against one solve to its own
+        # arrival: the same J up to the quadrature error (~1e-10).
+        np.testing.assert_allclose(many.cost[i], one.cost, rtol=1e-7)
+    b = int(many.best_start)
+    assert float(many.cost[b, many.best_step[b]]) == float(jnp.min(many.cost))
+    assert not bool(jnp.any(many.dropped))
