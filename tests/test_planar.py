@@ -93,7 +93,9 @@ def test_corridor_from_path_in_first_excursion_freezes_after_arrival():
     ref = fxjax.first_excursion(EX1.system, fxjax.Corridor(-2.0, 2.0, t_off=T), 0.0, T + 5.0,
                                 ts=ts)
     # Constant walls ±2 reproduced exactly by the interpolated clearance walls.
-    np.testing.assert_allclose(sol.log_reliability, ref.log_reliability, rtol=1e-9, atol=1e-30)
+    # (At 0.5 T, log P_a ~ -5e-24 lies far below the solver's absolute tolerance: the exact
+    # walls' parked jump slots at T change the step sequence, measured 7.6e-30 apart there.)
+    np.testing.assert_allclose(sol.log_reliability, ref.log_reliability, rtol=1e-9, atol=1e-28)
     assert float(sol.log_reliability[2]) == float(sol.log_reliability[1])
 
 

@@ -300,7 +300,8 @@ def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
 
     def first_hit(g, t):
         strict, _, _ = g.ray(t, sign)
-        return jnp.argmin(strict)  # ties and 'nothing': the first index; nothing = last
+        # Ties: the first index; nothing hit: the last ('none'), not argmin's 0.
+        return jnp.where(jnp.isfinite(jnp.min(strict)), jnp.argmin(strict), none)
 
     hits = jax.vmap(lambda t: first_hit(frozen, t))(jax.lax.stop_gradient(knots))
     switch = hits[:-1] != hits[1:]
