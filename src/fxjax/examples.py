@@ -14,7 +14,7 @@ from ._corridor import Corridor
 from ._system import AbstractTimeFunction, LinearSystem
 from ._walls import SinusoidWall
 
-__all__ = ["Example", "MassVaryingOscillator", "example1", "example2"]
+__all__ = ["Example", "MassVaryingOscillator", "example1", "example2", "speed_dependent_plant"]
 
 
 class Example(eqx.Module):
@@ -38,6 +38,19 @@ class Example(eqx.Module):
         return jnp.linspace(self.t0, self.t1, num)
 
 
+def _example1_matrices() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    A = np.array([
+        [-0.175, 0.125, 0.05, 0.1],
+        [-0.390, -0.690, -0.156, -0.312],
+        [1.0, 0.0, 0.0, 0.25],
+        [0.0, 1.0, 0.0, 0.0],
+    ])  # Eq. (10)
+    G = np.zeros((4, 2))
+    G[0, 0] = G[1, 1] = np.sqrt(0.001)
+    C = np.array([0.0, 0.0, 1.0, 0.0])
+    return A, G, C
+
+
 def example1(dtype: DTypeLike | None = None) -> Example:
     """Example 1 (Eq. 10-11): a holonomic marine vehicle's closed-loop sway/yaw dynamics,
     state `[v, r, y, ψ]`, between two sinusoidal walls, `t ∈ [0, 40]`, from rest.
@@ -50,15 +63,7 @@ def example1(dtype: DTypeLike | None = None) -> Example:
     **Returns:** the `Example` (`P_hit(40) = 0.0522127` in float64 at the defaults).
     """
     dtype = jnp.result_type(float) if dtype is None else dtype
-    A = np.array([
-        [-0.175, 0.125, 0.05, 0.1],
-        [-0.390, -0.690, -0.156, -0.312],
-        [1.0, 0.0, 0.0, 0.25],
-        [0.0, 1.0, 0.0, 0.0],
-    ])  # Eq. (10)
-    G = np.zeros((4, 2))
-    G[0, 0] = G[1, 1] = np.sqrt(0.001)
-    C = np.array([0.0, 0.0, 1.0, 0.0])
+    A, G, C = _example1_matrices()
     system = LinearSystem(jnp.asarray(A, dtype), jnp.asarray(G, dtype), jnp.asarray(C, dtype))
     corridor = Corridor(
         SinusoidWall(jnp.asarray(-0.55, dtype), jnp.asarray(0.03, dtype),
@@ -107,3 +112,39 @@ def example2(dtype: DTypeLike | None = None) -> Example:
     system = LinearSystem(A, G, jnp.asarray([1.0, 0.0], dtype))
     corridor = Corridor(c(-0.5), c(0.5), t_off=c(80.0))
     return Example("example2", system, corridor, 0.0, 100.0)
+
+
+def speed_dependent_plant(speed: Float[ArrayLike, ""], *,
+                          reference_speed: float = 1.0) -> LinearSystem:
+    """Example 1's closed loop at forward speed `U`, with a disturbance that grows with `U`:
+    the plant for trading time against risk (`planar.optimise_path(..., optimise_speed=True)`).
+
+    Model: the disturbance is a fluctuating flow incidence `α(t)` of fixed intensity (the hull
+    yawing in waves, say), white at the plant's bandwidth; its sway force and yaw moment are
+    quasi-steady lift, dynamic pressure times incidence, `½ρU²·S·C_Yβ·α ∝ U² α` (the linear
+    side-force derivative of manoeuvring theory, e.g. Fossen, *Handbook of Marine Craft
+    Hydrodynamics and Motion Control*, 2011, §6.3 and ch. 7). So `G(U) = (U / U_ref)² G_ref`,
+    with Example 1's `G_ref` at `U_ref = reference_speed`; `A` and `C` are Example 1's (Eq. 10):
+    its autopilot is taken to hold the same closed loop at every speed. From rest, the
+    cross-track variance grows like `G² t³` early on, so over a transit of `T = L / U` it grows
+    like `U L³`: going faster shortens `T` but raises `P_hit`, and `J = T / (1 - P_hit)` has an
+    interior optimum in `U`. (A gust of fixed velocity `w` instead gives `½ρU²·(w/U) ∝ U w`,
+    `G ∝ U`, and a transit variance `∝ L³ / U` that falls with speed: no trade-off.)
+
+    **Arguments:**
+
+    - `speed`: `U > 0`, a scalar (differentiable: `G` is quadratic in it).
+    - `reference_speed`: the speed at which the plant is Example 1's.
+
+    **Returns:** the `LinearSystem` at `U`, in `speed`'s dtype (JAX's default float for a
+    Python number).
+    """
+    speed = jnp.asarray(speed)
+    dtype = speed.dtype if jnp.issubdtype(speed.dtype, jnp.floating) else jnp.result_type(float)
+    speed = speed.astype(dtype)
+    if speed.ndim != 0:
+        raise ValueError(f"`speed` must be a scalar, got shape {speed.shape}")
+    A, G, C = _example1_matrices()
+    scale = (speed / reference_speed) ** 2
+    return LinearSystem(jnp.asarray(A, dtype), jnp.asarray(G, dtype) * scale,
+                        jnp.asarray(C, dtype))

@@ -7,16 +7,15 @@ obstacle boundary at distances `λ_U` and `λ_L`: the walls are `d_U = λ_U` and
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jax.core import Tracer
-from jaxtyping import Array, ArrayLike, Bool, Float
+from jaxtyping import Array, Float
 
 from .._corridor import Corridor
 from .._walls import AbstractSmoothWall
+from ._geometry import ray_clearance_walls
 from ._obstacles import AbstractObstacle, _cross
 from ._path import BSplinePath
 
@@ -28,13 +27,7 @@ class ClearanceWall(AbstractSmoothWall):
     Slopes are centred differences where both neighbours are finite, one-sided differences
     where one is, 0 otherwise. Beyond the last knot the wall holds its last value.
     (`InterpolatedWall` needs finite values; a planar wall is one-sided where a ray meets
-    nothing, so it gets its own subclass.) Made by `corridor_from_path`.
-
-    **Fields:**
-
-    - `knots`: `(k,)` increasing times `s_i / U`; `values`: `(k,)` clearances, `±inf` where a
-      ray meets nothing.
-    - `sign`: `+1` for an upper wall (missing samples are `+inf`), `-1` for a lower one.
+    nothing, so it gets its own subclass.)
     """
 
     knots: Float[Array, " k"]
@@ -57,7 +50,7 @@ class ClearanceWall(AbstractSmoothWall):
         return jnp.where(left_ok & right_ok, centred,
                          jnp.where(left_ok, left, jnp.where(right_ok, right, 0.0)))
 
-    def __call__(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
+    def __call__(self, t):
         k, y_raw = self.knots, self.values
         finite = jnp.isfinite(y_raw)
         y = jnp.where(finite, y_raw, 0.0)
@@ -74,20 +67,10 @@ class ClearanceWall(AbstractSmoothWall):
         return jnp.where(ok, value, self.sign * jnp.inf)
 
 
-def clearances(
-    path: BSplinePath, obstacles: Sequence[AbstractObstacle], num_samples: int = 512
-) -> tuple[Float[Array, "N 2"], Float[Array, " N"], Float[Array, " N"], Float[Array, " N"]]:
-    """The lateral clearances along `path` at `num_samples` (`N`) points.
-
-    **Arguments:**
-
-    - `path`: the `BSplinePath`; `obstacles`: a sequence of `AbstractObstacle`s.
-    - `num_samples`: `N`, equal steps of the spline parameter.
-
-    **Returns:** `(points, s, d_lower, d_upper)`: the points `(N, 2)`, their arclengths `(N,)`,
-    and the signed lateral clearances `(N,)` to the first obstacle on the right (`≤ 0`, `-inf`
-    if none) and on the left (`≥ 0`, `+inf` if none).
-    """
+def clearances(path: BSplinePath, obstacles, num_samples: int = 512):
+    """`(points, s, d_lower, d_upper)` along the path: `(N, 2)`, `(N,)`, and the signed lateral
+    clearances `(N,)` to the first obstacle on the right (`≤ 0`, `-inf` if none) and on the
+    left (`≥ 0`, `+inf` if none)."""
     points, tangents, s = path.sample(num_samples)
     normals = jnp.stack([-tangents[:, 1], tangents[:, 0]], axis=-1)  # left normal
     up = jnp.full(points.shape[:1], jnp.inf, points.dtype)
@@ -122,47 +105,43 @@ def _crossings(points, obstacles):
     return bad
 
 
-def path_is_clear(path: BSplinePath, obstacles: Sequence[AbstractObstacle], *,
-                  num_samples: int = 512) -> Bool[Array, ""]:
-    """Whether `path` stays outside every obstacle and crosses no boundary.
-
-    **Arguments:**
-
-    - `path`, `obstacles`, `num_samples`: as in `corridor_from_path`.
-
-    **Returns:** a scalar bool array; `vmap` it to filter candidate paths before a batched
-    solve.
-    """
+def path_is_clear(path: BSplinePath, obstacles, *, num_samples: int = 512):
+    """Whether `path` stays outside every obstacle and crosses no boundary (a bool array;
+    vmap it to filter candidate paths before a batched solve)."""
     points, _, _ = path.sample(num_samples)
     return ~jnp.any(_crossings(points, tuple(obstacles))) & (path.speed > 0)
 
 
-def corridor_from_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle], *,
-                       num_samples: int = 512, t_on: Float[ArrayLike, ""] | None = None,
-                       remove_at_end: bool = True) -> Corridor:
+def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, t_on=None,
+                       remove_at_end: bool = True, walls: str = "exact",
+                       max_jumps: int = 8, _check: bool = True) -> Corridor:
     """The corridor of lateral clearances along `path` among `obstacles`.
 
     **Arguments:**
 
     - `path`: a `BSplinePath` (control points and speed `U`).
     - `obstacles`: a sequence of `Polyline`, `Polygon`, `Disc` (any `AbstractObstacle`).
-    - `num_samples`: samples of the path; the walls are `ClearanceWall`s on this arclength grid
-      (time knots `s_i / U`).
+    - `num_samples`: samples of the path (equal steps of the spline parameter, times
+      `t_i = s_i / U`). With `walls="exact"` they set the resolution at which changes of the
+      first obstacle hit are detected (at most one per sample interval) and the knots of the
+      `C²` time map `u(t)`; with `"interpolated"` they are the walls' interpolation knots.
     - `t_on`: switch-on time (default: from the start).
     - `remove_at_end`: remove both walls at arrival `T = L / U` (`t_off = T`), so `P_hit` is
       frozen afterwards and a solve to any `t1 ≥ T` reports `P_hit(T)`.
+    - `walls`: `"exact"` (default): `RayClearanceWall`s, the exact ray distance to the
+      primitive (segment or disc) hit first, which jumps where that primitive changes, the
+      jump times located to solver precision (bisection, then a Newton step that carries the
+      implicit-function gradient). `J` is then continuous in the control points wherever the
+      geometry is, and the engines apply the truncated-Gaussian jump law at each switch.
+      `"interpolated"`: the former `ClearanceWall`s, C¹ Hermite curves through the samples
+      that take each switch over one sample interval as a steep ramp.
+    - `max_jumps`: switch slots per wall (static; unused slots sit at `T`, where they do
+      nothing). A path with more switches on one side raises at run time.
 
     **Returns:** a `Corridor` that `first_excursion` and `first_excursion_batch` accept.
 
-    Differentiable almost everywhere in the control points and `U`. Where a ray switches from
-    one obstacle to another (it slides off a disc or round a polygon's corner) the clearance
-    is the hard minimum over obstacles, so it jumps; the wall interpolates the jump over one
-    grid step `L / (num_samples - 1)` with a steep but finite C¹ segment, and the gradient is
-    that of the obstacle hit at each sample.
-
-    **Raises:** `TypeError` for a `path` that is not a `BSplinePath` or an obstacle that is not
-    an `AbstractObstacle`; `ValueError` for a path starting inside an obstacle, or entering or
-    crossing one (concrete inputs; else an `eqx.error_if` runtime error).
+    A path starting inside an obstacle, or entering or crossing one, raises (`ValueError` for
+    concrete inputs, else a runtime error).
     """
     if not isinstance(path, BSplinePath):
         raise TypeError(f"`path` must be a fxjax.planar.BSplinePath, got {type(path).__name__}")
@@ -173,10 +152,17 @@ def corridor_from_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle],
                             f"{type(o).__name__}")
     if not isinstance(num_samples, (int, np.integer)) or num_samples < 4:
         raise ValueError(f"`num_samples` must be an integer >= 4, got {num_samples!r}")
+    if walls not in ("exact", "interpolated"):
+        raise ValueError(f"`walls` must be 'exact' or 'interpolated', got {walls!r}")
+    if not isinstance(max_jumps, (int, np.integer)) or max_jumps < 1:
+        raise ValueError(f"`max_jumps` must be a positive integer, got {max_jumps!r}")
     points, s, d_lower, d_upper = clearances(path, obstacles, num_samples)
     bad = _crossings(points, obstacles)
     speed = path.speed
     concrete = not any(isinstance(x, Tracer) for x in (bad, speed))
+    if walls == "exact":
+        lower, upper, count = ray_clearance_walls(path, obstacles, num_samples, max_jumps)
+        concrete = concrete and not isinstance(count, Tracer)
     if concrete:
         bad_np = np.asarray(bad)
         if bad_np[0]:
@@ -187,13 +173,20 @@ def corridor_from_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle],
                              f"{float(s[i]):.4g} (point {np.asarray(points[i])})")
         if not float(speed) > 0:
             raise ValueError(f"the speed U must be positive, got U = {float(speed)}")
-    else:
+        if walls == "exact" and int(count) > max_jumps:
+            raise ValueError(f"a wall switches obstacle {int(count)} times, more than "
+                             f"`max_jumps` = {max_jumps}; raise `max_jumps`")
+    elif _check:
         s = eqx.error_if(s, bad[0], "the path starts inside an obstacle")
         s = eqx.error_if(s, jnp.any(bad), "the path enters or crosses an obstacle")
         s = eqx.error_if(s, ~(speed > 0), "the speed U must be positive")
+        if walls == "exact":
+            s = eqx.error_if(s, count > max_jumps, "a clearance wall switches obstacle more "
+                             "times than `max_jumps`; raise `max_jumps`")
     speed_safe = jnp.where(speed > 0, speed, 1.0)
     knots = s / speed_safe
-    lower = ClearanceWall(knots, d_lower, sign=-1.0)
-    upper = ClearanceWall(knots, d_upper, sign=1.0)
+    if walls == "interpolated":
+        lower = ClearanceWall(knots, d_lower, sign=-1.0)
+        upper = ClearanceWall(knots, d_upper, sign=1.0)
     t_off = knots[-1] if remove_at_end else None
     return Corridor(lower, upper, t_on=t_on, t_off=t_off)

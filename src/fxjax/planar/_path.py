@@ -9,24 +9,19 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jax.core import Tracer
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, Float
 
 from .._walls import _float_array
 
 DEGREE = 3
 
 
-@functools.cache
-def _design_matrices(num_control: int, num_samples: int):
-    """`(B, dB)`: `(num_samples, num_control)` values and parameter-derivatives of the clamped
-    cubic B-spline basis at `u = linspace(0, 1, num_samples)` (Cox-de Boor in numpy, once).
-
-    The curve is linear in its control points, so `B @ P` is differentiable in `P` and only
-    these constant matrices need the recursion (hand-written: no runtime scipy dependency)."""
+def _basis_np(num_control: int, u: np.ndarray):
+    """`(B, dB)`: `(len(u), num_control)` values and parameter-derivatives of the clamped cubic
+    B-spline basis at `u` (Cox-de Boor in numpy: constant matrices, built once)."""
     k = DEGREE
     inner = np.linspace(0.0, 1.0, num_control - k + 1)
     knots = np.concatenate([np.zeros(k), inner, np.ones(k)])
-    u = np.linspace(0.0, 1.0, num_samples)
 
     def basis(degree, knots, u):
         # Degree-0 basis, right-closed at the last non-empty span so u = 1 is covered.
@@ -56,8 +51,29 @@ def _design_matrices(num_control: int, num_samples: int):
     idx = np.arange(num_control - 1)
     D[idx, idx + 1] = scale
     D[idx, idx] = -scale
-    dB = Bk1 @ D
-    return B, dB
+    return B, Bk1 @ D
+
+
+@functools.cache
+def _design_matrices(num_control: int, num_samples: int):
+    """`(B, dB)` at `u = linspace(0, 1, num_samples)` (hand-written: no runtime scipy)."""
+    return _basis_np(num_control, np.linspace(0.0, 1.0, num_samples))
+
+
+ARCLENGTH_NODES = 4
+
+
+@functools.cache
+def _arclength_matrices(num_control: int, num_samples: int):
+    """`(dB, w)`: parameter-derivatives of the basis at `ARCLENGTH_NODES` Gauss-Legendre nodes
+    in each of the `num_samples - 1` sample intervals, `((num_samples - 1) · nodes, n)`, and the
+    weights `(nodes,)` scaled to one interval."""
+    x, w = np.polynomial.legendre.leggauss(ARCLENGTH_NODES)
+    du = 1.0 / (num_samples - 1)
+    starts = np.linspace(0.0, 1.0, num_samples)[:-1]
+    u = (starts[:, None] + 0.5 * du * (x + 1.0)).reshape(-1)
+    _, dB = _basis_np(num_control, u)
+    return dB, 0.5 * du * w
 
 
 class BSplinePath(eqx.Module):
@@ -66,42 +82,39 @@ class BSplinePath(eqx.Module):
 
     **Arguments:**
 
-    - `control_points`: `(n, 2)`, `n ≥ 4`; differentiable leaves.
-    - `speed`: `U > 0`; a differentiable leaf. Time along the path is `t = s / U`.
-
-    **Raises:** `ValueError` for a wrong shape, fewer than 4 control points, non-finite
-    control points or `U ≤ 0` (checked when the values are concrete).
+    - `control_points`: `(n, 2)`, `n ≥ 4`; differentiable leaves. `(B, n, 2)` holds a batch
+      of paths (the starts of `optimise_paths`); the methods below take one path.
+    - `speed`: `U > 0`; a differentiable leaf (`(B,)` or scalar for a batch). Time along the
+      path is `t = s / U`.
     """
 
     control_points: Float[Array, "n 2"]
     speed: Float[Array, ""]
 
-    def __init__(self, control_points: Float[ArrayLike, "n 2"], speed: Float[ArrayLike, ""]):
+    def __init__(self, control_points, speed):
         self.control_points = _float_array(control_points)
         self.speed = _float_array(speed)
 
     def __check_init__(self):
         cp = self.control_points
-        if cp.ndim != 2 or cp.shape[1] != 2:
-            raise ValueError(f"`control_points` must have shape (n, 2), got {cp.shape}")
-        if cp.shape[0] < DEGREE + 1:
+        if cp.ndim not in (2, 3) or cp.shape[-1] != 2:
+            raise ValueError(f"`control_points` must have shape (n, 2) (or (B, n, 2) for a "
+                             f"batch of paths), got {cp.shape}")
+        if cp.shape[-2] < DEGREE + 1:
             raise ValueError(f"a cubic B-spline needs at least 4 control points, got "
-                             f"{cp.shape[0]}")
-        if self.speed.ndim != 0:
-            raise ValueError(f"`speed` must be a scalar, got shape {self.speed.shape}")
-        if not isinstance(self.speed, Tracer) and not float(self.speed) > 0:
-            raise ValueError(f"the speed U must be positive, got U = {float(self.speed)}")
+                             f"{cp.shape[-2]}")
+        if self.speed.ndim > cp.ndim - 2 or (self.speed.ndim == 1
+                                              and self.speed.shape[0] != cp.shape[0]):
+            raise ValueError(f"`speed` must be a scalar (or (B,) for a batch of paths), got "
+                             f"shape {self.speed.shape}")
+        if not isinstance(self.speed, Tracer) and not np.all(np.asarray(self.speed) > 0):
+            raise ValueError(f"the speed U must be positive, got U = {np.asarray(self.speed)}")
         if not isinstance(cp, Tracer) and not np.all(np.isfinite(np.asarray(cp))):
             raise ValueError("`control_points` contain NaN or inf")
 
-    def sample(
-        self, num_samples: int = 512
-    ) -> tuple[Float[Array, "N 2"], Float[Array, "N 2"], Float[Array, " N"]]:
-        """The path at `num_samples` (`N`) equal steps of `u`.
-
-        **Returns:** `(points, tangents, arclength)`: points `(N, 2)`, unit tangents `(N, 2)`,
-        and `s (N,)` by the trapezoidal rule on `|p'(u)|`.
-        """
+    def sample(self, num_samples: int = 512):
+        """`(points, tangents, arclength)` at `num_samples` equal steps of `u`: `(N, 2)`,
+        unit tangents `(N, 2)`, and `s (N,)` by Gauss-Legendre quadrature of `|p'(u)|`."""
         B, dB = _design_matrices(self.control_points.shape[0], num_samples)
         dtype = self.control_points.dtype
         points = jnp.asarray(B, dtype) @ self.control_points
@@ -110,16 +123,22 @@ class BSplinePath(eqx.Module):
         ok = norm2 > jnp.finfo(dtype).tiny
         norm = jnp.sqrt(jnp.where(ok, norm2, 1.0))
         tangents = jnp.where(ok[:, None], deriv / norm[:, None], jnp.array([1.0, 0.0], dtype))
-        speed_u = jnp.where(ok, norm, 0.0)
-        du = 1.0 / (num_samples - 1)
-        s = jnp.concatenate([jnp.zeros((1,), dtype),
-                             jnp.cumsum(0.5 * du * (speed_u[1:] + speed_u[:-1]))])
+        # Arclength: Gauss-Legendre on |p'(u)| in each sample interval (the speed is a smooth
+        # function of u between the spline's knots; error ~1e-10 relative at 9 control points
+        # and 64 samples).
+        dB_gl, w_gl = _arclength_matrices(self.control_points.shape[0], num_samples)
+        d_gl = jnp.asarray(dB_gl, dtype) @ self.control_points
+        n2 = jnp.sum(d_gl * d_gl, axis=-1)
+        ok_gl = n2 > jnp.finfo(dtype).tiny
+        speed_gl = jnp.where(ok_gl, jnp.sqrt(jnp.where(ok_gl, n2, 1.0)), 0.0)
+        increments = speed_gl.reshape(num_samples - 1, -1) @ jnp.asarray(w_gl, dtype)
+        s = jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(increments)])
         return points, tangents, s
 
-    def length(self, num_samples: int = 512) -> Float[Array, ""]:
+    def length(self, num_samples: int = 512):
         """`L`, the arclength."""
         return self.sample(num_samples)[2][-1]
 
-    def duration(self, num_samples: int = 512) -> Float[Array, ""]:
+    def duration(self, num_samples: int = 512):
         """`T = L / U`, the manoeuvre time."""
         return self.length(num_samples) / self.speed
