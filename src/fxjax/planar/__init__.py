@@ -7,6 +7,10 @@ from ._corridor_from_path import (
     corridor_from_path as corridor_from_path,
     path_is_clear as path_is_clear,
 )
+from ._current import (
+    CurrentDrift as CurrentDrift,
+    current_drift as current_drift,
+)
 from ._geometry import RayClearanceWall as RayClearanceWall
 from ._obstacles import (
     AbstractObstacle as AbstractObstacle,

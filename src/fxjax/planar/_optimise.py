@@ -21,6 +21,8 @@ from .._batch import first_excursion_batch
 from .._first_excursion import first_excursion
 from .._system import LinearSystem
 from ._corridor_from_path import corridor_from_path, path_is_clear
+from ._current import CurrentDrift, check_current, current_direction, with_current
+from ._geometry import path_geometry
 from ._path import BSplinePath
 
 
@@ -43,15 +45,40 @@ def _plant(system, speed):
     return system if isinstance(system, LinearSystem) else system(speed)
 
 
+class _PathCurrent(eqx.Module):
+    """`p -> CurrentDrift` for `first_excursion_batch(drift_fn=...)`: `p = (control_points,
+    speed)`; the current and its input direction are leaves."""
+
+    current: jax.Array
+    direction: jax.Array
+    num_samples: int = eqx.field(static=True)
+
+    def __call__(self, p):
+        geometry = path_geometry(BSplinePath(*p), (), self.num_samples)
+        return CurrentDrift(geometry, self.current, self.direction)
+
+
 def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0, method,
                            engine, num_panels, nodes_per_panel, max_jumps, check,
-                           solve_kwargs):
-    """`(log P_a(T_i), T_i)` for the paths `cps (B, n, 2)` at speeds `(B,)`."""
+                           solve_kwargs, current=None, current_input=None):
+    """`(log P_a(T_i), T_i)` for the paths `cps (B, n, 2)` at speeds `(B,)`; with a `current`
+    `(2,)`, its normal component drives each path's mean (`fxjax.planar.current_drift`)."""
     corridor_fn = _PathCorridor(tuple(obstacles), num_samples, max_jumps, check)
     T = jax.vmap(lambda cp, u: BSplinePath(cp, u).duration(num_samples))(cps, speeds)
+
+    def drift_fn(plant):
+        if current is None:
+            return None
+        return _PathCurrent(check_current(current, cps.dtype),
+                            current_direction(plant, current_input), num_samples)
+
     if engine == "joint":
         def one(cp, u, t):
-            sol = first_excursion(_plant(system, u), corridor_fn((cp, u)), 0.0, t, ts=t[None],
+            plant = _plant(system, u)
+            fn = drift_fn(plant)
+            if fn is not None:
+                plant = with_current(plant, fn((cp, u)))
+            sol = first_excursion(plant, corridor_fn((cp, u)), 0.0, t, ts=t[None],
                                   cov0=cov0, method=method, **solve_kwargs)
             return sol.log_reliability[-1]
         return jax.vmap(one)(cps, speeds, T), T
@@ -61,16 +88,18 @@ def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0,
               nodes_per_panel=nodes_per_panel, **solve_kwargs)
     if isinstance(system, LinearSystem):
         # One plant: one shared Σ for every path, solved to the latest arrival (each corridor
-        # is removed at its own T_i, so P_hit(t1) = P_hit(T_i)).
+        # is removed at its own T_i, so P_hit(t1) = P_hit(T_i)). A current gives each path its
+        # own mean (one small ODE each); Σ stays shared.
         t1 = jnp.max(T)
         sol = first_excursion_batch(system, corridor_fn, (cps, speeds), 0.0, t1, ts=t1[None],
-                                    **kw)
+                                    drift_fn=drift_fn(system), **kw)
         return sol.log_reliability[:, -1], T
 
     # A plant that depends on U: Σ differs per path, so one single-candidate solve each.
     def one(cp, u, t):
-        sol = first_excursion_batch(system(u), corridor_fn, (cp[None], u[None]), 0.0, t,
-                                    ts=t[None], **kw)
+        plant = system(u)
+        sol = first_excursion_batch(plant, corridor_fn, (cp[None], u[None]), 0.0, t,
+                                    ts=t[None], drift_fn=drift_fn(plant), **kw)
         return sol.log_reliability[0, -1]
     return jax.vmap(one)(cps, speeds, T), T
 
@@ -78,7 +107,7 @@ def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0,
 def path_risk_cost(path: BSplinePath, obstacles, system, *, num_samples: int = 256,
                    cov0=None, method="paper", log: bool = True, engine: str = "batch",
                    num_panels: int = 16, nodes_per_panel: int = 8, max_jumps: int = 8,
-                   **solve_kwargs):
+                   current=None, current_input=None, **solve_kwargs):
     """`J` (or `log J`) of following `path` among `obstacles` with the plant `system`:
     the corridor of lateral clearances (`corridor_from_path`, exact walls with located jumps),
     switched on at the start and removed at arrival `T = L / U`, solved on `[0, T]`.
@@ -94,12 +123,19 @@ def path_risk_cost(path: BSplinePath, obstacles, system, *, num_samples: int = 2
       solve to ~1e-10 in `P_hit` on the notebook's channel. `"joint"`: the adaptive
       `first_excursion` (`solve_kwargs` such as `rtol`, `atol` go to the engine used).
     - `num_samples`, `max_jumps`: as in `corridor_from_path`.
+    - `current`: `None`, or a uniform current `(c_x, c_y)` (a velocity in the plane, e.g. a
+      stream across a channel). Its component along the path's normal carries the vehicle
+      sideways: the plant gains the drift `b(t) = (c · n(t)) e` (`fxjax.planar.current_drift`,
+      which states the model), so each path has its own mean `m_y(t)` and the walls are
+      those of the fluctuation, `d - m_y`. Differentiable in the current too.
+    - `current_input`: `(q,)` `e`, the plant's input direction of a cross-track velocity
+      (default `Cᵀ / (C Cᵀ)`: `dy/dt += c_n` for Example 1's plant).
     """
     log_rel, T = _batch_log_reliability(
         path.control_points[None], jnp.asarray(path.speed)[None], obstacles, system,
         num_samples=num_samples, cov0=cov0, method=method, engine=engine,
         num_panels=num_panels, nodes_per_panel=nodes_per_panel, max_jumps=max_jumps,
-        check=True, solve_kwargs=solve_kwargs)
+        check=True, solve_kwargs=solve_kwargs, current=current, current_input=current_input)
     log_j = jnp.log(T[0]) - log_rel[0]
     return log_j if log else jnp.exp(log_j)
 
@@ -140,7 +176,7 @@ def optimise_paths(paths: BSplinePath, obstacles, system, *, steps: int = 60,
                    fix_ends: bool = True, optimise_speed: bool = False, speed_bounds=None,
                    num_samples: int = 256, cov0=None, method="paper", engine: str = "batch",
                    num_panels: int = 16, nodes_per_panel: int = 8, max_jumps: int = 8,
-                   **solve_kwargs) -> PathOptimisation:
+                   current=None, current_input=None, **solve_kwargs) -> PathOptimisation:
     """Descend `log J` from many starts at once: one compiled step updates every start (the
     value and gradient of all of them from one batched solve), all steps in one `lax.scan`.
 
@@ -149,7 +185,9 @@ def optimise_paths(paths: BSplinePath, obstacles, system, *, steps: int = 60,
     - `paths`: a `BSplinePath` whose `control_points` are `(B, n, 2)` (one path per start,
       same `n`) and whose `speed` is a scalar or `(B,)`.
     - `obstacles`, `system`, `num_samples`, `cov0`, `method`, `engine`, `num_panels`,
-      `nodes_per_panel`, `max_jumps`: as in `path_risk_cost`.
+      `nodes_per_panel`, `max_jumps`, `current`, `current_input`: as in `path_risk_cost`
+      (with a cross-current the optimiser moves the path upstream, so that the mean offset
+      the current pushes it through sits where the clearance is).
     - `steps`: optimiser steps; `learning_rate` for the default `optax.adam`, or `optimiser`.
     - `fix_ends`: keep the first and last control points (start and goal) fixed.
     - `optimise_speed`: also descend in `U` (as `log U`, clipped to `speed_bounds`, default
@@ -186,9 +224,12 @@ def optimise_paths(paths: BSplinePath, obstacles, system, *, steps: int = 60,
     opt = _adam(learning_rate) if optimiser is None else optimiser
     config = dict(num_samples=int(num_samples), cov0=cov0, method=method, engine=engine,
                   num_panels=int(num_panels), nodes_per_panel=int(nodes_per_panel),
-                  max_jumps=int(max_jumps), solve_kwargs=tuple(sorted(solve_kwargs.items())))
+                  max_jumps=int(max_jumps), solve_kwargs=tuple(sorted(solve_kwargs.items())),
+                  current_input=current_input)
+    if current is not None:
+        current = check_current(current, cps0.dtype)
     out = _run(cps_in, speeds_in, jnp.asarray(clear), jnp.log(lo_u), jnp.log(hi_u), obstacles,
-               system, opt, steps=int(steps), fix_ends=bool(fix_ends),
+               system, opt, current, steps=int(steps), fix_ends=bool(fix_ends),
                optimise_speed=bool(optimise_speed), **config)
     costs, hits, durations, iter_cps, iter_speeds, rejected = out
     costs = jnp.where(jnp.asarray(clear)[:, None], costs, jnp.inf)
@@ -203,9 +244,9 @@ def optimise_paths(paths: BSplinePath, obstacles, system, *, steps: int = 60,
 
 
 @eqx.filter_jit
-def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, *, steps, fix_ends,
-         optimise_speed, num_samples, cov0, method, engine, num_panels, nodes_per_panel,
-         max_jumps, solve_kwargs):
+def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, current, *, steps,
+         fix_ends, optimise_speed, num_samples, cov0, method, engine, num_panels,
+         nodes_per_panel, max_jumps, solve_kwargs, current_input):
     n = cps0.shape[1]
     mask = jnp.ones((n, 1), cps0.dtype)
     if fix_ends:
@@ -218,7 +259,7 @@ def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, *, steps,
             cps, jnp.exp(log_u), obstacles, system, num_samples=num_samples, cov0=cov0,
             method=method, engine=engine, num_panels=num_panels,
             nodes_per_panel=nodes_per_panel, max_jumps=max_jumps, check=False,
-            solve_kwargs=kwargs)
+            solve_kwargs=kwargs, current=current, current_input=current_input)
         log_j = jnp.log(T) - log_rel
         total = jnp.sum(jnp.where(valid, log_j, 0.0))
         return total, (log_j, -jnp.expm1(log_rel), T)
@@ -259,7 +300,7 @@ def optimise_path(path: BSplinePath, obstacles, system, *, steps: int = 60,
                   fix_ends: bool = True, optimise_speed: bool = False, speed_bounds=None,
                   num_samples: int = 256, cov0=None, method="paper", engine: str = "batch",
                   num_panels: int = 16, nodes_per_panel: int = 8, max_jumps: int = 8,
-                  **solve_kwargs) -> PathOptimisation:
+                  current=None, current_input=None, **solve_kwargs) -> PathOptimisation:
     """Descend `log J` from one start (`optimise_paths` with one start): the control points
     (ends fixed with `fix_ends`) and, with `optimise_speed=True`, the speed `U` (only useful
     for a plant that depends on `U`: pass `system` as a callable `U -> LinearSystem`).
@@ -282,7 +323,8 @@ def optimise_path(path: BSplinePath, obstacles, system, *, steps: int = 60,
                          optimise_speed=optimise_speed, speed_bounds=speed_bounds,
                          num_samples=num_samples, cov0=cov0, method=method, engine=engine,
                          num_panels=num_panels, nodes_per_panel=nodes_per_panel,
-                         max_jumps=max_jumps, **solve_kwargs)
+                         max_jumps=max_jumps, current=current, current_input=current_input,
+                         **solve_kwargs)
     best = res.best
     return PathOptimisation(best, res.cost[0], res.p_hit[0], res.duration[0],
                             res.best_step[0], best, res.best_start, res.dropped[0],
