@@ -61,8 +61,8 @@ def test_the_optimiser_moves_the_path_upstream_against_a_cross_current():
     # Symmetric channel, straight start: without a current the gradient is zero by symmetry
     # and the path stays put; with the current pushing towards y = -1 the interior control
     # points move to y > 0 (upstream; least near the start, where the mean offset has not
-    # built up yet: measured 0.009, 0.035, 0.064, 0.058 after 4 steps) and J falls. Both runs share one compiled optimiser
-    # (a zero current is the same trace).
+    # built up yet: measured 0.009, 0.035, 0.064, 0.058 after 4 steps) and J falls. Both
+    # runs share one compiled optimiser (a zero current is the same trace).
     runs = {}
     for name, current in (("still", jnp.zeros(2)), ("current", CURRENT)):
         runs[name] = planar.optimise_path(planar.BSplinePath(STRAIGHT, 1.0), BANKS, SYSTEM,
