@@ -125,11 +125,14 @@ def speed_dependent_plant(speed: Float[ArrayLike, ""], *,
     side-force derivative of manoeuvring theory, e.g. Fossen, *Handbook of Marine Craft
     Hydrodynamics and Motion Control*, 2011, §6.3 and ch. 7). So `G(U) = (U / U_ref)² G_ref`,
     with Example 1's `G_ref` at `U_ref = reference_speed`; `A` and `C` are Example 1's (Eq. 10):
-    its autopilot is taken to hold the same closed loop at every speed. From rest, the
-    cross-track variance grows like `G² t³` early on, so over a transit of `T = L / U` it grows
-    like `U L³`: going faster shortens `T` but raises `P_hit`, and `J = T / (1 - P_hit)` has an
-    interior optimum in `U`. (A gust of fixed velocity `w` instead gives `½ρU²·(w/U) ∝ U w`,
-    `G ∝ U`, and a transit variance `∝ L³ / U` that falls with speed: no trade-off.)
+    its autopilot is taken to hold the same closed loop at every speed. So the stationary
+    cross-track variance of a vehicle under way grows as `U⁴` while the transit time
+    `T = L / U` falls, and `J = T / (1 - P_hit)` has an interior optimum in `U` (measured on
+    a 20 m channel started from the stationary state, `cov0="stationary"`: `J` 20.1, 14.1,
+    12.6, 19.3, 32.8 at `U` = 1, 1.5, 2, 3, 4). From rest over a short transit the variance
+    only builds up like `G² T³ ∝ U L³`, and there `J` can keep falling with `U`. (A gust of
+    fixed velocity `w` instead gives `½ρU²·(w/U) ∝ U w`, `G ∝ U`, and on that channel no
+    optimum below `U = 6`.)
 
     **Arguments:**
 

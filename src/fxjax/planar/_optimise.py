@@ -19,6 +19,7 @@ import optax
 
 from .._batch import first_excursion_batch
 from .._first_excursion import first_excursion
+from .._spectral import stationary_covariance
 from .._system import LinearSystem
 from ._corridor_from_path import corridor_from_path, path_is_clear
 from ._current import CurrentDrift, check_current, current_direction, with_current
@@ -58,6 +59,21 @@ class _PathCurrent(eqx.Module):
         return CurrentDrift(geometry, self.current, self.direction)
 
 
+def _initial_covariance(plant: LinearSystem, cov0):
+    """`cov0` itself, or for `cov0="stationary"` the plant's stationary `Σ∞` (the vehicle
+    already under way at its speed when the corridor starts)."""
+    if not isinstance(cov0, str):
+        return cov0
+    if cov0 != "stationary":
+        raise ValueError(f"`cov0` must be None, a (q, q) array or 'stationary', got {cov0!r}")
+    if not plant.time_invariant:
+        raise ValueError("cov0='stationary' needs a time-invariant plant (constant A and G)")
+    A, G = plant.A(0.0), plant.G(0.0)
+    # Σ∞ exists (and is a covariance) only for a Hurwitz A: with no decaying mode the
+    # Lyapunov solution is not positive semi-definite, which the engines reject.
+    return stationary_covariance(A, G)
+
+
 def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0, method,
                            engine, num_panels, nodes_per_panel, max_jumps, check,
                            solve_kwargs, current=None, current_input=None):
@@ -75,23 +91,25 @@ def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0,
     if engine == "joint":
         def one(cp, u, t):
             plant = _plant(system, u)
+            start = _initial_covariance(plant, cov0)
             fn = drift_fn(plant)
             if fn is not None:
                 plant = with_current(plant, fn((cp, u)))
             sol = first_excursion(plant, corridor_fn((cp, u)), 0.0, t, ts=t[None],
-                                  cov0=cov0, method=method, **solve_kwargs)
+                                  cov0=start, method=method, **solve_kwargs)
             return sol.log_reliability[-1]
         return jax.vmap(one)(cps, speeds, T), T
     if engine != "batch":
         raise ValueError(f"`engine` must be 'batch' or 'joint', got {engine!r}")
-    kw = dict(cov0=cov0, method=method, num_panels=num_panels,
-              nodes_per_panel=nodes_per_panel, **solve_kwargs)
+    kw = dict(method=method, num_panels=num_panels, nodes_per_panel=nodes_per_panel,
+              **solve_kwargs)
     if isinstance(system, LinearSystem):
         # One plant: one shared Σ for every path, solved to the latest arrival (each corridor
         # is removed at its own T_i, so P_hit(t1) = P_hit(T_i)). A current gives each path its
         # own mean (one small ODE each); Σ stays shared.
         t1 = jnp.max(T)
         sol = first_excursion_batch(system, corridor_fn, (cps, speeds), 0.0, t1, ts=t1[None],
+                                    cov0=_initial_covariance(system, cov0),
                                     drift_fn=drift_fn(system), **kw)
         return sol.log_reliability[:, -1], T
 
@@ -99,7 +117,8 @@ def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0,
     def one(cp, u, t):
         plant = system(u)
         sol = first_excursion_batch(plant, corridor_fn, (cp[None], u[None]), 0.0, t,
-                                    ts=t[None], drift_fn=drift_fn(plant), **kw)
+                                    ts=t[None], cov0=_initial_covariance(plant, cov0),
+                                    drift_fn=drift_fn(plant), **kw)
         return sol.log_reliability[0, -1]
     return jax.vmap(one)(cps, speeds, T), T
 
@@ -123,6 +142,10 @@ def path_risk_cost(path: BSplinePath, obstacles, system, *, num_samples: int = 2
       solve to ~1e-10 in `P_hit` on the notebook's channel. `"joint"`: the adaptive
       `first_excursion` (`solve_kwargs` such as `rtol`, `atol` go to the engine used).
     - `num_samples`, `max_jumps`: as in `corridor_from_path`.
+    - `cov0`: the covariance at the start: `None` (from rest), a `(q, q)` array, or
+      `"stationary"`: the plant's stationary covariance `Σ∞` (a vehicle already under way;
+      with a speed-dependent plant, `Σ∞` at the path's own `U`). Needs a time-invariant,
+      stable plant.
     - `current`: `None`, or a uniform current `(c_x, c_y)` (a velocity in the plane, e.g. a
       stream across a channel). Its component along the path's normal carries the vehicle
       sideways: the plant gains the drift `b(t) = (c · n(t)) e` (`fxjax.planar.current_drift`,
