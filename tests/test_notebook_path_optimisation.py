@@ -4,11 +4,14 @@ import os
 import pathlib
 
 import nbformat
+import pytest
 from nbclient import NotebookClient
 
 NOTEBOOK = pathlib.Path(__file__).parent.parent / "notebooks" / "path_optimisation.ipynb"
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(1200)  # eight compiled programs (batch, optimisers, speed, current)
 def test_path_optimisation_notebook_executes_and_lowers_the_cost(tmp_path):
     nb = nbformat.read(NOTEBOOK, as_version=4)
     assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), (

@@ -1,7 +1,9 @@
 """The planning notebook's full-size "many candidates" scene: 400 random paths through a
 channel with rocks and a ledge, 192 samples, scored by one batched call with 512 panels of 4
 nodes. Round 1's batched engine deadlocked here (batched LAPACK calls in XLA's CPU pool);
-`tests/test_stress.py` runs this script in subprocesses under a timeout.
+`tests/test_stress.py` runs this script in subprocesses under a timeout. The walls are round
+1's interpolated clearance walls (`walls="interpolated"`), the scene that deadlocked; the
+exact walls with located jumps are tested in `tests/test_planar_jumps.py`.
 
 Prints one line: `ok <candidates> <seconds> <min J> <max J>`."""
 
@@ -32,7 +34,8 @@ def main(num_candidates=400, num_samples=192, num_panels=512, seed=0):
         return planar.BSplinePath(straight.at[1:-1, 1].add(offset), 1.0)
 
     def corridor_fn(offset):
-        return planar.corridor_from_path(path(offset), obstacles, num_samples=num_samples)
+        return planar.corridor_from_path(path(offset), obstacles, num_samples=num_samples,
+                                         walls="interpolated")
 
     clear = jax.vmap(lambda o: planar.path_is_clear(path(o), obstacles,
                                                      num_samples=num_samples))(offsets)
