@@ -33,7 +33,7 @@ HAZARD_SCALE = 1e-4
 def _vector_field(t, y, args):
     """`(Σ', Λ' / HAZARD_SCALE)`: the Riccati equation and the hazard of Eq. (1); with a
     mean, `(Σ', m', Λ' / HAZARD_SCALE)` and the hazard against the shifted walls."""
-    system, corridor, hazard, state = args
+    system, corridor, hazard, state, t0 = args
     A = system.A(t)
     G = system.G(t)
     if len(y) == 3:
@@ -45,7 +45,7 @@ def _vector_field(t, y, args):
         mean_y = mean_y_rate = None
     dcov = covariance_rhs(A, G, cov).astype(cov.dtype)
     rate = hazard_rate(hazard, state, system, corridor, t, cov, dtype=cov.dtype,
-                       mean_y=mean_y, mean_y_rate=mean_y_rate)
+                       mean_y=mean_y, mean_y_rate=mean_y_rate, t0=t0)
     drate = (rate / HAZARD_SCALE).astype(cov.dtype)
     return (dcov, drate) if mean_y is None else (dcov, dmean, drate)
 
@@ -203,7 +203,7 @@ def _solve(problem: Problem, hazard: AbstractHazard, *, solver: diffrax.Abstract
     y0 = (cov0, problem.mean_at_start(), zero) if problem.has_mean else (cov0, zero)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(_vector_field), solver, t0, t1, dt0, y0,
-        args=(system, corridor, hazard, state), saveat=saveat, stepsize_controller=controller,
+        args=(system, corridor, hazard, state, t0), saveat=saveat, stepsize_controller=controller,
         adjoint=adjoint, max_steps=max_steps, throw=throw,
     )
     assert sol.ys is not None  # saved at `ts` (and the jump times)

@@ -53,6 +53,8 @@ class HazardInputs(eqx.Module):
     - `cov_y`, `cov_rho`, `cov_ydot`: `Σ_y = CΣCᵀ`, `Σ_ρ = CΣAᵀCᵀ`, `Σ_ẏ = CAΣAᵀCᵀ`.
     - `cov_c`: `Σ_c = Σ_ẏ − Σ_ρ²/Σ_y` (Eq. 7), clamped at 0.
     - `degenerate`: a bool, `Σ_y ≈ 0` (e.g. the start from zero covariance).
+    - `t0`: the start of the solve (`Σ(t0)` given), or None where unknown (a hazard with a
+      memory then takes the process to have run with its present dynamics before `t`).
     """
 
     t: Float[Array, ""]
@@ -64,15 +66,16 @@ class HazardInputs(eqx.Module):
     cov_ydot: Float[Array, ""]
     cov_c: Float[Array, ""]
     degenerate: Array  # bool: Σ_y ≈ 0 (e.g. the start from zero covariance)
+    t0: Float[Array, ""] | None = None
 
     @classmethod
-    def from_covariance(cls, t, cov, A, C) -> HazardInputs:
+    def from_covariance(cls, t, cov, A, C, t0=None) -> HazardInputs:
         cov_y, cov_rho, cov_ydot = output_moments(A, C, cov)
         degenerate = cov_y <= variance_floor(cov_y.dtype)
         cov_y_safe = jnp.where(degenerate, 1.0, cov_y)
         cov_c = jnp.maximum(cov_ydot - cov_rho**2 / cov_y_safe, 0.0)  # Eq. (7)
         cov_c = jnp.where(degenerate, 0.0, cov_c)
-        return cls(t, cov, A, C, cov_y, cov_rho, cov_ydot, cov_c, degenerate)
+        return cls(t, cov, A, C, cov_y, cov_rho, cov_ydot, cov_c, degenerate, t0)
 
 
 class AbstractHazard(eqx.Module):
@@ -209,7 +212,8 @@ def resolve_hazard(method) -> AbstractHazard:
 
 
 def hazard_rate(hazard: AbstractHazard, state, system: LinearSystem, corridor: Corridor, t,
-                cov, dtype=None, side: str = "right", mean_y=None, mean_y_rate=None):
+                cov, dtype=None, side: str = "right", mean_y=None, mean_y_rate=None,
+                t0=None):
     """`C(t)` for the corridor given `Σ(t)` and the hazard's `state = hazard.init(system)`
     (`side="left"`: with the walls just before `t`). The one place every engine evaluates
     the hazard; where no wall exists (before `t_on`, after removal) it is 0.
@@ -217,10 +221,10 @@ def hazard_rate(hazard: AbstractHazard, state, system: LinearSystem, corridor: C
     With a known output mean `m_y(t)` and its rate `ṁ_y(t)` (a drift or an initial mean),
     the hazard is that of the zero-mean fluctuation against the walls `d - m_y` moving at
     `ḋ - ṁ_y` (`fluctuation_walls`): every hazard works unchanged, since it sees only
-    `WallState`."""
+    `WallState`. `t0`: the start of the solve (for hazards with a memory of the path)."""
     A = system.A(t)
     cov = 0.5 * (cov + cov.T)
-    inputs = HazardInputs.from_covariance(t, cov, A, system.C)
+    inputs = HazardInputs.from_covariance(t, cov, A, system.C, t0)
     walls = fluctuation_walls(corridor, t, side, mean_y, mean_y_rate)
     if dtype is not None:
         walls = WallState(*(jnp.asarray(x, dtype) for x in (

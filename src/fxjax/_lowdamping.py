@@ -518,6 +518,12 @@ class LookbackHazard(AbstractHazard):
         return moments, [(_ramp(S1, dtype), P1), (_ramp(S2, dtype), P1 @ P2)]
 
     def __call__(self, inputs: HazardInputs, walls: WallState, state) -> Float[Array, ""]:
+        lower, upper, _ = self.wall_terms(inputs, walls, state)
+        return lower + upper
+
+    def wall_terms(self, inputs: HazardInputs, walls: WallState, state):
+        """`(lower, upper, moments)`: each wall's term of the hazard and the (frozen)
+        spectral moments used."""
         dtype = inputs.cov_y.dtype
         floor = variance_floor(dtype)
         reg = _disk_regulariser(dtype)
@@ -584,10 +590,198 @@ class LookbackHazard(AbstractHazard):
         f_l = fraction(walls.lower, walls.lower_velocity, -1.0, walls.upper)
         f_u = fraction(walls.upper, walls.upper_velocity, 1.0, walls.lower)
         ok = moments.valid
-        return rice_l * jnp.where(ok, f_l, 1.0) + rice_u * jnp.where(ok, f_u, 1.0)
+        return rice_l * jnp.where(ok, f_l, 1.0), rice_u * jnp.where(ok, f_u, 1.0), moments
 
 
 register_hazard("lookback", LookbackHazard)
+
+
+# ======================================================================================
+# The survivors' depleted envelope: a Markov chain of envelope samples (issue 12, round 3)
+# ======================================================================================
+
+
+def _coherence(A, G, C, moments: SpectralMoments, tau):
+    """`(ρ, σ²)`: the coherence `|E[z(t) z̄(t-τ)]| / E|z|²` of the analytic signal
+    `z = y + iŷ` of the stationary plant at lag `τ`, and `σ² = E|z|²/2` (the Rayleigh scale
+    of the envelope `|z|`)."""
+    from ._spectral import stationary_covariance
+
+    cov = stationary_covariance(A, G)
+    ell = moments.quadrature
+    R = expm(A * tau) @ cov  # Cov(x(t), x(t-τ))
+    re = C @ R @ C + ell @ R @ ell
+    im = ell @ R @ C - C @ R @ ell
+    power = C @ cov @ C + ell @ cov @ ell  # E|z|²
+    rho = jnp.sqrt(re * re + im * im) / power
+    return jnp.clip(rho, 0.0, 1.0 - 1e-6), 0.5 * power
+
+
+def _cell_edges(num_cells: int, span: float, dtype):
+    return jnp.asarray(np.linspace(0.0, span, num_cells + 1), dtype)
+
+
+def _rician_kernel(rho, edges):
+    """`K[i, j] = P(a' ∈ cell j | a = mid_i)` of the envelope of a circular complex Gaussian
+    Markov signal one step on (`z' = ρ e^{iθ} z + √(1-ρ²) ξ`, unit scale): the Rice
+    density `a'/v exp(-(a'² + ρ²a²)/2v) I₀(ρ a a'/v)`, `v = 1 - ρ²`, at the cell
+    midpoints, times the cell width, rows normalised."""
+    from jax.scipy.special import i0e
+
+    x = 0.5 * (edges[1:] + edges[:-1])
+    width = edges[1:] - edges[:-1]
+    v = jnp.maximum(1.0 - rho * rho, 1e-6)
+    xi, xj = x[:, None], x[None, :]
+    K = (xj / v) * jnp.exp(-0.5 * (xj - rho * xi) ** 2 / v) * i0e(rho * xi * xj / v) * width
+    return K / jnp.sum(K, axis=1, keepdims=True)
+
+
+def _rayleigh_cells(edges, s):
+    """Cell masses of the Rayleigh law of scale² `s` (0: all mass in the first cell)."""
+    pos = s > 0
+    inv = jnp.where(pos, 1.0 / jnp.where(pos, s, 1.0), 0.0)
+    cdf = -jnp.expm1(-0.5 * edges * edges * inv)
+    cdf = jnp.where(pos, cdf, jnp.where(edges > 0, 1.0, 0.0))
+    return jnp.diff(cdf)
+
+
+def _inside_cells(edges, r):
+    """The fraction of each cell below level `r` (a linear, differentiable indicator)."""
+    return jnp.clip((r - edges[:-1]) / (edges[1:] - edges[:-1]), 0.0, 1.0)
+
+
+class _ChainConstants(eqx.Module):
+    """Plant constants of `DepletionHazard` (time-invariant plant): the look-back's, the
+    coherence `ρ` over one step `τ_o` and the envelope scale `σ²` of the stationary plant,
+    and the one-step kernel on the cells."""
+
+    lookback: _OpportunityTI
+    rho: Float[Array, ""]
+    scale: Float[Array, ""]
+    kernel: Float[Array, "n n"]
+
+
+class DepletionHazard(AbstractHazard):
+    r"""`"lookback"` corrected for the depletion of the survivors' envelope: the look-back
+    sees one previous crossing opportunity, a Markov chain of envelope samples sees the last
+    `num_samples` of them.
+
+    Survivors at `t` are the paths whose envelope stayed inside at *every* earlier
+    opportunity; their envelope law is depleted near the walls, so fewer of them cross next
+    than the one-step look-back counts (the over-count of `"lookback"` near stationarity).
+    The envelope `a = |z|`, `z = y + iŷ`, sampled every `τ_o` (the previous opportunity of
+    the opposite wall), is modelled as the Markov chain of the envelope of a circular
+    complex Gaussian Markov signal, `z_{k+1} = ρ e^{iθ} z_k + √(1-ρ²) σ ξ` (`ρ`: the
+    coherence at `τ_o`; Rician transitions), killed when a sample exceeds its wall's level
+    (the walls alternate from sample to sample; a missing wall kills nothing). With
+    `c_m = P(a_0 > r_w | a_1 < r_{w'}, a_2 < r_w, …, a_m inside)` (the chain's crossing
+    probability of wall `w` now, given the last `m` samples inside) the hazard of wall `w` is
+
+    $h_w = h_w^{\rm lookback} \, c_m / c_1$,
+
+    the look-back's term (one opportunity back, the exact Gaussian geometry: moving walls,
+    several modes) times the factor by which the longer history lowers it. `c_m ≤ c_1`
+    in effect; the factor is clipped to `[0, 1]`, so `0 ≤ h ≤ "rice"`.
+
+    - History: the samples at `t - kτ_o`, `k = 1…m`; one before the start `t0` kills
+      nothing and does not move (linear ramps over one step keep `h` continuous in `t`),
+      and the chain starts from the Rayleigh law of the envelope variance at
+      `max(t0, t - mτ_o)` (from `Σ(t)` through the chain's own variance recursion). Without
+      `t0` (`HazardInputs.t0 = None`) the whole window counts.
+    - Numerics: `num_cells` cells on `[0, span]` (in `σ`), the kernel once in `init`
+      (frozen at `t`, per evaluation, for a time-varying plant).
+    - Broad band (`ρ → 0`): `c_m = c_1`, so `h = "lookback"` (which tends to `"rice"`).
+    """
+
+    num_samples: int = eqx.field(static=True, default=40)
+    num_cells: int = eqx.field(static=True, default=64)
+    span: float = eqx.field(static=True, default=8.0)
+    lookback: LookbackHazard = LookbackHazard()
+
+    def __check_init__(self):
+        for name in ("num_samples", "num_cells"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"`{name}` must be at least 1")
+        if not self.span > 0:
+            raise ValueError(f"`span` must be positive, got {self.span}")
+
+    def init(self, system: LinearSystem):
+        state = self.lookback.init(system)
+        if not isinstance(state, _OpportunityTI):
+            return state
+        A = system.A.value
+        rho, scale = _coherence(A, system.G.value, system.C, state.moments, state.tau[0])
+        edges = _cell_edges(self.num_cells, self.span, A.dtype)
+        return _ChainConstants(state, rho, scale, _rician_kernel(rho, edges))
+
+    def __call__(self, inputs: HazardInputs, walls: WallState, state) -> Float[Array, ""]:
+        dtype = inputs.cov_y.dtype
+        if isinstance(state, _ChainConstants):
+            h_l, h_u, moments = self.lookback.wall_terms(inputs, walls, state.lookback)
+            rho, scale, K, tau = state.rho, state.scale, state.kernel, state.lookback.tau[0]
+        else:
+            h_l, h_u, moments = self.lookback.wall_terms(inputs, walls, state)
+            A, G = inputs.A, state.G(inputs.t)
+            tau = jnp.pi / moments.centroid_frequency  # frozen: half a period
+            rho, scale = _coherence(A, G, inputs.C, moments, tau)
+            K = _rician_kernel(rho, _cell_edges(self.num_cells, self.span, dtype))
+        edges = _cell_edges(self.num_cells, self.span, dtype)
+        ok = moments.valid & jnp.isfinite(rho) & (scale > 0)
+        scale = jnp.where(ok, scale, 1.0)
+        rho = jnp.where(ok, rho, 0.0)
+        m = self.num_samples
+
+        # ---- the window: samples k = 1…m at t - kτ; `active[k-1]`: sample k after t0 ----
+        if inputs.t0 is None:
+            age = jnp.asarray(jnp.inf, dtype)
+        else:
+            age = (inputs.t - inputs.t0) / tau  # in steps
+        k = jnp.arange(1, m + 1, dtype=dtype)
+        active = jnp.clip(age - k + 1.0, 0.0, 1.0)
+        # Envelope variance (in σ²) at the window's start, from now by the chain's recursion
+        # s(t - jτ) = 1 - (1 - s(t)) ρ^{-2j} (exact for the Markov signal), clipped at 0.
+        ell = moments.quadrature
+        s_now = 0.5 * (inputs.cov_y + ell @ inputs.cov @ ell) / scale
+        back = jnp.minimum(jnp.where(jnp.isfinite(age), age, float(m)), float(m))
+        log_rho = jnp.log(jnp.maximum(rho, jnp.finfo(dtype).tiny))
+        s_start = jnp.maximum(1.0 - (1.0 - s_now) * jnp.exp(jnp.minimum(-2.0 * log_rho * back,
+                                                                          30.0)), 0.0)
+        s_one = jnp.maximum(1.0 - (1.0 - s_now) * jnp.exp(jnp.minimum(-2.0 * log_rho, 30.0)),
+                            0.0)
+        sd = jnp.sqrt(scale)
+        big = jnp.asarray(2.0 * self.span, dtype)
+
+        def level(d):
+            return jnp.where(jnp.isfinite(d), jnp.minimum(jnp.abs(d) / sd, big), big)
+
+        r_l, r_u = level(walls.lower), level(walls.upper)
+        own = jnp.stack([r_l, r_u])  # wall w's level; rows: lower, upper
+        opp = jnp.stack([r_u, r_l])
+        kill_own = jax.vmap(lambda r: _inside_cells(edges, r))(own)  # (2, n)
+        kill_opp = jax.vmap(lambda r: _inside_cells(edges, r))(opp)
+        exit_now = (1.0 - kill_own) @ K.T  # P(a_0 beyond wall w's level | a_1 in cell i)
+
+        def survive(j, phi):  # sample j: the opposite wall if j is odd, else wall w
+            keep = kill_opp if j % 2 == 1 else kill_own
+            return phi * (1.0 - active[j - 1] * (1.0 - keep))
+
+        phi = jnp.broadcast_to(_rayleigh_cells(edges, s_start), (2, self.num_cells))
+        for j in range(m, 0, -1):
+            phi = survive(j, phi)
+            if j > 1:  # to sample j - 1, if sample j is after the start
+                phi = active[j - 1] * (phi @ K) + (1.0 - active[j - 1]) * phi
+        tiny = jnp.finfo(dtype).tiny
+        c_m = jnp.sum(phi * exit_now, axis=1) / jnp.maximum(jnp.sum(phi, axis=1), tiny)
+        phi1 = survive(1, jnp.broadcast_to(_rayleigh_cells(edges, s_one), (2, self.num_cells)))
+        c_1 = jnp.sum(phi1 * exit_now, axis=1) / jnp.maximum(jnp.sum(phi1, axis=1), tiny)
+        pos = c_1 > tiny
+        ratio = jnp.where(pos, c_m / jnp.where(pos, c_1, 1.0), 1.0)
+        factor = jnp.clip(active[0] * ratio + (1.0 - active[0]), 0.0, 1.0)
+        factor = jnp.where(ok, factor, 1.0)
+        return h_l * factor[0] + h_u * factor[1]
+
+
+register_hazard("depletion", DepletionHazard)
 
 
 class AutoHazard(AbstractHazard):
