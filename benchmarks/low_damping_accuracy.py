@@ -53,11 +53,12 @@ import fxjax.examples  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 MC_CACHE = RESULTS / "low_damping_mc.json"
-METHODS = ("paper", "vanmarcke", "envelope", "lookback")  # "auto" is "lookback"
+METHODS = ("paper", "vanmarcke", "envelope", "lookback", "depletion")
 # Also reported: Vanmarcke without the envelope-growth term (the stationary formula).
 COLUMNS = METHODS + ("vanmarcke_g0",)
 METHOD_ARG = {m: m for m in METHODS} | {"vanmarcke_g0": fxjax.VanmarckeHazard(growth=False)}
 GOAL = 0.15
+PARTS = ("design", "held-aside", "held-aside-2", "held-aside-3")
 PILOT_PATHS = 20_000
 
 
@@ -175,6 +176,23 @@ def cases():
              part="held-aside-2", plant="modes", modes=((1.0, 0.02, 0.5), (3.0, 0.02, 0.5)),
              zeta=0.02, lower=-3.5, upper=2.7, T=50.0),
     ]
+    # ---- held aside in round 3 (issue 12): chosen before any result of them was seen, run
+    # once after `"depletion"` was frozen (round 3 looked at every row above) ----
+    out += [
+        _sdof_case("h3_w4_z0.015_k2.8", "SDOF ω=4", 4.0, 0.015, -2.8, 2.8, 25.0,
+                   "held-aside-3"),
+        dict(name="h3_modes_close_stat", family="two modes, close (1, 1.3), stationary",
+             part="held-aside-3", plant="modes", modes=((1.0, 0.01, 0.5), (1.3, 0.02, 0.5)),
+             zeta=0.01, lower=-3.2, upper=3.2, T=40.0, start="stationary"),
+        _sdof_case("h3_asym_stat_z0.04", "unit osc., walls -3/+2.6, stationary", 1.0, 0.04,
+                   -3.0, 2.6, 40.0, "held-aside-3", start="stationary"),
+        dict(name="h3_massvar_c", family="mass-varying, ζ 0.015-0.018", part="held-aside-3",
+             plant="mass", mass=(1.0, 0.004, 0.03), zeta=0.015, lower=-2.8, upper=2.8,
+             T=80.0),
+        dict(name="h3_modes_three", family="three modes (0.8, 1, 2.5)", part="held-aside-3",
+             plant="modes", modes=((0.8, 0.015, 0.3), (1.0, 0.02, 0.4), (2.5, 0.01, 0.3)),
+             zeta=0.01, lower=-3.0, upper=3.0, T=60.0),
+    ]
     return out
 
 
@@ -282,7 +300,7 @@ def _walls(c):
 
 
 def write_outputs(rows, cache, timing):
-    parts = ("design", "held-aside", "held-aside-2")
+    parts = PARTS
     worst = {p: {m: _worst(rows, p, m) for m in COLUMNS} for p in parts}
     lines = [
         "# Low damping: first-excursion probability against Monte Carlo",
@@ -341,16 +359,17 @@ def plot(rows):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    markers = dict(paper="o", vanmarcke="s", envelope="^", lookback="D")
+    fig, ax = plt.subplots(figsize=(8.5, 5.6))
+    markers = dict(paper="o", vanmarcke="s", envelope="^", lookback="D", depletion="*")
     for mi, m in enumerate(METHODS):
-        for part, fill in (("design", True), ("held-aside", False), ("held-aside-2", False)):
+        for part, fill in zip(PARTS, (True, False, False, False), strict=True):
             rs = [r for r in rows if r["case"]["part"] == part and in_goal(r["mc"]["p"])]
             z = np.array([r["case"]["zeta"] for r in rs])
             e = np.array([r["rel_err"][m] for r in rs])
-            ax.scatter(z * (1.0 + 0.05 * (mi - 1.5)), 100 * e, marker=markers[m], s=36,
+            ax.scatter(z * (1.0 + 0.05 * (mi - 2.0)), 100 * e, marker=markers[m],
+                       s=70 if part == "held-aside-3" else 36,
                        facecolors=f"C{mi}" if fill else "none", edgecolors=f"C{mi}",
-                       linewidths=1.8 if part == "held-aside-2" else 1.0,
+                       linewidths=2.2 if part == "held-aside-3" else 1.0,
                        label=f"{m} ({part})")
     ax.axhspan(-100 * GOAL, 100 * GOAL, color="0.9", zorder=-1)
     ax.set_xscale("log")
@@ -360,8 +379,9 @@ def plot(rows):
     ax.set_ylim(-60, 180)
     ax.set_xlabel("damping ratio ζ (lightest mode)")
     ax.set_ylabel("relative error of P(T) vs MC [%]")
-    ax.set_title("Cases with 1e-3 ≤ P ≤ 0.3 (hollow: held aside; thick: round 2)", fontsize=10)
-    ax.legend(fontsize=7, ncol=2)
+    ax.set_title("Cases with 1e-3 ≤ P ≤ 0.3 (hollow: held aside; large, thick: round 3's "
+                 "held-aside-3)", fontsize=9)
+    ax.legend(fontsize=6, ncol=3)
     fig.tight_layout()
     fig.savefig(RESULTS / "low_damping.png", dpi=120)
 
@@ -371,7 +391,7 @@ def main():
     parser.add_argument("--mc-only", action="store_true")
     parser.add_argument("--target-se", type=float, default=0.03)
     parser.add_argument("--max-paths", type=int, default=1_500_000)
-    parser.add_argument("--part", choices=("design", "held-aside", "held-aside-2"), default=None,
+    parser.add_argument("--part", choices=PARTS, default=None,
                         help="only fill the MC cache of this part")
     args = parser.parse_args()
     cache = fill_mc(args.target_se, args.max_paths, args.part)

@@ -746,14 +746,17 @@ class DepletionHazard(AbstractHazard):
         log_rho = jnp.log(jnp.maximum(rho, jnp.finfo(dtype).tiny))
         s_start = jnp.maximum(1.0 - (1.0 - s_now) * jnp.exp(jnp.minimum(-2.0 * log_rho * back,
                                                                           30.0)), 0.0)
-        s_one = jnp.maximum(1.0 - (1.0 - s_now) * jnp.exp(jnp.minimum(-2.0 * log_rho, 30.0)),
-                            0.0)
+
+        def s_chain(j):  # the chain's own (unkilled) variance at sample j
+            return 1.0 - (1.0 - s_start) * jnp.exp(2.0 * log_rho * jnp.maximum(back - j, 0.0))
+
         sd = jnp.sqrt(scale)
         big = jnp.asarray(2.0 * self.span, dtype)
 
         def level(d):
             return jnp.where(jnp.isfinite(d), jnp.minimum(jnp.abs(d) / sd, big), big)
 
+        tiny = jnp.finfo(dtype).tiny
         r_l, r_u = level(walls.lower), level(walls.upper)
         own = jnp.stack([r_l, r_u])  # wall w's level; rows: lower, upper
         opp = jnp.stack([r_u, r_l])
@@ -770,10 +773,20 @@ class DepletionHazard(AbstractHazard):
             phi = survive(j, phi)
             if j > 1:  # to sample j - 1, if sample j is after the start
                 phi = active[j - 1] * (phi @ K) + (1.0 - active[j - 1]) * phi
-        tiny = jnp.finfo(dtype).tiny
-        c_m = jnp.sum(phi * exit_now, axis=1) / jnp.maximum(jnp.sum(phi, axis=1), tiny)
-        phi1 = survive(1, jnp.broadcast_to(_rayleigh_cells(edges, s_one), (2, self.num_cells)))
-        c_1 = jnp.sum(phi1 * exit_now, axis=1) / jnp.maximum(jnp.sum(phi1, axis=1), tiny)
+
+        def hazard_given(phi):  # the chain's P(a_0 beyond wall w's level | the past in phi)
+            return jnp.sum(phi * exit_now, axis=1) / jnp.maximum(jnp.sum(phi, axis=1), tiny)
+
+        def fresh(j):
+            return jnp.broadcast_to(_rayleigh_cells(edges, s_chain(j)), (2, self.num_cells))
+
+        # What "lookback" conditions on, in the chain: sample 1 (opposite wall) or sample 2
+        # (wall w) inside, the Fréchet min of the two as in `LookbackHazard`.
+        c_o = hazard_given(survive(1, fresh(1)))
+        two = survive(2, fresh(2))
+        c_s = hazard_given(active[1] * (two @ K) + (1.0 - active[1]) * two)
+        c_1 = jnp.minimum(c_o, c_s)
+        c_m = hazard_given(phi)
         pos = c_1 > tiny
         ratio = jnp.where(pos, c_m / jnp.where(pos, c_1, 1.0), 1.0)
         factor = jnp.clip(active[0] * ratio + (1.0 - active[0]), 0.0, 1.0)
