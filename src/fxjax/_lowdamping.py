@@ -765,14 +765,16 @@ class DepletionHazard(AbstractHazard):
         exit_now = (1.0 - kill_own) @ K.T  # P(a_0 beyond wall w's level | a_1 in cell i)
 
         def survive(j, phi):  # sample j: the opposite wall if j is odd, else wall w
-            keep = kill_opp if j % 2 == 1 else kill_own
+            keep = jnp.where(j % 2 == 1, kill_opp, kill_own)
             return phi * (1.0 - active[j - 1] * (1.0 - keep))
 
-        phi = jnp.broadcast_to(_rayleigh_cells(edges, s_start), (2, self.num_cells))
-        for j in range(m, 0, -1):
+        def older_to_newer(i, phi):  # kill at sample j = m - i, then move to sample j - 1
+            j = m - i
             phi = survive(j, phi)
-            if j > 1:  # to sample j - 1, if sample j is after the start
-                phi = active[j - 1] * (phi @ K) + (1.0 - active[j - 1]) * phi
+            return active[j - 1] * (phi @ K) + (1.0 - active[j - 1]) * phi
+
+        phi = jnp.broadcast_to(_rayleigh_cells(edges, s_start), (2, self.num_cells))
+        phi = survive(1, jax.lax.fori_loop(0, m - 1, older_to_newer, phi))
 
         def hazard_given(phi):  # the chain's P(a_0 beyond wall w's level | the past in phi)
             return jnp.sum(phi * exit_now, axis=1) / jnp.maximum(jnp.sum(phi, axis=1), tiny)
