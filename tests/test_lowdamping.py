@@ -6,6 +6,8 @@ numpy grid integration of the envelope criterion, central differences and a smal
 """
 
 import functools
+import importlib.util
+import pathlib
 
 import diffrax
 import equinox as eqx
@@ -18,11 +20,31 @@ import scipy.linalg
 
 import fxjax
 from fxjax._hazard import HazardInputs, hazard_rate
-from fxjax._lowdamping import EnvelopeHazard, LookbackHazard, VanmarckeHazard, _opportunity_lags
+from fxjax._lowdamping import (
+    DepletionHazard,
+    EnvelopeHazard,
+    LookbackHazard,
+    VanmarckeHazard,
+    _opportunity_lags,
+)
 from fxjax._spectral import sdof_bandwidth, spectral_moments, stationary_covariance
 
-METHODS = ("vanmarcke", "envelope", "lookback", "auto")
+METHODS = ("vanmarcke", "envelope", "lookback", "depletion", "auto")
 _moments = jax.jit(spectral_moments)
+_ROOT = pathlib.Path(__file__).parents[1]
+
+
+def _benchmark():
+    """`benchmarks/low_damping_accuracy.py` (its plants and rows: one definition of each)."""
+    spec = importlib.util.spec_from_file_location(
+        "low_damping_accuracy", _ROOT / "benchmarks" / "low_damping_accuracy.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+_BENCH = _benchmark()
 
 
 def sdof(zeta, omega=1.0, g=None):
@@ -173,10 +195,13 @@ def _hazard_fn(method):
 
 @jax.jit
 def _three_rates(system, cov, d, v):
-    """("rice", "vanmarcke", "envelope", "lookback") at walls `d` moving at `v`."""
-    inp = inputs_at(system, cov, 5.0)
+    """("rice", "vanmarcke", "envelope", "lookback", "depletion") at walls `d` moving at `v`
+    (`"depletion"` with the start 5 back: `t0 = 0`)."""
+    inp = HazardInputs.from_covariance(jnp.asarray(5.0), cov, system.A(5.0), system.C,
+                                       jnp.asarray(0.0))
     w = fxjax.WallState(d[0], d[1], v[0], v[1])
-    hazards = [fxjax.RiceHazard(), VanmarckeHazard(), EnvelopeHazard(), LookbackHazard()]
+    hazards = [fxjax.RiceHazard(), VanmarckeHazard(), EnvelopeHazard(), LookbackHazard(),
+               DepletionHazard()]
     return jnp.stack([h(inp, w, h.init(system)) for h in hazards])
 
 
@@ -193,6 +218,7 @@ def test_clumping_hazards_between_zero_and_rice_symmetric_asymmetric_moving_wall
                 r = np.asarray(_three_rates(system, cov, jnp.array(d), jnp.array(v)))
                 assert np.all(np.isfinite(r)) and np.all(r >= 0), (t, d, v, r)
                 assert np.all(r[1:] <= r[0] * (1 + 1e-12)), (t, d, v, r)
+                assert r[4] <= r[3] * (1 + 1e-12), (t, d, v, r)  # depletion ≤ lookback
     cov = jnp.asarray(from_rest_cov(system, 10.0))
     g = jax.grad(lambda v: _three_rates(system, cov, jnp.array([-2.0, 2.0]), v).sum())(
         jnp.array([0.2, -0.2]))
@@ -391,7 +417,7 @@ def _solve_fn(method, forward=False):
     return fn
 
 
-@pytest.mark.parametrize("method", ["envelope", "vanmarcke", "lookback"])
+@pytest.mark.parametrize("method", ["envelope", "vanmarcke", "lookback", "depletion"])
 def test_hazard_gradients_finite_at_singular_start_and_along_build_up(method):
     # Gradients with respect to the plant through `init` are tested on the solves below.
     system = sdof(0.03)
@@ -399,7 +425,7 @@ def test_hazard_gradients_finite_at_singular_start_and_along_build_up(method):
     state = hz.init(system)
 
     def rate(level, cov, t):
-        return hazard_rate(hz, state, system, fxjax.Corridor(-level, level), t, cov)
+        return hazard_rate(hz, state, system, fxjax.Corridor(-level, level), t, cov, t0=0.0)
 
     value_and_grad = jax.jit(jax.value_and_grad(rate, argnums=(0, 1)))
     for t in [0.0, 1e-3, 1.0, 5.0, 30.0]:  # t = 0: Σ = 0, the singular start
@@ -504,23 +530,9 @@ def test_auto_agrees_with_small_monte_carlo_and_paper_does_not():
 
 def _cached_mc():
     import json
-    import pathlib
 
-    path = pathlib.Path(__file__).parents[1] / "benchmarks/results/low_damping_mc.json"
+    path = _ROOT / "benchmarks/results/low_damping_mc.json"
     return json.loads(path.read_text())
-
-
-def _two_modes(specs):
-    n = len(specs)
-    A = np.zeros((2 * n, 2 * n))
-    G = np.zeros((2 * n, n))
-    C = np.zeros(2 * n)
-    for k, (w, z, share) in enumerate(specs):
-        A[2 * k, 2 * k + 1] = 1.0
-        A[2 * k + 1, 2 * k], A[2 * k + 1, 2 * k + 1] = -w * w, -2.0 * z * w
-        G[2 * k + 1, k] = np.sqrt(share * 4.0 * z * w**3)
-        C[2 * k] = 1.0
-    return fxjax.LinearSystem(jnp.asarray(A), jnp.asarray(G), jnp.asarray(C))
 
 
 @pytest.mark.parametrize("row", ["modes_far_k3", "ho_onesided_z0.02"])
@@ -530,7 +542,7 @@ def test_lookback_against_cached_monte_carlo_rows(row):
     # -23 % (one-sided wall: the previous opportunity is a period back, not half).
     mc = _cached_mc()[row]
     if row == "modes_far_k3":
-        system = _two_modes(((1.0, 0.02, 0.5), (3.0, 0.02, 0.5)))
+        system = _BENCH.modes((1.0, 0.02, 0.5), (3.0, 0.02, 0.5))
         corridor = fxjax.Corridor(-3.0, 3.0)
     else:
         system = sdof(0.02)
@@ -562,3 +574,157 @@ def test_lookback_float32_and_batched_engine():
     # 0.3 %), identically for "paper" and "rice"; 32 panels: ≤ 1e-13. The joint solve here
     # (default rtol 1e-7) is good to ~1e-7 relative.
     np.testing.assert_allclose(batch.p_hit[0], out[jnp.float64], rtol=1e-6, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------
+# "depletion": the look-back times the depletion factor of a Markov chain of envelope samples
+# --------------------------------------------------------------------------------------
+
+
+@eqx.filter_jit
+def _rates_depletion_lookback(system, cov, t, t0, lower, upper):
+    w = walls(lower, upper)
+    inp = HazardInputs.from_covariance(t, cov, system.A(t), system.C, t0)
+    dep, lb = DepletionHazard(), LookbackHazard()
+    return dep(inp, w, dep.init(system)), lb(inp, w, lb.init(system))
+
+
+def _depletion_and_lookback(system, cov, t, t0, lower, upper):
+    """`("depletion", "lookback")` at `Σ(t) = cov` (`t0` None: unknown), one compiled
+    function per plant structure."""
+    dep, lb = _rates_depletion_lookback(
+        system, jnp.asarray(cov, float), jnp.asarray(t, float),
+        None if t0 is None else jnp.asarray(t0, float), jnp.asarray(lower, float),
+        jnp.asarray(upper, float))
+    return float(dep), float(lb)
+
+
+def test_depletion_is_lookback_until_a_previous_opportunity_is_after_the_start():
+    # The chain's samples before t0 kill nothing: with none after it the factor is 1.
+    system = sdof(0.02)  # τ_o = π
+    cov = np.eye(2)
+    dep, lb = _depletion_and_lookback(system, cov, 2.0, 0.0, -2.5, 2.5)
+    np.testing.assert_allclose(dep, lb, rtol=1e-12)
+    # A long-stationary start (t0 far back) equals t0 unknown (the whole window counts), and
+    # the depletion is then a real reduction at ζ = 0.02.
+    far, lb = _depletion_and_lookback(system, cov, 500.0, 0.0, -2.5, 2.5)
+    unknown, _ = _depletion_and_lookback(system, cov, 500.0, None, -2.5, 2.5)
+    np.testing.assert_allclose(far, unknown, rtol=1e-12)
+    assert far < 0.8 * lb
+
+
+def _numpy_chain_factor(rho, levels, m=40, cells=200, span=8.0):
+    """`c_m / min(c_o, c_s)` of the stationary killed envelope chain with Rician transitions
+    (scipy's `rice` cdf for exact cell masses, a finer grid), for the upper wall."""
+    import scipy.stats
+
+    lower, upper = levels
+    e = np.linspace(0.0, span, cells + 1)
+    x = 0.5 * (e[1:] + e[:-1])
+    sd = np.sqrt(1.0 - rho**2)
+    K = np.diff(scipy.stats.rice.cdf(e[None, :] / sd, rho * x[:, None] / sd), axis=1)
+    K /= K.sum(axis=1, keepdims=True)
+
+    def inside(r):
+        return np.clip((r - e[:-1]) / (e[1:] - e[:-1]), 0.0, 1.0)
+
+    own, opp = inside(upper), inside(lower)
+    exit_now = K @ (1.0 - own)
+    stationary = np.diff(1.0 - np.exp(-0.5 * e * e))
+
+    def hazard(phi):
+        return (phi * exit_now).sum() / phi.sum()
+
+    phi = stationary.copy()
+    for j in range(m, 0, -1):
+        phi = phi * (opp if j % 2 == 1 else own)
+        if j > 1:
+            phi = phi @ K
+    c_o = hazard(stationary * opp)
+    c_s = hazard((stationary * own) @ K)
+    return hazard(phi) / min(c_o, c_s)
+
+
+@pytest.mark.parametrize("levels", [(3.0, 3.0), (3.5, 2.8), (np.inf, 3.0)])
+def test_depletion_factor_matches_numpy_markov_chain_in_stationarity(levels):
+    zeta = 0.02
+    system = sdof(zeta)
+    state = DepletionHazard().init(system)
+    rho = float(state.rho)
+    # The coherence of a light oscillator's analytic signal over half a period: e^{-ζωτ}.
+    np.testing.assert_allclose(rho, np.exp(-zeta * float(state.lookback.tau[0])), rtol=1e-2)
+    dep, lb = _depletion_and_lookback(system, np.eye(2), 500.0, 0.0, -levels[0], levels[1])
+    # With symmetric or one-sided walls the hazard is one factor times "lookback".
+    if levels[0] == levels[1] or not np.isfinite(levels[0]):
+        ref = _numpy_chain_factor(rho, levels)
+        # 64 midpoint cells against 200 exact-mass cells: ~1 % on the ratio.
+        np.testing.assert_allclose(dep / lb, ref, rtol=0.03)
+        assert ref < 0.95  # a real correction, not a ratio of ones
+    else:
+        assert 0.0 < dep < lb
+
+
+def _symmetric(k):
+    return fxjax.Corridor(-k, k)
+
+
+@eqx.filter_jit
+def _batch_p(system, levels, T, cov0, method):
+    return fxjax.first_excursion_batch(system, _symmetric, levels, 0.0, T, ts=T[None],
+                                       method=method, cov0=cov0, num_panels=64).p_hit[:, -1]
+
+
+@pytest.mark.parametrize("row", ["aubeck_b1.2", "stat_z0.02_k3.5"])
+def test_depletion_against_cached_monte_carlo_rows(row):
+    # Two rows of benchmarks/low_damping_accuracy.py (cached MC, SE 1.5 % and 3 %) where
+    # "lookback" over-counts by +35 % and +24 % (benchmarks/results/low_damping.md: near
+    # stationarity); the benchmark measures "depletion" at -0.4 % and +0.2 % there (joint
+    # engine). Here the batched engine, and a 10 % tolerance (3 SE of the second row plus the
+    # engine's quadrature): it fails for "lookback".
+    case = next(c for c in _BENCH.cases() if c["name"] == row)
+    system, corridor, cov0 = _BENCH.build(case)
+    cov0 = jnp.zeros((2, 2)) if cov0 is None else cov0
+    mc = _cached_mc()[row]["p"]
+    p = float(_batch_p(system, jnp.array([case["upper"]]), jnp.asarray(case["T"]), cov0,
+                       "depletion")[0])
+    assert abs(p / mc - 1.0) < 0.10
+
+
+def _unit(dtype):
+    return fxjax.LinearSystem(jnp.array([[0.0, 1.0], [-1.0, -0.04]], dtype),
+                              jnp.array([[0.0], [np.sqrt(0.08)]], dtype),
+                              jnp.array([1.0, 0.0], dtype))
+
+
+@eqx.filter_jit
+def _unit_batch(levels):
+    dtype = levels.dtype
+    return fxjax.first_excursion_batch(
+        _unit(dtype), _symmetric, levels, 0.0, 50.0, ts=jnp.asarray([20.0, 50.0], dtype),
+        method="depletion", num_panels=32).p_hit
+
+
+def test_depletion_float32_and_vmap_on_the_batched_engine():
+    # The batched engine vmaps the hazard over candidates and nodes (gradients: the
+    # hazard-level test above, with "depletion" among its methods).
+    levels = jnp.array([2.5, 3.0])
+    p64 = _unit_batch(levels)
+    p32 = _unit_batch(levels.astype(jnp.float32))
+    assert p32.dtype == jnp.float32 and np.all(np.diff(p64[:, -1]) < 0)
+    # The library's float32 accuracy, 1e-4 to 1e-3 relative.
+    np.testing.assert_allclose(p32, p64, rtol=2e-3)
+
+
+def test_depletion_time_varying_plant_between_zero_and_lookback():
+    # The frozen-time chain (kernel per evaluation) of a constant plant given as a callable
+    # equals the time-invariant one up to its half-period look-back (the time-invariant one
+    # takes the coherence maximum on a grid, within a grid step of it).
+    const = sdof(0.02)
+    A = const.A(0.0)
+    tv = fxjax.LinearSystem(lambda t: A + 0.0 * t, const.G(0.0), const.C)
+    for t in (5.0, 30.0, 200.0):
+        cov = jnp.asarray(from_rest_cov(const, t))
+        d_tv, lb_tv = _depletion_and_lookback(tv, cov, t, 0.0, -2.5, 3.0)
+        d_ti, _ = _depletion_and_lookback(const, cov, t, 0.0, -2.5, 3.0)
+        assert 0.0 <= d_tv <= lb_tv * (1 + 1e-12)
+        np.testing.assert_allclose(d_tv, d_ti, rtol=0.05)
