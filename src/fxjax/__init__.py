@@ -27,6 +27,7 @@ from ._importance import (
 )
 from ._lowdamping import (
     AutoHazard as AutoHazard,
+    DepletionHazard as DepletionHazard,
     EnvelopeHazard as EnvelopeHazard,
     LookbackHazard as LookbackHazard,
     VanmarckeHazard as VanmarckeHazard,
