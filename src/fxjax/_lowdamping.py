@@ -11,6 +11,9 @@ crossing of a clump as a new excursion (paper, Remark 2). See `docs/low_damping.
   a crossing only if the envelope was inside at the previous crossing opportunity of the
   opposite wall and of the same wall, look-backs from the analytic signal's coherence and
   the autocovariance (several modes: where their phases realign); no empirical constant.
+- `"depletion"` (`DepletionHazard`): `"lookback"` times the factor by which the survivors'
+  depleted envelope lowers it, from a Markov chain of envelope samples (Rician transitions,
+  killed at the walls) over the last 20 periods; no empirical constant.
 - `"auto"`: the recommended method, `"lookback"` (see `AutoHazard`).
 
 All are pure functions of `(HazardInputs, WallState)` and the plant constants returned by
