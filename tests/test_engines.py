@@ -183,16 +183,62 @@ def test_gradient_with_jumps_on_panel_ends_matches_the_joint_solve():
                    reference=lambda p: wall_log_j(p, **TIGHT_JOINT))
 
 
-def test_gradient_in_plant_parameters_matches_central_difference():
+@pytest.mark.parametrize("start", ["rest", "stationary", "drift"])
+def test_gradient_in_plant_parameters_matches_central_difference(start):
     # Two entries of A (Eq. 10's yaw row) and the noise intensity: through Van Loan's
-    # exponentials and the doubling chain of Σ.
+    # exponentials, the lattice chain of the panel starts and the node propagators. From rest
+    # (the dyadic panels), from a given cov0 (equal panels) and with a constant drift (the
+    # mean rides in the same exponentials).
+    cov0 = COV_STATIONARY if start == "stationary" else None
+    drift = jnp.array([0.002, -0.001, 0.0, 0.0]) if start == "drift" else None
+
     def log_j(a):
         A = jnp.asarray(A1).at[1, 0].set(a[0]).at[1, 1].set(a[1])
-        system = fxjax.LinearSystem(A, jnp.asarray(G1) * a[2], EX1.system.C)
+        system = fxjax.LinearSystem(A, jnp.asarray(G1) * a[2], EX1.system.C, drift=drift)
         return fxjax.risk_cost(fxjax.first_excursion(system, EX1.corridor, 0.0, 40.0, ts=TS,
-                                                     engine="quadrature"), log=True)
+                                                     cov0=cov0, engine="quadrature"), log=True)
 
     check_gradient(log_j, jnp.array([-0.39, -0.69, 1.0]))
+
+
+# ---- the closed-form covariance at the nodes -----------------------------------------------
+
+
+def van_loan_scipy(A, G, t):
+    """`(Φ(t), Q(t))` from one scipy `expm` of Van Loan's block (independent of fxjax)."""
+    q = A.shape[0]
+    E = scipy.linalg.expm(t * np.block([[-A, G @ G.T], [np.zeros((q, q)), A.T]]))
+    Phi = E[q:, q:].T
+    return Phi, Phi @ E[:q, q:]
+
+
+@pytest.mark.parametrize("layout", [
+    (16, "dyadic", None),  # the default from rest: three runs on a lattice of h/4
+    (16, 1.0, COV_STATIONARY),  # the default from a given cov0: equal panels
+    (2, "dyadic", None),  # panels so long that the exponentials need scaling and doubling
+    (5, 1.7, COV_STATIONARY),  # a graded layout: every panel its own exponentials, a scan
+])
+def test_closed_form_covariance_at_the_nodes_matches_scipy_expm(layout):
+    from fxjax._batch import _covariance_closed_form, _panel_fractions, _rule
+
+    num_panels, grading, cov0 = layout
+    cov0 = np.zeros((4, 4)) if cov0 is None else cov0
+    b = np.array([0.002, -0.001, 0.0, 0.0])
+    mean0 = np.array([0.01, 0.0, 0.02, 0.0])
+    system = fxjax.LinearSystem(A1, G1, EX1.system.C, drift=b)
+    fractions = _panel_fractions(num_panels, grading)
+    x = _rule(8)[0]
+    cov, mean, _, _ = _covariance_closed_form(system, jnp.asarray(0.0), jnp.asarray(40.0),
+                                              fractions, x, jnp.asarray(cov0),
+                                              jnp.asarray(mean0))
+    widths = np.diff(fractions)
+    times = 40.0 * (fractions[:-1, None] + widths[:, None] * (x + 1.0) / 2.0)
+    Ab = np.block([[A1, b[:, None]], [np.zeros((1, 5))]])
+    for p, k in np.ndindex(times.shape):
+        Phi, Q = van_loan_scipy(A1, G1, times[p, k])
+        np.testing.assert_allclose(cov[p, k], Phi @ cov0 @ Phi.T + Q, rtol=0, atol=1e-13)
+        m = scipy.linalg.expm(times[p, k] * Ab) @ np.append(mean0, 1.0)
+        np.testing.assert_allclose(mean[p, k], m[:4], rtol=0, atol=1e-14)
 
 
 def test_batch_gradient_in_traced_t1_and_per_candidate_jumps():

@@ -42,6 +42,7 @@ from ._system import (
     LinearSystem,
     as_time_function,
     covariance_rhs,
+    double_van_loan,
     is_time_invariant,
     mean_rhs,
     van_loan_fractions,
@@ -119,40 +120,76 @@ def _panel_index(breaks, t):
 # ---------------------------------------------------------------------------------------------
 
 
-def _chain_uniform(phi, gain, cov0, num_panels):
-    """`Σ` at the starts of `num_panels` equal panels, `Σ_p = Φᵖ Σ₀ Φᵖᵀ + Q_p` with
-    `Q_p = Σ_{i<p} Φⁱ Q Φⁱᵀ` (the chain `Σ_{p+1} = Φ Σ_p Φᵀ + Q` unrolled), by doubling:
-    `Φ^{m+j} = Φ^m Φ^j`, `Q_{m+j} = Q_m + Φ^m Q_j Φ^mᵀ`: `⌈log₂ P⌉` batched steps, no loop."""
-    q = phi.shape[-1]
-    powers = jnp.eye(q, dtype=phi.dtype)[None]
-    gains = jnp.zeros((1, q, q), phi.dtype)
-    phi_m, gain_m, m = phi, gain, 1
-    while m < num_panels:
-        powers = jnp.concatenate([powers, phi_m @ powers])
-        gains = jnp.concatenate([gains, gain_m + phi_m @ gains @ phi_m.T])
-        if 2 * m < num_panels:
-            gain_m = gain_m + phi_m @ gain_m @ phi_m.T
-            phi_m = phi_m @ phi_m
+def _vec_propagator(phi, gain, q):
+    """Van Loan's `(Φ(τ), Q(τ))` (any leading batch axes) as one matrix `F(τ)` acting on
+    `z = (vec Σ, m, 1)`: `F = [[Φ⊗Φ, 0, vec Q], [0, Φ_z]]`, so that `F(τ) z(s) = z(s + τ)`
+    (`vec(Φ Σ Φᵀ) = (Φ⊗Φ) vec Σ`, row-major). With a mean, `(Φ, Q)` are those of the
+    augmented plant (see `_covariance_closed_form`) and `Φ_z` acts on `(m, 1)`; without,
+    `z = (vec Σ, 1)` and `Φ_z = [1]`. Covariance and mean then propagate together as one
+    matrix-vector product, and many of them as one 2-D matmul."""
+    batch = phi.shape[:-2]
+    Phi, Q = phi[..., :q, :q], gain[..., :q, :q]
+    kron = (Phi[..., :, None, :, None] * Phi[..., None, :, None, :]).reshape(
+        batch + (q * q, q * q))
+    tail = phi if phi.shape[-1] > q else jnp.ones(batch + (1, 1), phi.dtype)
+    m = tail.shape[-1]
+    top = jnp.concatenate([kron, jnp.zeros(batch + (q * q, m - 1), phi.dtype),
+                           Q.reshape(batch + (q * q, 1))], axis=-1)
+    bottom = jnp.concatenate([jnp.zeros(batch + (m, q * q), phi.dtype), tail], axis=-1)
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+def _lattice_states(step, z0, count):
+    """`z_j = F^j z0` for `j < count` as the columns of a `(d, count)` matrix, by doubling:
+    `[Z, F^m Z]` and `F^{2m} = F^m F^m`, `2⌈log₂ count⌉` matmuls, no loop."""
+    Z, power, m = z0[:, None], step, 1
+    while m < count:
+        Z = jnp.concatenate([Z, power @ Z], axis=1)
         m *= 2
-    powers, gains = powers[:num_panels], gains[:num_panels]
-    starts = powers @ cov0 @ jnp.swapaxes(powers, -1, -2) + gains
-    return 0.5 * (starts + jnp.swapaxes(starts, -1, -2)), powers
+        if m < count:
+            power = power @ power
+    return Z[:, :count]
 
 
-def _runs(widths):
-    """Consecutive runs of equal panel widths: `[(width, count), ...]`."""
-    runs: list[tuple[float, int]] = []
-    for w in widths:
-        if runs and np.isclose(w, runs[-1][0], rtol=1e-12, atol=0.0):
-            runs[-1] = (runs[-1][0], runs[-1][1] + 1)
-        else:
-            runs.append((float(w), 1))
+def _runs_of(values):
+    """`[(value, start, stop), ...]`: the runs of equal consecutive entries of `values`."""
+    runs, a = [], 0
+    for i in range(1, len(values) + 1):
+        if i == len(values) or values[i] != values[a]:
+            runs.append((int(values[a]), a, i))
+            a = i
     return runs
 
 
-# A layout with at most this many runs of equal widths is chained run by run (doubling inside
-# each run); beyond it, panel by panel in a `lax.scan`.
-_MAX_UNROLLED_RUNS = 8
+def _take_columns(Z, index):
+    """`Z[:, index]` for static increasing `index`, as strided slices of its arithmetic runs
+    (their transposes are pads, where a gather's would be a scatter)."""
+    pieces, a = [], 0
+    while a < len(index):
+        b, stride = a, 1  # the run index[a], index[a] + stride, …, index[b]
+        if a + 1 < len(index):
+            stride = int(index[a + 1] - index[a])
+            b = a + 1
+            while b + 1 < len(index) and index[b + 1] - index[b] == stride:
+                b += 1
+        pieces.append(Z[:, int(index[a]):int(index[b]) + 1:stride])
+        a = b + 1
+    return pieces[0] if len(pieces) == 1 else jnp.concatenate(pieces, axis=1)
+
+
+def _lattice_layout(fractions):
+    """For panel ends `fractions` on `[0, 1]` whose widths are the finest width `w` times a
+    power of two and whose starts are multiples of `w` (equal panels, the dyadic start):
+    `(w, start_index, level)`, the starts as multiples of `w` and each panel's width as
+    `w 2^level`; `None` for any other layout."""
+    widths = np.diff(fractions)
+    w = float(widths.min())
+    level = np.round(np.log2(widths / w)).astype(int)
+    start = np.round(fractions[:-1] / w).astype(int)
+    if (np.allclose(widths, w * 2.0**level, rtol=1e-9, atol=0.0)
+            and np.allclose(fractions[:-1], w * start, rtol=0.0, atol=1e-12)):
+        return w, start, level
+    return None
 
 
 def _covariance_closed_form(system, t0, span, fractions, x, cov0, mean0=None):
@@ -160,73 +197,79 @@ def _covariance_closed_form(system, t0, span, fractions, x, cov0, mean0=None):
     static panel ends `u = fractions` (`ω = diff(u)`): `(P, K, q, q)`; with `mean0` (a
     constant drift `b`, or none) also the mean `m` there, `(P, K, q)` (else `None`).
 
-    Every node is `Σ(s + τ) = Φ(τ) Σ(s) Φ(τ)ᵀ + Q(τ)` from its panel's start `s`. The offsets
-    `τ` are static fractions of `span`, so all the exponentials come from one set of powers
-    (`van_loan_fractions`). Panels of equal width share their offsets: a layout made of a few
-    runs of equal widths (the defaults: one run, or three for the dyadic start from rest)
-    needs `K + 1` exponentials per run, and the starts inside a run are chained by doubling.
+    Every node is `Σ(s + τ) = Φ(τ) Σ(s) Φ(τ)ᵀ + Q(τ)` from its panel's start `s`, written as
+    `z(s + τ) = F(τ) z(s)` on `z = (vec Σ, m, 1)` (`_vec_propagator`). For the default
+    layouts (equal panels; the dyadic start from rest) every width is the finest width `w`
+    times a power of two and every start a multiple of `w`, so:
+
+    - Van Loan's exponentials are needed only at `w` and at the `K` node offsets of a panel
+      of width `w` (one `van_loan_fractions`, its norm small enough that no scaling is
+      needed); the offsets in a panel of width `2^ℓ w` are those doubled `ℓ` times
+      (`double_van_loan`);
+    - the panel starts are the states `F(w)^j z(t0)` on the lattice of multiples of `w`, by
+      doubling (`_lattice_states`: a dozen small matmuls);
+    - all the nodes are one 2-D matmul of the stacked `F(τ_k)` with the starts.
+
     Each exponential is over one panel at most (no growth of `e^{-Aᵀs}` over long horizons).
+    Any other layout (a numeric `grading`) takes Van Loan's exponentials at every width and
+    offset and chains the starts panel by panel in a `lax.scan`.
 
     The mean rides along in the same exponentials: the augmented plant `z = (x, 1)`,
     `A_z = [[A, b], [0, 0]]`, `G_z = [G; 0]` has `Φ_z(τ) = [[Φ(τ), Γ(τ) b], [0, 1]]`
     (`Γ(τ) = ∫₀^τ e^{Aσ} dσ`) and `Q_z = [[Q(τ), 0], [0, 0]]` exactly, so
-    `m(s + τ) = Φ(τ) m(s) + Γ(τ) b` is `Φ_z (m(s), 1)`, chained like `Σ`."""
+    `m(s + τ) = Φ(τ) m(s) + Γ(τ) b` is `Φ_z (m(s), 1)`."""
     A = system.A(t0)
     G = system.G(t0)
     q = A.shape[0]
+    dtype = A.dtype
     with_mean = mean0 is not None
-    z0 = jnp.zeros((q,), A.dtype)
     if with_mean:
-        b = system.drift_at(t0).astype(A.dtype)
-        A = jnp.block([[A, b[:, None]], [jnp.zeros((1, q + 1), A.dtype)]])
+        b = system.drift_at(t0).astype(dtype)
+        A = jnp.block([[A, b[:, None]], [jnp.zeros((1, q + 1), dtype)]])
         G = jnp.concatenate([G, jnp.zeros((1, G.shape[1]), G.dtype)])
-        cov0 = jnp.pad(cov0, ((0, 1), (0, 1)))
-        z0 = jnp.concatenate([mean0, jnp.ones((1,), mean0.dtype)])
+        z0 = jnp.concatenate([cov0.reshape(-1), mean0, jnp.ones((1,), dtype)])
+    else:
+        z0 = jnp.concatenate([cov0.reshape(-1), jnp.ones((1,), dtype)])
+    d = z0.shape[0]
     widths = np.diff(fractions)
     num_panels, num_nodes = widths.shape[0], x.shape[0]
-    base = float(widths.max())
     unit = (x + 1.0) / 2.0
-    runs = _runs(widths)
-    mean = None
-    if len(runs) <= _MAX_UNROLLED_RUNS:
-        per_run = np.concatenate([unit, [1.0]])
-        phi, gain = van_loan_fractions(
-            A, G, span * base, np.concatenate([w / base * per_run for w, _ in runs]))
-        start, z_start, blocks, mean_blocks = cov0, z0, [], []
-        for i, (_, count) in enumerate(runs):
-            ph = phi[i * (num_nodes + 1):(i + 1) * (num_nodes + 1)]
-            ga = gain[i * (num_nodes + 1):(i + 1) * (num_nodes + 1)]
-            starts, powers = _chain_uniform(ph[-1], ga[-1], start, count)
-            blocks.append(jnp.einsum("kij,pjl,kml->pkim", ph[:-1], starts, ph[:-1]) + ga[:-1])
-            if with_mean:
-                mean_blocks.append(jnp.einsum("kij,pjl,l->pki", ph[:-1], powers, z_start))
-            if i + 1 < len(runs):
-                start = ph[-1] @ starts[-1] @ ph[-1].T + ga[-1]
-                start = 0.5 * (start + start.T)
-                z_start = ph[-1] @ (powers[-1] @ z_start)
-        cov = blocks[0] if len(blocks) == 1 else jnp.concatenate(blocks)
-        if with_mean:
-            mean = mean_blocks[0] if len(mean_blocks) == 1 else jnp.concatenate(mean_blocks)
+    layout = _lattice_layout(fractions)
+    if layout is not None:
+        w, start, level = layout
+        phi, gain = van_loan_fractions(A, G, span * w, np.concatenate([unit, [1.0]]))
+        step = _vec_propagator(phi[-1], gain[-1], q)
+        node_phi, node_gain = phi[:-1], gain[:-1]
+        props = []
+        for ell in range(int(level.max()) + 1):
+            props.append(_vec_propagator(node_phi, node_gain, q))
+            if ell < level.max():
+                node_phi, node_gain = double_van_loan(node_phi, node_gain)
+        props = jnp.stack(props)  # (levels, K, d, d)
+        lattice = _lattice_states(step, z0, int(start.max()) + 1)
+        starts = _take_columns(lattice, start)  # (d, P)
+        every = (props.reshape(-1, d) @ starts).reshape(props.shape[:2] + (d, num_panels))
+        # Each panel's nodes from its own level's offsets: static slices, run by run (a
+        # gather's transpose in reverse mode is a scatter, slow on CPU).
+        z = jnp.concatenate([every[ell, :, :, a:b] for ell, a, b in _runs_of(level)], axis=-1)
+        z = jnp.moveaxis(z, -1, 0)  # (P, K, d)
     else:
+        base = float(widths.max())
         offsets = (widths[:, None] * unit).reshape(-1) / base
         phi, gain = van_loan_fractions(A, G, span * base,
                                        np.concatenate([widths / base, offsets]))
-        phi_h, gain_h = phi[:num_panels], gain[:num_panels]
-        shape = (num_panels, num_nodes) + phi.shape[-2:]
-        phi_s, gain_s = phi[num_panels:].reshape(shape), gain[num_panels:].reshape(shape)
+        props = _vec_propagator(phi, gain, q)
+        steps = props[:num_panels]
+        nodes = props[num_panels:].reshape((num_panels, num_nodes, d, d))
 
-        def step(carry, xs):
-            cov, z = carry
-            ph, W = xs
-            nxt = ph @ cov @ ph.T + W
-            return (0.5 * (nxt + nxt.T), ph @ z), (cov, z)
+        def chain(z, step):
+            return step @ z, z
 
-        _, (starts, z_starts) = jax.lax.scan(step, (cov0, z0), (phi_h, gain_h))
-        cov = jnp.einsum("pkij,pjl,pkml->pkim", phi_s, starts, phi_s) + gain_s
-        mean = jnp.einsum("pkij,pj->pki", phi_s, z_starts) if with_mean else None
+        _, starts = jax.lax.scan(chain, z0, steps)  # (P, d)
+        z = jnp.einsum("pkij,pj->pki", nodes, starts)
+    cov = z[..., :q * q].reshape((num_panels, num_nodes, q, q))
     cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
-    if mean is not None:
-        cov, mean = cov[..., :q, :q], mean[..., :q]
+    mean = z[..., q * q:q * q + q] if with_mean else None
     return cov, mean, diffrax.RESULTS.successful, {}
 
 
@@ -800,9 +843,14 @@ def _solve_single(problem: Problem, hazard, *, num_panels, nodes_per_panel, grad
     """The quadrature engine for one corridor (`first_excursion(engine="quadrature")`): the
     batched engine's grid and `_candidate`, with every jump time of the corridor a panel end
     of the grid."""
-    problem = check_problem(problem)
-    system, corridor, ts, dtype = problem.system, problem.corridor, problem.ts, problem.dtype
+    # The corridor's checks (its walls are usually traced: the parameters being optimised)
+    # go on the result, as for each candidate of the batch, not on `t1`, `ts`, `cov0`: what
+    # depends only on the plant and the times (`Σ` at the nodes, the report weights) then
+    # stays a constant of the compiled program when those are, and XLA folds it.
+    corridor = problem.corridor
     assert corridor is not None  # one corridor (make_problem)
+    problem = check_problem(problem.replace(corridor=None)).replace(corridor=corridor)
+    system, ts, dtype = problem.system, problem.ts, problem.dtype
     state = hazard.init(system)
     jumps = corridor.jump_times().astype(dtype)
     grid, result, stats = _make_grid(problem, jumps if jumps.shape[0] else None,
@@ -811,7 +859,7 @@ def _solve_single(problem: Problem, hazard, *, num_panels, nodes_per_panel, grad
                                      rtol=rtol, atol=atol, max_steps=max_steps, throw=throw,
                                      shared_mean=problem.has_mean)
     log_rel, mean_y = _candidate(corridor, own_jumps=None, problem=problem, hazard=hazard,
-                                 state=state, grid=grid, samples=None)
+                                 state=state, grid=grid, samples=check_samples(problem))
     stats = dict(stats, **_quadrature_stats(grid))
     stats.setdefault("num_steps", stats["quadrature_panels"])
     return make_solution(system.C, ts, log_rel, _interpolate(grid, ts), stats, result,

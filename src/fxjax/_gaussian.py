@@ -32,8 +32,8 @@ def log_prob_inside(lower, upper, var):
 
     `lower` may be `-inf` and `upper` `+inf`. For `var = 0`, `n` is 1 when `0` is inside
     the corridor and 0 otherwise; for `lower ≥ upper` it is 0. The result is clamped below at
-    `log(tiny)`. Two `erfc`
-    calls in all: this sits in the innermost loop of every solve.
+    `log(tiny)`. Two `erfc` values from one call (vectorised over both walls): this sits in
+    the innermost loop of every solve.
     """
     dtype = jnp.result_type(lower, upper, var)
     floor = variance_floor(dtype)
@@ -47,9 +47,8 @@ def log_prob_inside(lower, upper, var):
     upper_finite = jnp.isfinite(upper)
     a = jnp.where(lower_finite, jnp.where(lower_finite, lower, 0.0) / s, -1e4)
     b = jnp.where(upper_finite, jnp.where(upper_finite, upper, 0.0) / s, 1e4)
-    # Upper-tail masses beyond |a| and |b|: P(z > |a|), P(z > |b|).
-    tail_a = 0.5 * erfc(jnp.abs(a) * _SQRT_HALF)
-    tail_b = 0.5 * erfc(jnp.abs(b) * _SQRT_HALF)
+    # Upper-tail masses beyond |a| and |b|: P(z > |a|), P(z > |b|) (one `erfc` of both).
+    tail_a, tail_b = 0.5 * erfc(jnp.abs(jnp.stack(jnp.broadcast_arrays(a, b))) * _SQRT_HALF)
     straddle = (a <= 0) & (b >= 0)
     # Straddling 0: n = 1 - tail_a - tail_b. To one side: n = |tail_a - tail_b|.
     tails = jnp.minimum(tail_a + tail_b, 1.0 - float(np.finfo(dtype).eps))

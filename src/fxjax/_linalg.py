@@ -96,44 +96,62 @@ def is_positive_semidefinite(Q: Float[Array, "n n"], *, rtol: float = 1e-6) -> A
     return jnp.max(jnp.abs(L @ L.T - Q)) <= rtol * scale
 
 
-def expm_fractions(X: Float[Array, "n n"], fractions, *,
-                   max_squarings: int = MAX_SQUARINGS) -> Float[Array, "m n n"]:
-    """`e^{f_i X}` for the static `fractions f_i ∈ [0, 1]` (`(m,)`), all from one set of
-    powers of `X`: `(m, n, n)`. Matmul-only, like `expm`.
+# `scaled_expm_fractions`: Taylor degree 24 after scaling to ‖X‖₁ ≤ 2 (truncation below
+# 2²⁵/25! ≈ 2e-18 relative to ‖e^X‖ ≥ e^{-2}; the terms' sum grows at most to e², a loss of
+# three bits): a panel of the quadrature engine whose block norm is between 1 and 2 then
+# needs no squaring.
+_SCALED_DEGREE = 24
+_SCALED_NORM = 2.0
+_TAYLOR_SCALED = np.array([1.0 / np.prod(np.arange(1, k + 1, dtype=np.float64))
+                           for k in range(_SCALED_DEGREE + 1)])
 
-    One scaling `2^-s` with `s = ⌈log₂ ‖X‖₁⌉` serves every `f_i ≤ 1` (`‖f_i X 2^-s‖₁ ≤ 1`),
-    so the powers `Y, …, Y⁵` of `Y = X 2^-s` are formed once and each `e^{f_i Y}` is a
-    Paterson-Stockmeyer combination of them with coefficients `f_i^j / j!` (three batched
-    matmuls for all `i`); then the `s` squarings, batched. The cost of `m` exponentials is
-    then about that of two, which is what makes the quadrature engine's fixed panel offsets
-    cheap."""
+
+def scaled_expm_fractions(X: Float[Array, "n n"], fractions, *,
+                          max_squarings: int = MAX_SQUARINGS):
+    """`(E, s, too_large)`: `E_i = e^{f_i X 2^-s}` for the static `fractions f_i ∈ [0, 1]`
+    (`(m, n, n)`), the scaling `s = ⌈log₂ (‖X‖₁ / 2)⌉` (at least 0, at most
+    `max_squarings`) and whether `‖X‖₁` exceeded `2^(max_squarings + 1)`. `e^{f_i X}` is
+    then `E_i` squared `s` times (`expm_fractions`), or the same doubling in a form that
+    suits the caller (Van Loan's `(Φ, Q)`: `fxjax._system.van_loan_fractions`).
+
+    One scaling serves every `f_i ≤ 1` (`‖f_i X 2^-s‖₁ ≤ 2`), so the powers of
+    `Y = X 2^-s` are formed once: `Y⁰ … Y²⁴` as a stack grown by doubling (`[Y¹…Y^k] Y^k`
+    is one matmul of a `(k n, n)` stack: five in all), and every `E_i` is the degree-24
+    Taylor sum `Σ_j f_i^j Y^j / j!`, all of them one `(m, 25) × (25, n²)` matmul. A handful
+    of 2-D matmuls whatever `m`: no batched matmul (on XLA's CPU runtime a batch of tiny
+    matmuls costs one call per matrix)."""
     fractions = np.asarray(fractions, dtype=np.float64)
     if fractions.ndim != 1 or np.any(fractions < 0) or np.any(fractions > 1):
         raise ValueError("`fractions` must be a 1-D array of numbers in [0, 1]")
     n = X.shape[-1]
     dtype = X.dtype
-    norm = jnp.max(jnp.sum(jnp.abs(X), axis=-2))
-    log2 = jnp.log2(jnp.where(norm > 1.0, norm, 1.0))
+    degree = _SCALED_DEGREE
+    norm = jnp.max(jnp.sum(jnp.abs(X), axis=-2)) / _SCALED_NORM
+    log2 = jnp.log2(jnp.where(norm > 1.0, norm, 1.0))  # double-where: log2(0) never formed
     s = jnp.ceil(jax.lax.stop_gradient(log2)).astype(jnp.int32)
     s = jnp.where(norm > 1.0, s, 0)
     too_large = s > max_squarings
     s = jnp.minimum(s, max_squarings)
     Y = X * jnp.exp2(-s.astype(dtype))
-    eye = jnp.eye(n, dtype=dtype)
-    powers = [eye, Y]
-    for _ in range(3):
-        powers.append(powers[-1] @ Y)
-    P = jnp.stack(powers)  # (5, n, n): Y⁰ … Y⁴
-    Y5 = powers[-1] @ Y
-    # Block b of the Taylor sum in powers of (f_i Y)^5: Σ_j f_i^j Y^j / (5b+j)!.
-    k = np.arange(20).reshape(4, 5)
-    coef = fractions[:, None, None] ** np.arange(5)[None, None, :] * _TAYLOR[k][None]
-    blocks = jnp.einsum("mbj,jkl->bmkl", jnp.asarray(coef, dtype), P)  # (4, m, n, n)
-    f5 = jnp.asarray(fractions**5, dtype)[:, None, None]
-    Z = f5 * Y5  # (m, n, n): (f_i Y)^5
-    E = blocks[3]
-    for b in (2, 1, 0):
-        E = blocks[b] + Z @ E
+    stack, top = Y, Y  # [Y¹; …; Y^k] as a (k n, n) stack, and Y^k
+    while stack.shape[0] // n < degree:
+        k = stack.shape[0] // n
+        more = stack[:min(k, degree - k) * n] @ top  # Y^{k+1} … Y^{min(2k, degree)}
+        stack = jnp.concatenate([stack, more])
+        top = more[-n:]
+    powers = jnp.concatenate([jnp.eye(n, dtype=dtype).reshape(1, n * n),
+                              stack.reshape(degree, n * n)])  # Y⁰ … Y^degree
+    coef = fractions[:, None] ** np.arange(degree + 1)[None, :] * _TAYLOR_SCALED[None, :]
+    E = (jnp.asarray(coef, dtype) @ powers).reshape(fractions.shape[0], n, n)
+    return E, s, too_large
+
+
+def expm_fractions(X: Float[Array, "n n"], fractions, *,
+                   max_squarings: int = MAX_SQUARINGS) -> Float[Array, "m n n"]:
+    """`e^{f_i X}` for the static `fractions f_i ∈ [0, 1]` (`(m,)`), all from one set of
+    powers of `X`: `(m, n, n)`. Matmul-only, like `expm`: `scaled_expm_fractions`, then the
+    `s` squarings, batched. The cost of `m` exponentials is then about that of two."""
+    E, s, too_large = scaled_expm_fractions(X, fractions, max_squarings=max_squarings)
     return jnp.where(too_large, jnp.nan, _square(E, s, max_squarings))
 
 

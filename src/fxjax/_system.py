@@ -12,7 +12,7 @@ import numpy as np
 from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float
 
-from ._linalg import expm, expm_fractions
+from ._linalg import MAX_SQUARINGS, expm, scaled_expm_fractions
 
 
 class AbstractTimeFunction(eqx.Module):
@@ -194,14 +194,15 @@ class LinearSystem(eqx.Module):
 
 def output_moments(A, C, cov):
     """`(Σ_y, Σ_ρ, Σ_ẏ)` from `A (q, q)`, `C (q,)`, `Σ (q, q)` (paper, Eq. 6 and Table 2)."""
-    # As sums of elementwise products with the outer products of the rows (not matrix-vector
-    # products): vectorised over many covariances (the quadrature engine's nodes) these fuse
-    # into one loop in both directions of autodiff, where batched tiny matvecs do not.
+    # One contraction of `Σ` with the three outer products of the rows `C`, `CA`: vectorised
+    # over many covariances (the quadrature engine's nodes) it is one `(nodes, q²) × (q², 3)`
+    # matmul, and its transpose in reverse mode another, so the elementwise hazard on either
+    # side never fuses into a loop over the `q²` entries of `Σ` (which would evaluate it `q²`
+    # times over).
     CA = C @ A
-    cov_y = jnp.sum(jnp.outer(C, C) * cov, axis=(-2, -1))  # Eq. (6)
-    cov_rho = jnp.sum(jnp.outer(C, CA) * cov, axis=(-2, -1))
-    cov_ydot = jnp.sum(jnp.outer(CA, CA) * cov, axis=(-2, -1))
-    return cov_y, cov_rho, cov_ydot
+    weights = jnp.stack([jnp.outer(C, C), jnp.outer(C, CA), jnp.outer(CA, CA)])
+    moments = jnp.tensordot(weights, cov, axes=2)  # Eq. (6) and Table 2
+    return moments[0], moments[1], moments[2]
 
 
 def cg_tolerance(dtype) -> float:
@@ -237,33 +238,68 @@ def mean_rhs(A, b, mean):
 
 def van_loan_fractions(A, G, h, fractions):
     """`(Φ(f_i h), Q(f_i h))`, `(m, q, q)` each, for static `fractions f_i ∈ [0, 1]`: Van
-    Loan's block exponential (as in `van_loan`) at every `f_i h` from one set of powers of
-    the block (`fxjax._linalg.expm_fractions`), so `m` offsets cost about two exponentials."""
+    Loan's block exponential (as in `van_loan`) at every `f_i h 2^-s` from one set of powers
+    of the block (`fxjax._linalg.scaled_expm_fractions`), then `s` doublings
+    (`double_van_loan`) where the block's norm needs them. The doublings work on `(Φ, Q)`,
+    not on the block: no `e^{-Aτ}` grows, and the matrices are `q × q`.
+
+    For the quadrature engine's panels the norm is small (a panel resolves the hazard, so it
+    is short against the plant's time scales) and `s` is 0: the doublings sit behind one
+    `lax.cond` that then skips them."""
     q = A.shape[0]
     GG = G @ G.T
     block = jnp.block([[-A, 0.5 * (GG + GG.T)], [jnp.zeros_like(A), A.T]]) * h
-    E = expm_fractions(block, fractions)
+    E, s, too_large = scaled_expm_fractions(block, fractions)
     Phi = jnp.swapaxes(E[:, q:, q:], -1, -2)
     Q = Phi @ E[:, :q, q:]
-    return Phi, 0.5 * (Q + jnp.swapaxes(Q, -1, -2))
+    Q = 0.5 * (Q + jnp.swapaxes(Q, -1, -2))
+
+    def doublings(pq):
+        # One doubling per step of a fixed-length scan (reverse mode needs a fixed trip
+        # count), each behind a `lax.cond` so that only `s` of them run.
+        def one(pq, i):
+            return jax.lax.cond(i < s, lambda pq: double_van_loan(*pq), lambda pq: pq, pq), None
+
+        return jax.lax.scan(one, pq, jnp.arange(MAX_SQUARINGS))[0]
+
+    Phi, Q = jax.lax.cond(s > 0, doublings, lambda pq: pq, (Phi, Q))
+    return jnp.where(too_large, jnp.nan, Phi), jnp.where(too_large, jnp.nan, Q)
 
 
-def check_system_values(system: LinearSystem, ts: Float[Array, " samples"], token):
-    """Value checks inside jit (`eqx.error_if`) at the sample times `ts`: finite `A`, `G`
-    and `C G = 0`. Returns `token` with the checks attached."""
+def double_van_loan(Phi, Q):
+    """`(Φ(2τ), Q(2τ))` from `(Φ(τ), Q(τ))` (any leading batch axes): `Φ²` and
+    `Q + Φ Q Φᵀ`, the covariance gained over `τ` and then carried over another `τ`."""
+    Q = Q + Phi @ Q @ jnp.swapaxes(Phi, -1, -2)
+    return Phi @ Phi, 0.5 * (Q + jnp.swapaxes(Q, -1, -2))
+
+
+def system_values_checked(system: LinearSystem) -> bool:
+    """Whether `LinearSystem`'s own checks already saw every value: constant, concrete `A`,
+    `G`, `C` (and drift), checked for NaN/inf and `C G = 0` when it was built. The engines
+    then skip `system_value_checks` inside jit."""
+    fns = [system.A, system.G] + ([] if system.drift is None else [system.drift])
+    return (all(isinstance(fn, Constant) and _is_concrete(fn.value) for fn in fns)
+            and _is_concrete(system.C))
+
+
+def system_value_checks(system: LinearSystem, ts: Float[Array, " samples"]) -> list:
+    """Value checks at the sample times `ts` (at one time for a constant plant), as
+    `(ok, message)` pairs for `fxjax._validation.require_all`: finite `A`, `G`, drift and
+    `C G = 0`."""
+    if system.time_invariant and (system.drift is None or is_time_invariant(system.drift)):
+        ts = ts[:1]
     A = jax.vmap(system.A)(ts)
     G = jax.vmap(system.G)(ts)
     A = jnp.broadcast_to(A, (ts.shape[0],) + A.shape[-2:])
     G = jnp.broadcast_to(G, (ts.shape[0],) + G.shape[-2:])
-    token = eqx.error_if(token, ~jnp.all(jnp.isfinite(A)), "`A(t)` contains NaN or inf")
-    token = eqx.error_if(token, ~jnp.all(jnp.isfinite(G)), "`G(t)` contains NaN or inf")
+    checks = [(jnp.all(jnp.isfinite(A)), "`A(t)` contains NaN or inf"),
+              (jnp.all(jnp.isfinite(G)), "`G(t)` contains NaN or inf")]
     if system.drift is not None:
         b = jax.vmap(system.drift)(ts)
-        token = eqx.error_if(token, ~jnp.all(jnp.isfinite(b)), "`drift` (b(t)) contains NaN or inf")
+        checks.append((jnp.all(jnp.isfinite(b)), "`drift` (b(t)) contains NaN or inf"))
     cg = jnp.einsum("q,tqm->tm", system.C, G)
     scale = jnp.linalg.norm(system.C) * jnp.linalg.norm(G, axis=(1, 2))
     bad = jnp.any(jnp.abs(cg) > cg_tolerance(cg.dtype) * scale[:, None])
-    token = eqx.error_if(
-        token, bad, "the method needs `C @ G(t) = 0` at every time (noise must not act on "
-        "the output directly); it fails at some sampled time")
-    return token
+    checks.append((~bad, "the method needs `C @ G(t) = 0` at every time (noise must not act "
+                         "on the output directly); it fails at some sampled time"))
+    return checks

@@ -24,7 +24,7 @@ from jaxtyping import Array, Float
 
 from ._corridor import Corridor
 from ._linalg import is_positive_semidefinite
-from ._system import LinearSystem, check_system_values
+from ._system import LinearSystem, system_value_checks, system_values_checked
 
 # Times sampled (with the report times) to check time-varying plants and walls inside jit.
 NUM_CHECK_SAMPLES = 17
@@ -42,6 +42,26 @@ def require(x, ok, message: str, *, error: type[Exception] = ValueError):
             raise error(message)
         return x
     return eqx.error_if(x, ~jnp.all(ok), message)
+
+
+def require_all(x, checks):
+    """`require` for a list of `(ok, message)`: concrete failures raise `ValueError` now, in
+    order; the traced ones become one `eqx.branched_error_if` on `x` (returned) that reports
+    the first failing message. One runtime check instead of one per condition: each is a
+    conditional in the compiled program, a synchronisation point that costs about a
+    microsecond even when it passes."""
+    traced = []
+    for ok, message in checks:
+        if is_concrete(ok):
+            if not bool(np.all(np.asarray(ok))):
+                raise ValueError(message)
+        else:
+            traced.append((jnp.all(ok), message))
+    if not traced:
+        return x
+    oks = jnp.stack([ok for ok, _ in traced])
+    first_failure = jnp.argmin(oks.astype(jnp.int32))
+    return eqx.branched_error_if(x, ~jnp.all(oks), first_failure, [m for _, m in traced])
 
 
 def working_dtype(system: LinearSystem, cov0=None):
@@ -96,6 +116,9 @@ class Problem(eqx.Module):
     ts: Float[Array, " times"]
     cov0: Float[Array, "q q"]
     mean0: Float[Array, " q"] | None = None
+    # The groups of value checks `make_problem` already did on concrete values ("times",
+    # "cov0", "mean0", "system"): `check_problem` does not repeat them inside jit.
+    checked: frozenset[str] = eqx.field(static=True, default=frozenset())
 
     @property
     def dtype(self):
@@ -144,7 +167,9 @@ def make_problem(system, corridor, t0, t1, ts, cov0, mean0=None) -> Problem:
         ts = ts[None]
     if ts.ndim != 1 or ts.shape[0] == 0:
         raise ValueError(f"`ts` must be a non-empty 1-D array of times, got shape {ts.shape}")
+    checked = set()
     if is_concrete(t0, t1, ts):
+        checked.add("times")
         # One host transfer for all the concrete checks.
         t0_, t1_ = float(np.asarray(t0)), float(np.asarray(t1))
         ts_np = np.asarray(ts)
@@ -162,11 +187,13 @@ def make_problem(system, corridor, t0, t1, ts, cov0, mean0=None) -> Problem:
                 raise ValueError(f"`t_on` = {t_on} must lie in [t0, t1]")
     if cov0 is None:
         cov0 = np.zeros((q, q), dtype)
+        checked.add("cov0")
     else:
         cov0 = _as_array(cov0, dtype)
         if cov0.shape != (q, q):
             raise ValueError(f"`cov0` must have shape ({q}, {q}), got {cov0.shape}")
         if is_concrete(cov0):
+            checked.add("cov0")
             c = np.asarray(cov0, dtype=np.float64)
             if not np.all(np.isfinite(c)):
                 raise ValueError("`cov0` contains NaN or inf")
@@ -181,8 +208,12 @@ def make_problem(system, corridor, t0, t1, ts, cov0, mean0=None) -> Problem:
             raise ValueError(f"`mean0` (the initial state mean) must have shape ({q},), got "
                              f"{mean0.shape}")
         if is_concrete(mean0):
+            checked.add("mean0")
             require(mean0, np.isfinite(np.asarray(mean0)), "`mean0` contains NaN or inf")
-    return Problem(system, corridor, t0, t1, ts, cov0, mean0)  # pyright: ignore[reportArgumentType]
+    if system_values_checked(system):
+        checked.add("system")
+    return Problem(system, corridor, t0, t1, ts, cov0, mean0,  # pyright: ignore[reportArgumentType]
+                   frozenset(checked))
 
 
 def check_samples(problem: Problem) -> Float[Array, " samples"]:
@@ -191,40 +222,54 @@ def check_samples(problem: Problem) -> Float[Array, " samples"]:
                                          dtype=problem.dtype), problem.ts])
 
 
-def check_corridor(corridor: Corridor, samples, t0, t1, token):
-    """The traced checks of a corridor (`eqx.error_if`), attached to `token`."""
+def corridor_checks(corridor: Corridor, samples, t0, t1) -> list:
+    """The value checks of a corridor at the sample times, as `(ok, message)` pairs."""
     walls = jax.vmap(corridor.walls_at)(samples)
-    token = require(token, ~jnp.any(walls.lower >= walls.upper),
-                    "the corridor needs d_L(t) < d_U(t) while it is on; it fails at some "
-                    "sampled time")
-    token = require(token, ~jnp.any(jnp.isnan(walls.lower) | jnp.isnan(walls.upper)),
-                    "a wall is NaN at some sampled time")
+    checks = [
+        (~jnp.any(walls.lower >= walls.upper),
+         "the corridor needs d_L(t) < d_U(t) while it is on; it fails at some sampled time"),
+        (~jnp.any(jnp.isnan(walls.lower) | jnp.isnan(walls.upper)),
+         "a wall is NaN at some sampled time"),
+    ]
     if corridor.t_on is not None:
-        token = require(token, (corridor.t_on >= t0) & (corridor.t_on <= t1),
-                        "`t_on` must lie in [t0, t1]")
-    return token
+        checks.append(((corridor.t_on >= t0) & (corridor.t_on <= t1),
+                       "`t_on` must lie in [t0, t1]"))
+    return checks
+
+
+def check_corridor(corridor: Corridor, samples, t0, t1, token):
+    """The traced checks of a corridor (one `eqx.branched_error_if`), attached to `token`."""
+    return require_all(token, corridor_checks(corridor, samples, t0, t1))
 
 
 def check_problem(problem: Problem) -> Problem:
-    """The traced checks (`eqx.error_if`) of a problem, inside jit. Returns the problem with
-    the checks attached to `t1`, `ts` and `cov0`: use the returned one."""
+    """The traced checks of a problem, inside jit, as one `eqx.branched_error_if` (see
+    `require_all`) attached to `t1`, `ts`, `cov0` and `mean0`: use the returned problem. The groups
+    `make_problem` already checked on concrete values (`problem.checked`) are skipped; the
+    corridor, whose walls are usually traced (the parameters being optimised), is always
+    checked, at `NUM_CHECK_SAMPLES` times and the report times."""
     t0, t1, ts, cov0 = problem.t0, problem.t1, problem.ts, problem.cov0
     dtype = problem.dtype
-    t1, ts, cov0 = require((t1, ts, cov0), t1 > t0, "need t1 > t0")
-    t1, ts, cov0 = require((t1, ts, cov0),
-                           ~(jnp.any(jnp.diff(ts) < 0) | (ts[0] < t0) | (ts[-1] > t1)),
-                           "`ts` must be non-decreasing and lie in [t0, t1]")
-    scale = jnp.maximum(jnp.max(jnp.abs(cov0)), jnp.finfo(dtype).tiny)
-    cov0 = require(cov0, jnp.all(jnp.isfinite(cov0)), "`cov0` contains NaN or inf")
-    cov0 = require(cov0, jnp.max(jnp.abs(cov0 - cov0.T)) <= 1e-6 * scale,
-                   "`cov0` must be symmetric")
-    cov0 = require(cov0, is_positive_semidefinite(cov0), "`cov0` must be positive semi-definite")
-    mean0 = problem.mean0
-    if mean0 is not None:
-        mean0 = require(mean0, jnp.all(jnp.isfinite(mean0)), "`mean0` contains NaN or inf")
-    problem = problem.replace(t1=t1, ts=ts, cov0=cov0, mean0=mean0)
-    samples = check_samples(problem)
-    cov0 = check_system_values(problem.system, samples, cov0)
+    done = problem.checked
+    checks = []
+    if "times" not in done:
+        checks += [(t1 > t0, "need t1 > t0"),
+                   (~(jnp.any(jnp.diff(ts) < 0) | (ts[0] < t0) | (ts[-1] > t1)),
+                    "`ts` must be non-decreasing and lie in [t0, t1]")]
+    if "cov0" not in done:
+        scale = jnp.maximum(jnp.max(jnp.abs(cov0)), jnp.finfo(dtype).tiny)
+        checks += [(jnp.all(jnp.isfinite(cov0)), "`cov0` contains NaN or inf"),
+                   (jnp.max(jnp.abs(cov0 - cov0.T)) <= 1e-6 * scale, "`cov0` must be symmetric"),
+                   (is_positive_semidefinite(cov0), "`cov0` must be positive semi-definite")]
+    if problem.mean0 is not None and "mean0" not in done:
+        checks.append((jnp.all(jnp.isfinite(problem.mean0)), "`mean0` contains NaN or inf"))
+    samples = None
+    if "system" not in done or problem.corridor is not None:
+        samples = check_samples(problem)
+    if "system" not in done:
+        assert samples is not None
+        checks += system_value_checks(problem.system, samples)
     if problem.corridor is not None:
-        cov0 = check_corridor(problem.corridor, samples, t0, t1, cov0)
-    return problem.replace(cov0=cov0)
+        checks += corridor_checks(problem.corridor, samples, t0, t1)
+    t1, ts, cov0, mean0 = require_all((t1, ts, cov0, problem.mean0), checks)
+    return problem.replace(t1=t1, ts=ts, cov0=cov0, mean0=mean0)
