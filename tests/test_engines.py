@@ -212,13 +212,16 @@ def van_loan_scipy(A, G, t):
     return Phi, Phi @ E[:q, q:]
 
 
+@pytest.mark.parametrize("namespace", [np, jnp])
 @pytest.mark.parametrize("layout", [
     (16, "dyadic", None),  # the default from rest: three runs on a lattice of h/4
     (16, 1.0, COV_STATIONARY),  # the default from a given cov0: equal panels
     (2, "dyadic", None),  # panels so long that the exponentials need scaling and doubling
     (5, 1.7, COV_STATIONARY),  # a graded layout: every panel its own exponentials, a scan
 ])
-def test_closed_form_covariance_at_the_nodes_matches_scipy_expm(layout):
+def test_closed_form_covariance_at_the_nodes_matches_scipy_expm(layout, namespace):
+    # NumPy inputs: the path of a concrete plant (computed before the engine's program);
+    # JAX arrays: the traced path (the scaling behind `lax.cond`, the starts in a scan).
     from fxjax._batch import _covariance_closed_form, _panel_fractions, _rule
 
     num_panels, grading, cov0 = layout
@@ -228,9 +231,11 @@ def test_closed_form_covariance_at_the_nodes_matches_scipy_expm(layout):
     system = fxjax.LinearSystem(A1, G1, EX1.system.C, drift=b)
     fractions = _panel_fractions(num_panels, grading)
     x = _rule(8)[0]
-    cov, mean, _, _ = _covariance_closed_form(system, jnp.asarray(0.0), jnp.asarray(40.0),
-                                              fractions, x, jnp.asarray(cov0),
-                                              jnp.asarray(mean0))
+    xp = namespace
+    cov, mean, _, _ = _covariance_closed_form(system, xp.asarray(0.0), xp.asarray(40.0),
+                                              fractions, x, xp.asarray(cov0),
+                                              xp.asarray(mean0))
+    assert isinstance(cov, np.ndarray) == (namespace is np)
     widths = np.diff(fractions)
     times = 40.0 * (fractions[:-1, None] + widths[:, None] * (x + 1.0) / 2.0)
     Ab = np.block([[A1, b[:, None]], [np.zeros((1, 5))]])

@@ -37,6 +37,7 @@ from jaxtyping import Array, ArrayLike, Float, PyTree
 
 from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
 from ._hazard import AbstractHazard, hazard_rate, resolve_hazard
+from ._linalg import array_namespace
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
 from ._system import (
     LinearSystem,
@@ -92,7 +93,8 @@ def _lagrange_basis(x, nodes, denom):
 
 def _basis_integral(x, coef):
     """`∫_{-1}^{x} ℓ_k`, `(..., K)`."""
-    out = jnp.zeros(x.shape + (coef.shape[1],), x.dtype)
+    xp = array_namespace(x)
+    out = xp.zeros(x.shape + (coef.shape[1],), x.dtype)
     for j in range(coef.shape[0] - 1, -1, -1):  # Horner (x**0 would have a NaN gradient at 0)
         out = out * x[..., None] + coef[j]
     return out
@@ -102,9 +104,10 @@ def _local_coordinate(t, start, width):
     """`t` in the panel's coordinate on `[-1, 1]`. Clamped with `where`, not `clip`: at a
     panel end (`u = ±1` exactly: a jump time on a panel end) `clip`'s gradient would be
     halved (the tie rule of `max`); here it passes whole."""
-    width_safe = jnp.where(width > 0, width, 1.0)
+    xp = array_namespace(t, start, width)
+    width_safe = xp.where(width > 0, width, 1.0)
     u = 2.0 * (t - start) / width_safe - 1.0
-    return jnp.where(u < -1.0, -1.0, jnp.where(u > 1.0, 1.0, u))
+    return xp.where(u < -1.0, -1.0, xp.where(u > 1.0, 1.0, u))
 
 
 def _panel_index(breaks, t):
@@ -112,7 +115,7 @@ def _panel_index(breaks, t):
     the panel on its right (the switch-on convention), `t1` to the last panel. By comparison
     with every interior end: `breaks` is short, and this is one fused op where a binary
     search would be a loop."""
-    return jnp.sum(t[..., None] >= breaks[1:-1], axis=-1)
+    return array_namespace(breaks, t).sum(t[..., None] >= breaks[1:-1], axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -127,24 +130,26 @@ def _vec_propagator(phi, gain, q):
     augmented plant (see `_covariance_closed_form`) and `Φ_z` acts on `(m, 1)`; without,
     `z = (vec Σ, 1)` and `Φ_z = [1]`. Covariance and mean then propagate together as one
     matrix-vector product, and many of them as one 2-D matmul."""
+    xp = array_namespace(phi, gain)
     batch = phi.shape[:-2]
     Phi, Q = phi[..., :q, :q], gain[..., :q, :q]
     kron = (Phi[..., :, None, :, None] * Phi[..., None, :, None, :]).reshape(
         batch + (q * q, q * q))
-    tail = phi if phi.shape[-1] > q else jnp.ones(batch + (1, 1), phi.dtype)
+    tail = phi if phi.shape[-1] > q else xp.ones(batch + (1, 1), phi.dtype)
     m = tail.shape[-1]
-    top = jnp.concatenate([kron, jnp.zeros(batch + (q * q, m - 1), phi.dtype),
-                           Q.reshape(batch + (q * q, 1))], axis=-1)
-    bottom = jnp.concatenate([jnp.zeros(batch + (m, q * q), phi.dtype), tail], axis=-1)
-    return jnp.concatenate([top, bottom], axis=-2)
+    top = xp.concatenate([kron, xp.zeros(batch + (q * q, m - 1), phi.dtype),
+                          Q.reshape(batch + (q * q, 1))], axis=-1)
+    bottom = xp.concatenate([xp.zeros(batch + (m, q * q), phi.dtype), tail], axis=-1)
+    return xp.concatenate([top, bottom], axis=-2)
 
 
 def _lattice_states(step, z0, count):
     """`z_j = F^j z0` for `j < count` as the columns of a `(d, count)` matrix, by doubling:
     `[Z, F^m Z]` and `F^{2m} = F^m F^m`, `2⌈log₂ count⌉` matmuls, no loop."""
+    xp = array_namespace(step, z0)
     Z, power, m = z0[:, None], step, 1
     while m < count:
-        Z = jnp.concatenate([Z, power @ Z], axis=1)
+        Z = xp.concatenate([Z, power @ Z], axis=1)
         m *= 2
         if m < count:
             power = power @ power
@@ -174,7 +179,7 @@ def _take_columns(Z, index):
                 b += 1
         pieces.append(Z[:, int(index[a]):int(index[b]) + 1:stride])
         a = b + 1
-    return pieces[0] if len(pieces) == 1 else jnp.concatenate(pieces, axis=1)
+    return pieces[0] if len(pieces) == 1 else array_namespace(Z).concatenate(pieces, axis=1)
 
 
 def _lattice_layout(fractions):
@@ -220,16 +225,22 @@ def _covariance_closed_form(system, t0, span, fractions, x, cov0, mean0=None):
     `m(s + τ) = Φ(τ) m(s) + Γ(τ) b` is `Φ_z (m(s), 1)`."""
     A = system.A(t0)
     G = system.G(t0)
+    b = system.drift_at(t0) if mean0 is not None else None
+    if array_namespace(t0, span, cov0, *([] if mean0 is None else [mean0])) is np:
+        A, G = np.asarray(A), np.asarray(G)  # concrete (`_constant_base_grid`): all NumPy
+        b = None if b is None else np.asarray(b)
+    xp = array_namespace(A, G, span, cov0)
     q = A.shape[0]
     dtype = A.dtype
     with_mean = mean0 is not None
     if with_mean:
-        b = system.drift_at(t0).astype(dtype)
-        A = jnp.block([[A, b[:, None]], [jnp.zeros((1, q + 1), dtype)]])
-        G = jnp.concatenate([G, jnp.zeros((1, G.shape[1]), G.dtype)])
-        z0 = jnp.concatenate([cov0.reshape(-1), mean0, jnp.ones((1,), dtype)])
+        assert b is not None
+        b = b.astype(dtype)
+        A = xp.block([[A, b[:, None]], [xp.zeros((1, q + 1), dtype)]])
+        G = xp.concatenate([G, xp.zeros((1, G.shape[1]), G.dtype)])
+        z0 = xp.concatenate([cov0.reshape(-1), mean0, xp.ones((1,), dtype)])
     else:
-        z0 = jnp.concatenate([cov0.reshape(-1), jnp.ones((1,), dtype)])
+        z0 = xp.concatenate([cov0.reshape(-1), xp.ones((1,), dtype)])
     d = z0.shape[0]
     widths = np.diff(fractions)
     num_panels, num_nodes = widths.shape[0], x.shape[0]
@@ -245,14 +256,14 @@ def _covariance_closed_form(system, t0, span, fractions, x, cov0, mean0=None):
             props.append(_vec_propagator(node_phi, node_gain, q))
             if ell < level.max():
                 node_phi, node_gain = double_van_loan(node_phi, node_gain)
-        props = jnp.stack(props)  # (levels, K, d, d)
+        props = xp.stack(props)  # (levels, K, d, d)
         lattice = _lattice_states(step, z0, int(start.max()) + 1)
         starts = _take_columns(lattice, start)  # (d, P)
         every = (props.reshape(-1, d) @ starts).reshape(props.shape[:2] + (d, num_panels))
         # Each panel's nodes from its own level's offsets: static slices, run by run (a
         # gather's transpose in reverse mode is a scatter, slow on CPU).
-        z = jnp.concatenate([every[ell, :, :, a:b] for ell, a, b in _runs_of(level)], axis=-1)
-        z = jnp.moveaxis(z, -1, 0)  # (P, K, d)
+        z = xp.concatenate([every[ell, :, :, a:b] for ell, a, b in _runs_of(level)], axis=-1)
+        z = xp.moveaxis(z, -1, 0)  # (P, K, d)
     else:
         base = float(widths.max())
         offsets = (widths[:, None] * unit).reshape(-1) / base
@@ -265,10 +276,16 @@ def _covariance_closed_form(system, t0, span, fractions, x, cov0, mean0=None):
         def chain(z, step):
             return step @ z, z
 
-        _, starts = jax.lax.scan(chain, z0, steps)  # (P, d)
-        z = jnp.einsum("pkij,pj->pki", nodes, starts)
+        if xp is np:
+            starts = [z0]
+            for step in steps[:-1]:
+                starts.append(step @ starts[-1])
+            starts = np.stack(starts)
+        else:
+            _, starts = jax.lax.scan(chain, z0, steps)  # (P, d)
+        z = xp.einsum("pkij,pj->pki", nodes, starts)
     cov = z[..., :q * q].reshape((num_panels, num_nodes, q, q))
-    cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
+    cov = 0.5 * (cov + cov.swapaxes(-1, -2))
     mean = z[..., q * q:q * q + q] if with_mean else None
     return cov, mean, diffrax.RESULTS.successful, {}
 
@@ -366,7 +383,7 @@ def _interpolate(grid: _SharedGrid, t, values=None):
 
 
 def _panel_nodes(breaks, x):
-    widths = jnp.diff(breaks)
+    widths = array_namespace(breaks, x).diff(breaks)
     return breaks[:-1, None] + 0.5 * widths[:, None] * (x + 1.0)
 
 
@@ -412,19 +429,23 @@ def _panel_fractions(num_panels: int, grading: float | str) -> np.ndarray:
     return np.asarray(ends)
 
 
-def _make_grid(problem: Problem, shared_jumps, *, num_panels, nodes_per_panel, grading,
-               covariance, solver, rtol, atol, max_steps, throw, shared_mean=False):
-    """The shared grid; `shared_jumps (J,)` (or `None`) become quadrature panel ends. With
-    `shared_mean`, the mean from `problem.mean_at_start()` under the system's drift joins the
-    covariance (closed form or the same ODE)."""
+def _base_grid(problem: Problem, *, num_panels, nodes_per_panel, grading, covariance, solver,
+               rtol, atol, max_steps, throw, shared_mean=False):
+    """The shared grid without jump times: the covariance panels (`Σ` at their nodes, in
+    closed form or from one ODE solve) are the quadrature panels, and the report weights are
+    theirs. With `shared_mean`, the mean from `problem.mean_at_start()` under the system's
+    drift joins the covariance (closed form or the same ODE)."""
     system, t0, t1, ts, cov0, dtype = (problem.system, problem.t0, problem.t1, problem.ts,
                                        problem.cov0, problem.dtype)
+    xp = array_namespace(t0, t1, ts, cov0)
     mean0 = problem.mean_at_start() if shared_mean else None
+    if mean0 is not None and xp is np:
+        mean0 = np.asarray(mean0, dtype)
     x_np, w_np, denom_np, coef_np = _rule(nodes_per_panel)
-    rule = _Rule(*(jnp.asarray(a, dtype) for a in (x_np, w_np, denom_np, coef_np)))
+    rule = _Rule(*(xp.asarray(a, dtype) for a in (x_np, w_np, denom_np, coef_np)))
     fractions = _panel_fractions(num_panels, grading)
     span = t1 - t0
-    cov_breaks = jnp.concatenate([t0 + span * jnp.asarray(fractions[:-1], dtype), t1[None]])
+    cov_breaks = xp.concatenate([t0 + span * xp.asarray(fractions[:-1], dtype), t1[None]])
     cov_nodes = _panel_nodes(cov_breaks, rule.nodes)
     if covariance == "closed_form":
         cov_panels, mean_panels, result, stats = _covariance_closed_form(
@@ -439,17 +460,53 @@ def _make_grid(problem: Problem, shared_jumps, *, num_panels, nodes_per_panel, g
             mean_panels = mean_panels.reshape(cov_nodes.shape + mean_panels.shape[-1:])
     if mean_panels is not None:
         mean_panels = mean_panels.astype(dtype)
+    weights = _report_weights(cov_breaks, ts, rule.weights, rule.integral_coefficients)
     grid = _SharedGrid(rule, cov_breaks, cov_panels, cov_breaks, cov_nodes, cov_panels,
-                       jnp.zeros((0, 0), dtype), mean_panels, mean_panels)
-    if shared_jumps is not None and shared_jumps.shape[0]:
-        breaks, nodes, cov = _split(grid, shared_jumps.astype(dtype), t0, t1)
-        mean = None if mean_panels is None else _interpolate(grid, nodes, mean_panels)
-    else:
-        breaks, nodes, cov, mean = cov_breaks, cov_nodes, cov_panels, mean_panels
-    weights = _report_weights(breaks, ts, rule.weights, rule.integral_coefficients)
-    grid = _SharedGrid(rule, cov_breaks, cov_panels, breaks, nodes, cov,
-                       weights.reshape(ts.shape[0], -1), mean_panels, mean)
+                       weights.reshape(ts.shape[0], -1), mean_panels, mean_panels)
     return grid, result, stats
+
+
+def _make_grid(problem: Problem, shared_jumps, *, base=None, **options):
+    """The shared grid; `shared_jumps (J,)` (or `None`) become quadrature panel ends. `base`:
+    the grid without jump times (`_base_grid`), if precomputed (`_constant_base_grid`);
+    `options` are `_base_grid`'s."""
+    if base is None:
+        grid, result, stats = _base_grid(problem, **options)
+    else:
+        grid, result, stats = base, diffrax.RESULTS.successful, {}
+    if shared_jumps is None or not shared_jumps.shape[0]:
+        return grid, result, stats
+    t0, t1, ts, dtype = problem.t0, problem.t1, problem.ts, problem.dtype
+    rule = grid.rule
+    breaks, nodes, cov = _split(grid, shared_jumps.astype(dtype), t0, t1)
+    mean = None if grid.mean_panels is None else _interpolate(grid, nodes, grid.mean_panels)
+    weights = _report_weights(breaks, ts, rule.weights, rule.integral_coefficients)
+    grid = _SharedGrid(rule, grid.cov_breaks, grid.cov_panels, breaks, nodes, cov,
+                       weights.reshape(ts.shape[0], -1), grid.mean_panels, mean)
+    return grid, result, stats
+
+
+def _constant_base_grid(problem: Problem, *, covariance, num_panels, nodes_per_panel, grading,
+                        shared_mean) -> _SharedGrid | None:
+    """The base grid computed now, with NumPy, when it is a constant of the engine's program:
+    the closed form, with the plant, `t0`, `t1`, `ts`, `cov0` and `mean0` all concrete (the
+    usual case when the walls are what is optimised). The compiled program then takes `Σ` at
+    the nodes and the report weights as given arrays instead of computing them on every call
+    (XLA's own constant folding stops at the first broadcast), and nothing of the closed form
+    is compiled. `None` otherwise (a traced plant or horizon: computed inside, with
+    `jax.numpy`, and differentiated). The same code either way (`array_namespace`)."""
+    if covariance != "closed_form":
+        return None
+    rest = problem.replace(corridor=None)
+    if any(isinstance(x, Tracer) for x in jax.tree.leaves(rest)):
+        return None
+    dtype = problem.dtype
+    as_np = lambda x: None if x is None else np.asarray(x, dtype)  # noqa: E731
+    rest = rest.replace(t0=as_np(rest.t0), t1=as_np(rest.t1), ts=as_np(rest.ts),
+                        cov0=as_np(rest.cov0), mean0=as_np(rest.mean0))
+    return _base_grid(rest, num_panels=num_panels, nodes_per_panel=nodes_per_panel,
+                      grading=grading, covariance="closed_form", solver=None, rtol=None,
+                      atol=None, max_steps=None, throw=None, shared_mean=shared_mean)[0]
 
 
 def _traced_jump_groups(corridor: Corridor) -> tuple[int, ...]:
@@ -562,17 +619,17 @@ def _candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state
 def _report_weights(breaks, ts, w, coef):
     """`(times, P, K)` quadrature weights with `Λ(ts_i) = Σ_pk W[i, p, k] C(t_pk)`: full
     Gauss-Legendre weights on the panels before `ts_i`, `∫_{-1}^{u} ℓ_k` on its own panel."""
-    widths = jnp.diff(breaks)
+    xp = array_namespace(breaks, ts, w, coef)
+    widths = xp.diff(breaks)
     num_panels = widths.shape[0]
     half = 0.5 * widths
     idx = _panel_index(breaks, ts)
     u_ts = _local_coordinate(ts, breaks[idx], widths[idx])
-    panel = jnp.arange(num_panels)
-    full = jnp.where((panel[None, :] < idx[:, None])[..., None], (half[:, None] * w)[None],
-                     0.0)
+    panel = xp.arange(num_panels)
+    full = xp.where((panel[None, :] < idx[:, None])[..., None], (half[:, None] * w)[None], 0.0)
     partial = half[idx][:, None] * _basis_integral(u_ts, coef)  # (times, K)
     own = (panel[None, :] == idx[:, None])[..., None]
-    return full + jnp.where(own, partial[:, None, :], 0.0)
+    return full + xp.where(own, partial[:, None, :], 0.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -719,11 +776,14 @@ def first_excursion_batch(
     hazard = resolve_hazard(method)
     solver = diffrax.Tsit5() if solver is None else solver
     rtol, atol = default_tolerances(problem.dtype, rtol, atol, kind="covariance")
+    base_grid = _constant_base_grid(problem, covariance=covariance, num_panels=int(num_panels),
+                                    nodes_per_panel=int(nodes_per_panel), grading=grading,
+                                    shared_mean=problem.has_mean and drift_fn is None)
     return _solve_batch(problem, corridor_fn, params, hazard, num_panels=int(num_panels),
                         nodes_per_panel=int(nodes_per_panel), grading=grading,
                         covariance=covariance, solver=solver, rtol=rtol, atol=atol,
                         max_steps=max_steps, chunk_size=int(chunk_size), mesh=mesh,
-                        throw=throw, batch=batch, drift_fn=drift_fn)
+                        throw=throw, batch=batch, drift_fn=drift_fn, base_grid=base_grid)
 
 
 def closed_form_applies(system: LinearSystem) -> bool:
@@ -745,7 +805,7 @@ def _candidate_drift(drift_fn, p, system: LinearSystem):
 @eqx.filter_jit
 def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
                  nodes_per_panel, grading, covariance, solver, rtol, atol, max_steps,
-                 chunk_size, mesh, throw, batch, drift_fn=None):
+                 chunk_size, mesh, throw, batch, drift_fn=None, base_grid=None):
     problem = check_problem(problem)
     system, ts, dtype = problem.system, problem.ts, problem.dtype
     state = hazard.init(system)
@@ -761,10 +821,10 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
     shared = [groups[i] for i in range(len(groups)) if i not in traced_groups]
     shared_jumps = jnp.concatenate(shared).astype(dtype) if shared else None
 
-    grid, result, stats = _make_grid(problem, shared_jumps, num_panels=num_panels,
-                                     nodes_per_panel=nodes_per_panel, grading=grading,
-                                     covariance=covariance, solver=solver, rtol=rtol,
-                                     atol=atol, max_steps=max_steps, throw=throw,
+    grid, result, stats = _make_grid(problem, shared_jumps, base=base_grid,
+                                     num_panels=num_panels, nodes_per_panel=nodes_per_panel,
+                                     grading=grading, covariance=covariance, solver=solver,
+                                     rtol=rtol, atol=atol, max_steps=max_steps, throw=throw,
                                      shared_mean=problem.has_mean and drift_fn is None)
     samples = check_samples(problem)
     mean_options = _MeanOptions(solver, rtol, atol, max_steps, throw)
@@ -839,7 +899,7 @@ def check_quadrature_options(num_panels, nodes_per_panel, grading, *, time_invar
 
 @eqx.filter_jit
 def _solve_single(problem: Problem, hazard, *, num_panels, nodes_per_panel, grading,
-                  covariance, solver, rtol, atol, max_steps, throw):
+                  covariance, solver, rtol, atol, max_steps, throw, base_grid=None):
     """The quadrature engine for one corridor (`first_excursion(engine="quadrature")`): the
     batched engine's grid and `_candidate`, with every jump time of the corridor a panel end
     of the grid."""
@@ -854,7 +914,8 @@ def _solve_single(problem: Problem, hazard, *, num_panels, nodes_per_panel, grad
     state = hazard.init(system)
     jumps = corridor.jump_times().astype(dtype)
     grid, result, stats = _make_grid(problem, jumps if jumps.shape[0] else None,
-                                     num_panels=num_panels, nodes_per_panel=nodes_per_panel,
+                                     base=base_grid, num_panels=num_panels,
+                                     nodes_per_panel=nodes_per_panel,
                                      grading=grading, covariance=covariance, solver=solver,
                                      rtol=rtol, atol=atol, max_steps=max_steps, throw=throw,
                                      shared_mean=problem.has_mean)

@@ -17,7 +17,12 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._batch import _solve_single, check_quadrature_options, closed_form_applies
+from ._batch import (
+    _constant_base_grid,
+    _solve_single,
+    check_quadrature_options,
+    closed_form_applies,
+)
 from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
 from ._hazard import AbstractHazard, hazard_rate, resolve_hazard
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
@@ -157,10 +162,14 @@ def first_excursion(
             from_rest=cov0 is None)
         covariance = "closed_form" if closed_form else "ode"
         cov_rtol, cov_atol = default_tolerances(problem.dtype, kind="covariance")
+        base_grid = _constant_base_grid(problem, covariance=covariance, num_panels=num_panels,
+                                        nodes_per_panel=nodes_per_panel, grading=grading,
+                                        shared_mean=problem.has_mean)
         return _solve_single(problem, hazard, num_panels=num_panels,
                              nodes_per_panel=nodes_per_panel, grading=grading,
                              covariance=covariance, solver=diffrax.Tsit5(), rtol=cov_rtol,
-                             atol=cov_atol, max_steps=max_steps, throw=throw)
+                             atol=cov_atol, max_steps=max_steps, throw=throw,
+                             base_grid=base_grid)
     if num_panels is not None or nodes_per_panel is not None:
         raise ValueError("`num_panels` and `nodes_per_panel` are options of "
                          "`engine='quadrature'`, not of the joint solve")

@@ -11,10 +11,21 @@ two such calls running at once on a two-thread pool wait for each other for ever
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
+
+
+def array_namespace(*xs) -> Any:
+    """`numpy` when every `x` is a NumPy array or scalar, else `jax.numpy`. The closed-form
+    covariance of a constant plant is written once against this namespace: evaluated with
+    NumPy when all its inputs are concrete (no compilation, a constant of the caller's
+    program), with `jax.numpy` when they are traced (differentiable)."""
+    return np if all(isinstance(x, (np.ndarray, np.generic, float, int)) for x in xs) else jnp
+
 
 # Taylor coefficients 1/k! of the degree-19 polynomial used after scaling to ‖X‖₁ ≤ 1: the
 # truncation error is below ‖X‖²⁰/20! ≈ 4e-19 (relative to ‖e^X‖ ≥ e^{-1}), under float64's
@@ -110,7 +121,8 @@ def scaled_expm_fractions(X: Float[Array, "n n"], fractions, *,
                           max_squarings: int = MAX_SQUARINGS):
     """`(E, s, too_large)`: `E_i = e^{f_i X 2^-s}` for the static `fractions f_i ∈ [0, 1]`
     (`(m, n, n)`), the scaling `s = ⌈log₂ (‖X‖₁ / 2)⌉` (at least 0, at most
-    `max_squarings`) and whether `‖X‖₁` exceeded `2^(max_squarings + 1)`. `e^{f_i X}` is
+    `max_squarings`; a Python int for a NumPy `X`, see `array_namespace`) and whether `‖X‖₁`
+    exceeded `2^(max_squarings + 1)`. `e^{f_i X}` is
     then `E_i` squared `s` times (`expm_fractions`), or the same doubling in a form that
     suits the caller (Van Loan's `(Φ, Q)`: `fxjax._system.van_loan_fractions`).
 
@@ -123,26 +135,34 @@ def scaled_expm_fractions(X: Float[Array, "n n"], fractions, *,
     fractions = np.asarray(fractions, dtype=np.float64)
     if fractions.ndim != 1 or np.any(fractions < 0) or np.any(fractions > 1):
         raise ValueError("`fractions` must be a 1-D array of numbers in [0, 1]")
+    xp = array_namespace(X)
     n = X.shape[-1]
     dtype = X.dtype
     degree = _SCALED_DEGREE
-    norm = jnp.max(jnp.sum(jnp.abs(X), axis=-2)) / _SCALED_NORM
-    log2 = jnp.log2(jnp.where(norm > 1.0, norm, 1.0))  # double-where: log2(0) never formed
-    s = jnp.ceil(jax.lax.stop_gradient(log2)).astype(jnp.int32)
-    s = jnp.where(norm > 1.0, s, 0)
-    too_large = s > max_squarings
-    s = jnp.minimum(s, max_squarings)
-    Y = X * jnp.exp2(-s.astype(dtype))
+    norm = float(np.abs(X).sum(axis=-2).max()) if xp is np else None
+    if norm is not None:  # concrete: the scaling is a number
+        s = int(np.ceil(np.log2(norm / _SCALED_NORM))) if norm > _SCALED_NORM else 0
+        too_large = s > max_squarings
+        s = min(s, max_squarings)
+        Y = X * 2.0**-s
+    else:
+        norm = jnp.max(jnp.sum(jnp.abs(X), axis=-2)) / _SCALED_NORM
+        log2 = jnp.log2(jnp.where(norm > 1.0, norm, 1.0))  # double-where: log2(0) never formed
+        s = jnp.ceil(jax.lax.stop_gradient(log2)).astype(jnp.int32)
+        s = jnp.where(norm > 1.0, s, 0)
+        too_large = s > max_squarings
+        s = jnp.minimum(s, max_squarings)
+        Y = X * jnp.exp2(-s.astype(dtype))
     stack, top = Y, Y  # [Y¹; …; Y^k] as a (k n, n) stack, and Y^k
     while stack.shape[0] // n < degree:
         k = stack.shape[0] // n
         more = stack[:min(k, degree - k) * n] @ top  # Y^{k+1} … Y^{min(2k, degree)}
-        stack = jnp.concatenate([stack, more])
+        stack = xp.concatenate([stack, more])
         top = more[-n:]
-    powers = jnp.concatenate([jnp.eye(n, dtype=dtype).reshape(1, n * n),
-                              stack.reshape(degree, n * n)])  # Y⁰ … Y^degree
+    powers = xp.concatenate([xp.eye(n, dtype=dtype).reshape(1, n * n),
+                             stack.reshape(degree, n * n)])  # Y⁰ … Y^degree
     coef = fractions[:, None] ** np.arange(degree + 1)[None, :] * _TAYLOR_SCALED[None, :]
-    E = (jnp.asarray(coef, dtype) @ powers).reshape(fractions.shape[0], n, n)
+    E = (xp.asarray(coef, dtype) @ powers).reshape(fractions.shape[0], n, n)
     return E, s, too_large
 
 

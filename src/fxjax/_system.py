@@ -12,7 +12,7 @@ import numpy as np
 from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float
 
-from ._linalg import MAX_SQUARINGS, expm, scaled_expm_fractions
+from ._linalg import MAX_SQUARINGS, array_namespace, expm, scaled_expm_fractions
 
 
 class AbstractTimeFunction(eqx.Module):
@@ -244,15 +244,23 @@ def van_loan_fractions(A, G, h, fractions):
     not on the block: no `e^{-Aτ}` grows, and the matrices are `q × q`.
 
     For the quadrature engine's panels the norm is small (a panel resolves the hazard, so it
-    is short against the plant's time scales) and `s` is 0: the doublings sit behind one
-    `lax.cond` that then skips them."""
+    is short against the plant's time scales) and `s` is 0: traced, the doublings sit behind
+    one `lax.cond` that then skips them; with NumPy inputs (`array_namespace`) `s` is a
+    number and exactly `s` doublings run."""
+    xp = array_namespace(A, G, h)
     q = A.shape[0]
     GG = G @ G.T
-    block = jnp.block([[-A, 0.5 * (GG + GG.T)], [jnp.zeros_like(A), A.T]]) * h
+    block = xp.block([[-A, 0.5 * (GG + GG.T)], [xp.zeros_like(A), A.T]]) * h
     E, s, too_large = scaled_expm_fractions(block, fractions)
-    Phi = jnp.swapaxes(E[:, q:, q:], -1, -2)
+    Phi = E[:, q:, q:].swapaxes(-1, -2)
     Q = Phi @ E[:, :q, q:]
-    Q = 0.5 * (Q + jnp.swapaxes(Q, -1, -2))
+    Q = 0.5 * (Q + Q.swapaxes(-1, -2))
+    if xp is np:
+        for _ in range(s):
+            Phi, Q = double_van_loan(Phi, Q)
+        if too_large:
+            Phi, Q = np.full_like(Phi, np.nan), np.full_like(Q, np.nan)
+        return Phi, Q
 
     def doublings(pq):
         # One doubling per step of a fixed-length scan (reverse mode needs a fixed trip
@@ -267,10 +275,10 @@ def van_loan_fractions(A, G, h, fractions):
 
 
 def double_van_loan(Phi, Q):
-    """`(Φ(2τ), Q(2τ))` from `(Φ(τ), Q(τ))` (any leading batch axes): `Φ²` and
-    `Q + Φ Q Φᵀ`, the covariance gained over `τ` and then carried over another `τ`."""
-    Q = Q + Phi @ Q @ jnp.swapaxes(Phi, -1, -2)
-    return Phi @ Phi, 0.5 * (Q + jnp.swapaxes(Q, -1, -2))
+    """`(Φ(2τ), Q(2τ))` from `(Φ(τ), Q(τ))` (any leading batch axes; NumPy or JAX): `Φ²`
+    and `Q + Φ Q Φᵀ`, the covariance gained over `τ` and then carried over another `τ`."""
+    Q = Q + Phi @ Q @ Phi.swapaxes(-1, -2)
+    return Phi @ Phi, 0.5 * (Q + Q.swapaxes(-1, -2))
 
 
 def system_values_checked(system: LinearSystem) -> bool:

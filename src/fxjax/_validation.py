@@ -79,7 +79,12 @@ def working_dtype(system: LinearSystem, cov0=None):
 
 def _as_array(x, dtype):
     """Python and numpy inputs stay numpy (cheap; the jitted solve takes them as arrays),
-    JAX arrays and tracers stay JAX."""
+    JAX arrays and tracers stay JAX. A concrete JAX array already in `dtype` is returned as
+    it is: inside a trace `jnp.asarray` would stage it, and a constant (e.g. report times
+    closed over by a jitted function) would then look traced to the checks and to
+    `_constant_base_grid`."""
+    if isinstance(x, jax.Array) and not isinstance(x, Tracer) and x.dtype == dtype:
+        return x
     if isinstance(x, (jax.Array, Tracer)):
         return jnp.asarray(x, dtype)
     return np.asarray(x, dtype)
