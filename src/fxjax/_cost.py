@@ -6,7 +6,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._solution import FirstExcursionSolution
-from ._validation import require
+from ._validation import require, require_all
 
 
 def risk_cost(
@@ -51,8 +51,8 @@ def risk_cost(
         raise TypeError("give only one of `log_reliability` and `p_hit`")
     T = jnp.asarray(T)
     log_reliability = jnp.asarray(log_reliability)
-    T = require(T, T > 0, "the manoeuvre time `T` must be positive")
-    log_reliability = require(log_reliability, ~(log_reliability > 0),
-                              "`log_reliability` = log P_a must be <= 0")
+    T, log_reliability = require_all((T, log_reliability), [  # one runtime check for both
+        (T > 0, "the manoeuvre time `T` must be positive"),
+        (~(log_reliability > 0), "`log_reliability` = log P_a must be <= 0")])
     log_j = jnp.log(T) - log_reliability
     return log_j if log else jnp.exp(log_j)
