@@ -122,6 +122,31 @@ def test_covariance_at_report_times_matches_joint_solve():
     np.testing.assert_allclose(quad.cov_y, joint.cov_y, rtol=0, atol=1e-11)
 
 
+def test_eager_calls_reuse_the_grid_only_for_the_same_plant_and_times():
+    # Un-jitted calls cache the NumPy grid by value: the same plant again gives the same
+    # answer; another noise level, horizon or start gives the answer of a fresh jitted solve.
+    def eager(scale, t1=40.0, cov0=None):
+        system = fxjax.LinearSystem(A1, G1 * scale, np.asarray(EX1.system.C))
+        return fxjax.first_excursion(system, EX1.corridor, 0.0, t1, ts=jnp.array([t1]),
+                                     cov0=cov0).p_hit
+
+    @jax.jit
+    def fresh(scale, t1, cov0):
+        system = fxjax.LinearSystem(jnp.asarray(A1), jnp.asarray(G1) * scale,
+                                    jnp.asarray(EX1.system.C))
+        return fxjax.first_excursion(system, EX1.corridor, 0.0, t1, ts=t1[None],
+                                     cov0=cov0).p_hit
+
+    zero = jnp.zeros_like(jnp.asarray(COV_STATIONARY))
+    first = eager(1.0)
+    np.testing.assert_array_equal(eager(1.0), first)
+    for scale, t1, cov0 in ((1.1, 40.0, None), (1.0, 33.0, None), (1.0, 40.0, COV_STATIONARY)):
+        got = eager(scale, t1, cov0)
+        want = fresh(scale, jnp.asarray(t1), zero if cov0 is None else jnp.asarray(cov0))
+        assert abs(float(got[0]) - float(first[0])) > 1e-4
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
 def test_vmap_over_corridors_matches_one_at_a_time():
     def p_hit(amp, t_on):
         corridor = fxjax.Corridor(S(-0.55, amp, 25.0), S(0.6, -0.05, 40.0), t_on=t_on)

@@ -22,6 +22,7 @@ the Riccati equation alone. The hazard of every candidate is then evaluated at t
 
 from __future__ import annotations
 
+import collections
 import functools
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -501,12 +502,43 @@ def _constant_base_grid(problem: Problem, *, covariance, num_panels, nodes_per_p
     if any(isinstance(x, Tracer) for x in jax.tree.leaves(rest)):
         return None
     dtype = problem.dtype
+    options = (num_panels, nodes_per_panel, grading, shared_mean)
+    key = _grid_key(rest, options)
+    if key is not None and key in _BASE_GRIDS:
+        _BASE_GRIDS.move_to_end(key)
+        return _BASE_GRIDS[key]
     as_np = lambda x: None if x is None else np.asarray(x, dtype)  # noqa: E731
     rest = rest.replace(t0=as_np(rest.t0), t1=as_np(rest.t1), ts=as_np(rest.ts),
                         cov0=as_np(rest.cov0), mean0=as_np(rest.mean0))
-    return _base_grid(rest, num_panels=num_panels, nodes_per_panel=nodes_per_panel,
+    grid = _base_grid(rest, num_panels=num_panels, nodes_per_panel=nodes_per_panel,
                       grading=grading, covariance="closed_form", solver=None, rtol=None,
                       atol=None, max_steps=None, throw=None, shared_mean=shared_mean)[0]
+    if key is not None:
+        _BASE_GRIDS[key] = grid
+        while len(_BASE_GRIDS) > _MAX_BASE_GRIDS:
+            _BASE_GRIDS.popitem(last=False)
+    return grid
+
+
+# Un-jitted calls with the same concrete plant and times (a notebook re-solving one plant
+# against new walls) reuse the NumPy base grid instead of recomputing it on every call: the
+# most recent few, keyed by the values themselves.
+_MAX_BASE_GRIDS = 16
+_BASE_GRIDS: collections.OrderedDict = collections.OrderedDict()
+
+
+def _grid_key(rest: Problem, options):
+    """A hashable key of a concrete problem's values and structure (`None` if some static
+    part is unhashable, then the grid is not cached)."""
+    leaves, treedef = jax.tree.flatten(rest)
+    try:
+        arrays = tuple((a.dtype.str, a.shape, a.tobytes())
+                       for a in (np.asarray(x) for x in leaves))
+        key = (treedef, arrays, options)
+        hash(key)
+    except TypeError:
+        return None
+    return key
 
 
 def _traced_jump_groups(corridor: Corridor) -> tuple[int, ...]:

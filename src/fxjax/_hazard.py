@@ -143,12 +143,9 @@ class AbstractWallFluxHazard(AbstractHazard):
             term = density * self.flux(mu0, w, inputs.cov_c)
             return jnp.where(present, term, 0.0)
 
-        # Both walls in one vectorised evaluation: one `erfc` and two `exp` in the compiled
-        # program instead of two of each (less to compile, fewer loops to run).
-        terms = jax.vmap(one_wall)(jnp.stack([walls.lower, walls.upper]),
-                                   jnp.stack([walls.lower_velocity, walls.upper_velocity]),
-                                   jnp.array([-1.0, 1.0], dtype))
-        return terms[0], terms[1]
+        lower = one_wall(walls.lower, walls.lower_velocity, -1.0)
+        upper = one_wall(walls.upper, walls.upper_velocity, 1.0)
+        return lower, upper
 
     def __call__(self, inputs: HazardInputs, walls: WallState, state: None = None
                  ) -> Float[Array, ""]:

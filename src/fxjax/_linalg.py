@@ -37,6 +37,15 @@ _TAYLOR = np.array([1.0 / np.prod(np.arange(1, k + 1, dtype=np.float64)) for k i
 MAX_SQUARINGS = 24
 
 
+def _squarings(norm, max_squarings: int):
+    """`(s, too_large)` for a traced scaled norm: `s = ⌈log₂ norm⌉` (0 for `norm ≤ 1`,
+    capped at `max_squarings`, no gradient) and whether the cap was exceeded."""
+    log2 = jnp.log2(jnp.where(norm > 1.0, norm, 1.0))  # double-where: log2(0) never formed
+    s = jnp.ceil(jax.lax.stop_gradient(log2)).astype(jnp.int32)
+    s = jnp.where(norm > 1.0, s, 0)
+    return jnp.minimum(s, max_squarings), s > max_squarings
+
+
 def expm(X: Float[Array, "n n"], *, max_squarings: int = MAX_SQUARINGS) -> Float[Array, "n n"]:
     """`e^X` by scaling and squaring a degree-19 Taylor polynomial: matmuls only, so it is
     safe under `vmap` and in loops on every backend, and differentiable in both modes.
@@ -46,12 +55,7 @@ def expm(X: Float[Array, "n n"], *, max_squarings: int = MAX_SQUARINGS) -> Float
     `‖X‖₁ > 2^max_squarings` give NaN (which the callers' `eqx.error_if` checks report)."""
     n = X.shape[-1]
     dtype = X.dtype
-    norm = jnp.max(jnp.sum(jnp.abs(X), axis=-2))
-    log2 = jnp.log2(jnp.where(norm > 1.0, norm, 1.0))  # double-where: log2(0) never formed
-    s = jnp.ceil(jax.lax.stop_gradient(log2)).astype(jnp.int32)
-    s = jnp.where(norm > 1.0, s, 0)
-    too_large = s > max_squarings
-    s = jnp.minimum(s, max_squarings)
+    s, too_large = _squarings(jnp.max(jnp.sum(jnp.abs(X), axis=-2)), max_squarings)
     Y = X * jnp.exp2(-s.astype(dtype))
     eye = jnp.eye(n, dtype=dtype)
     powers = [eye, Y]
@@ -146,12 +150,8 @@ def scaled_expm_fractions(X: Float[Array, "n n"], fractions, *,
         s = min(s, max_squarings)
         Y = X * 2.0**-s
     else:
-        norm = jnp.max(jnp.sum(jnp.abs(X), axis=-2)) / _SCALED_NORM
-        log2 = jnp.log2(jnp.where(norm > 1.0, norm, 1.0))  # double-where: log2(0) never formed
-        s = jnp.ceil(jax.lax.stop_gradient(log2)).astype(jnp.int32)
-        s = jnp.where(norm > 1.0, s, 0)
-        too_large = s > max_squarings
-        s = jnp.minimum(s, max_squarings)
+        s, too_large = _squarings(jnp.max(jnp.sum(jnp.abs(X), axis=-2)) / _SCALED_NORM,
+                                  max_squarings)
         Y = X * jnp.exp2(-s.astype(dtype))
     stack, top = Y, Y  # [Y¹; …; Y^k] as a (k n, n) stack, and Y^k
     while stack.shape[0] // n < degree:
