@@ -257,13 +257,13 @@ def _covariance_closed_form(system, t0, span, fractions, x, cov0, mean0=None):
             props.append(_vec_propagator(node_phi, node_gain, q))
             if ell < level.max():
                 node_phi, node_gain = double_van_loan(node_phi, node_gain)
-        props = xp.stack(props)  # (levels, K, d, d)
         lattice = _lattice_states(step, z0, int(start.max()) + 1)
         starts = _take_columns(lattice, start)  # (d, P)
-        every = (props.reshape(-1, d) @ starts).reshape(props.shape[:2] + (d, num_panels))
-        # Each panel's nodes from its own level's offsets: static slices, run by run (a
-        # gather's transpose in reverse mode is a scatter, slow on CPU).
-        z = xp.concatenate([every[ell, :, :, a:b] for ell, a, b in _runs_of(level)], axis=-1)
+        # Each run of panels of one level: its offsets' propagators (K d, d) times its starts,
+        # one 2-D matmul per run (not every level against every start and then slices: in
+        # reverse mode the unused products cost their transposes and pads).
+        z = xp.concatenate([(props[ell].reshape(-1, d) @ starts[:, a:b]).reshape(
+            num_nodes, d, b - a) for ell, a, b in _runs_of(level)], axis=-1)
         z = xp.moveaxis(z, -1, 0)  # (P, K, d)
     else:
         base = float(widths.max())
