@@ -260,15 +260,24 @@ def scipy_comparison(res, ref, quick):
 
 
 def float32(res, ref, quick):
+    # Same call in both dtypes: the walls' parameters traced, the plant and report times
+    # concrete (so both take the NumPy base grid), nothing left for XLA to constant-fold.
     ex32 = fxjax.examples.example1(jnp.float32)
-    f32 = jax.jit(lambda: fxjax.first_excursion(ex32.system, ex32.corridor, 0.0, T1,
-                                                ts=TS.astype(jnp.float32)).p_hit)
-    f64 = jax.jit(lambda: fxjax.first_excursion(EX.system, EX.corridor, 0.0, T1, ts=TS).p_hit)
-    compile_time(f32)
-    compile_time(f64)
-    t = alternating({"f32": f32, "f64": f64}, repeats=3 if quick else 9)
+    ts32 = TS.astype(jnp.float32)
+    p0 = jnp.array([-0.55, 0.03, 0.60, -0.05])
+
+    def solve(p, system, ts):
+        return fxjax.first_excursion(system, corridor_of(p), 0.0, T1, ts=ts).p_hit
+
+    f32 = jax.jit(lambda p: solve(p, ex32.system, ts32))
+    f64 = jax.jit(lambda p: solve(p, EX.system, TS))
+    p32 = p0.astype(jnp.float32)
+    compile_time(lambda: f32(p32))
+    compile_time(lambda: f64(p0))
+    t = alternating({"f32": lambda: f32(p32), "f64": lambda: f64(p0)},
+                    repeats=3 if quick else 9)
     res["float32"] = {"f32_s": t["f32"], "f64_s": t["f64"], "f64_over_f32": t["f64"] / t["f32"],
-                      "f32_error": max_err(f32(), ref), "f64_error": max_err(f64(), ref)}
+                      "f32_error": max_err(f32(p32), ref), "f64_error": max_err(f64(p0), ref)}
 
 
 def peak_memory(res, quick):
