@@ -763,38 +763,62 @@ class DepletionHazard(AbstractHazard):
         r_l, r_u = level(walls.lower), level(walls.upper)
         own = jnp.stack([r_l, r_u])  # wall w's level; rows: lower, upper
         opp = jnp.stack([r_u, r_l])
-        kill_own = jax.vmap(lambda r: _inside_cells(edges, r))(own)  # (2, n)
-        kill_opp = jax.vmap(lambda r: _inside_cells(edges, r))(opp)
-        exit_now = (1.0 - kill_own) @ K.T  # P(a_0 beyond wall w's level | a_1 in cell i)
+        keep_own = jax.vmap(lambda r: _inside_cells(edges, r))(own).T  # (n, 2)
+        keep_opp = jax.vmap(lambda r: _inside_cells(edges, r))(opp).T
 
-        def survive(j, phi):  # sample j: the opposite wall if j is odd, else wall w
-            keep = jnp.where(j % 2 == 1, kill_opp, kill_own)
-            return phi * (1.0 - active[j - 1] * (1.0 - keep))
+        # ---- the chain in its backward (function) form. With `G_j = diag(keep at sample
+        # j)` (the opposite wall's at odd j, wall w's at even j) the survivors' law now is
+        # `π G_m K G_{m-1} … K G_1`, so `c_m = ⟨π, V⟩/⟨π, U⟩` with `V_L = G_L K V_{L-1}`,
+        # `V_0 = K(1 - keep_own)` (a crossing now) and `U` the same from `U_0 = 1`. These
+        # depend on the plant and the walls only, not on `t` or `Σ(t)`: no `t`-dependent
+        # operand enters the recursion, so for a time-invariant plant and fixed walls it is
+        # invariant across the solve (XLA's loop-invariant code motion takes it out of the
+        # solver's loop), and what each evaluation adds is one gather and a few vectors. ----
+        exit_now = K @ (1.0 - keep_own)  # (n, 2): P(a_0 beyond wall w's level | a_1 = cell)
+        ones = jnp.ones_like(exit_now)
+        VU0 = jnp.concatenate([exit_now, ones], axis=1)  # (n, 4): V, U per wall
+        keeps = (jnp.concatenate([keep_opp, keep_opp], axis=1),
+                 jnp.concatenate([keep_own, keep_own], axis=1))
 
-        def older_to_newer(i, phi):  # kill at sample j = m - i, then move to sample j - 1
-            j = m - i
-            phi = survive(j, phi)
-            return active[j - 1] * (phi @ K) + (1.0 - active[j - 1]) * phi
+        # Unrolled (a static Python loop: no loop in the compiled vector field that would
+        # keep the invariant products inside the solver's loop).
+        moved, kept, VU = [], [], VU0
+        for j in range(1, m + 1):  # from sample j - 1 to sample j
+            move = VU if j == 1 else K @ VU  # no move between sample 1 and its kill
+            VU = keeps[(j + 1) % 2] * move  # odd j: the opposite wall
+            moved.append(move)
+            kept.append(VU)
+        moved, kept = jnp.stack(moved), jnp.stack(kept)  # (m, n, 4): K V_{j-1}, V_j
+        # Window of `age` steps: samples 1…L fully active, sample J = L + 1 a fraction f,
+        # its kill and its move each weighted by f (the forward chain's linear ramps):
+        # `((1 - f) + f G_J) ∘ ((1 - f) V_L + f K V_L)`; beyond the window nothing more.
+        age_c = jnp.clip(jnp.where(jnp.isfinite(age), age, float(m)), 0.0, float(m))
+        L = jnp.minimum(jnp.floor(age_c).astype(jnp.int32), m - 1)
+        f = age_c - L.astype(dtype)
+        prev = jnp.where(L == 0, VU0, kept[jnp.maximum(L - 1, 0)])  # V_L, U_L
+        keep_J = jnp.where(L % 2 == 0, keeps[0], keeps[1])  # J = L + 1 odd: opposite
+        vec = ((1.0 - f) + f * keep_J) * ((1.0 - f) * prev + f * moved[L])
 
-        phi = jnp.broadcast_to(_rayleigh_cells(edges, s_start), (2, self.num_cells))
-        phi = survive(1, jax.lax.fori_loop(0, m - 1, older_to_newer, phi))
+        def given(pi, V):  # ⟨π, V⟩/⟨π, U⟩ per wall
+            num = pi @ V  # (4,)
+            return num[:2] / jnp.maximum(num[2:], tiny)
 
-        def hazard_given(phi):  # the chain's P(a_0 beyond wall w's level | the past in phi)
-            return jnp.sum(phi * exit_now, axis=1) / jnp.maximum(jnp.sum(phi, axis=1), tiny)
-
-        def fresh(j):
-            return jnp.broadcast_to(_rayleigh_cells(edges, s_chain(j)), (2, self.num_cells))
+        c_m = given(_rayleigh_cells(edges, s_start), vec)
 
         # What "lookback" conditions on, in the chain: sample 1 (opposite wall) or sample 2
         # (wall w) inside, the Fréchet min of the two as in `LookbackHazard`.
-        c_o = hazard_given(survive(1, fresh(1)))
-        two = survive(2, fresh(2))
-        c_s = hazard_given(active[1] * (two @ K) + (1.0 - active[1]) * two)
+        a1, a2 = active[0], active[1]
+        g1 = 1.0 - a1 * (1.0 - keep_opp)
+        c_o = given(_rayleigh_cells(edges, s_chain(1)),
+                    jnp.concatenate([g1 * exit_now, g1], axis=1))
+        g2 = 1.0 - a2 * (1.0 - keep_own)
+        step2 = a2 * (K @ exit_now) + (1.0 - a2) * exit_now
+        c_s = given(_rayleigh_cells(edges, s_chain(2)),
+                    jnp.concatenate([g2 * step2, g2], axis=1))
         c_1 = jnp.minimum(c_o, c_s)
-        c_m = hazard_given(phi)
         pos = c_1 > tiny
         ratio = jnp.where(pos, c_m / jnp.where(pos, c_1, 1.0), 1.0)
-        factor = jnp.clip(active[0] * ratio + (1.0 - active[0]), 0.0, 1.0)
+        factor = jnp.clip(a1 * ratio + (1.0 - a1), 0.0, 1.0)
         factor = jnp.where(ok, factor, 1.0)
         return h_l * factor[0] + h_u * factor[1]
 
