@@ -640,12 +640,13 @@ def _rician_kernel(rho, edges):
 
 
 def _rayleigh_cells(edges, s):
-    """Cell masses of the Rayleigh law of scale² `s` (0: all mass in the first cell)."""
+    """Cell masses of the Rayleigh law of scale² `s` (0: all mass in the first cell);
+    broadcasts, the cells on the last axis."""
     pos = s > 0
     inv = jnp.where(pos, 1.0 / jnp.where(pos, s, 1.0), 0.0)
     cdf = -jnp.expm1(-0.5 * edges * edges * inv)
     cdf = jnp.where(pos, cdf, jnp.where(edges > 0, 1.0, 0.0))
-    return jnp.diff(cdf)
+    return jnp.diff(cdf, axis=-1)
 
 
 def _inside_cells(edges, r):
@@ -788,33 +789,43 @@ class DepletionHazard(AbstractHazard):
             VU = keeps[(j + 1) % 2] * move  # odd j: the opposite wall
             moved.append(move)
             kept.append(VU)
-        moved, kept = jnp.stack(moved), jnp.stack(kept)  # (m, n, 4): K V_{j-1}, V_j
         # Window of `age` steps: samples 1…L fully active, sample J = L + 1 a fraction f,
         # its kill and its move each weighted by f (the forward chain's linear ramps):
-        # `((1 - f) + f G_J) ∘ ((1 - f) V_L + f K V_L)`; beyond the window nothing more.
+        # `((1 - f) + f G_J) ∘ ((1 - f) V_L + f K V_L)`, a quadratic in f with the
+        # coefficients `(V_L, G_J V_L + K V_L, G_J K V_L)` (also invariant); beyond the
+        # window nothing more.
+        prevs = [VU0] + kept[:-1]
+        table = jnp.stack([jnp.concatenate(
+            [p, keeps[j % 2] * p + mv, kp], axis=1)  # J = j + 1 odd: the opposite wall
+            for j, (p, mv, kp) in enumerate(zip(prevs, moved, kept, strict=True))])
+        # What "lookback" conditions on, in the chain: sample 1 (opposite wall) inside, or
+        # sample 2 (wall w) inside and moved on (each weighted by its active fraction).
+        Kexit = K @ exit_now
+        lag_o = jnp.concatenate([VU0, keep_opp * exit_now, keep_opp], axis=1)
+        lag_s = jnp.concatenate([VU0, keep_own * exit_now + Kexit, 1.0 + keep_own,
+                                 keep_own * Kexit, keep_own], axis=1)
+
+        # ---- what depends on t: the window's length and the chain's start laws ----
         age_c = jnp.clip(jnp.where(jnp.isfinite(age), age, float(m)), 0.0, float(m))
         L = jnp.minimum(jnp.floor(age_c).astype(jnp.int32), m - 1)
         f = age_c - L.astype(dtype)
-        prev = jnp.where(L == 0, VU0, kept[jnp.maximum(L - 1, 0)])  # V_L, U_L
-        keep_J = jnp.where(L % 2 == 0, keeps[0], keeps[1])  # J = L + 1 odd: opposite
-        vec = ((1.0 - f) + f * keep_J) * ((1.0 - f) * prev + f * moved[L])
+        a1, a2 = active[0], active[1]
+        pis = _rayleigh_cells(edges[None, :], jnp.stack([s_start, s_chain(1), s_chain(2)])
+                              [:, None])  # (3, n)
 
-        def given(pi, V):  # ⟨π, V⟩/⟨π, U⟩ per wall
-            num = pi @ V  # (4,)
+        def given(num, w):  # Σ_k w_k ⟨π, V_k⟩ / Σ_k w_k ⟨π, U_k⟩ per wall
+            num = w @ num.reshape(w.shape[0], 4)
             return num[:2] / jnp.maximum(num[2:], tiny)
 
-        c_m = given(_rayleigh_cells(edges, s_start), vec)
+        def quad(x):
+            return jnp.stack([(1.0 - x) ** 2, x * (1.0 - x), x * x])
 
-        # What "lookback" conditions on, in the chain: sample 1 (opposite wall) or sample 2
-        # (wall w) inside, the Fréchet min of the two as in `LookbackHazard`.
-        a1, a2 = active[0], active[1]
-        g1 = 1.0 - a1 * (1.0 - keep_opp)
-        c_o = given(_rayleigh_cells(edges, s_chain(1)),
-                    jnp.concatenate([g1 * exit_now, g1], axis=1))
-        g2 = 1.0 - a2 * (1.0 - keep_own)
-        step2 = a2 * (K @ exit_now) + (1.0 - a2) * exit_now
-        c_s = given(_rayleigh_cells(edges, s_chain(2)),
-                    jnp.concatenate([g2 * step2, g2], axis=1))
+        def dot(pi, V):  # ⟨π, V⟩ as a reduction (fused: no small matrix product per call)
+            return jnp.sum(pi[:, None] * V, axis=0)
+
+        c_m = given(dot(pis[0], table[L]), quad(f))
+        c_o = given(dot(pis[1], lag_o), jnp.stack([1.0 - a1, a1]))
+        c_s = given(dot(pis[2], lag_s), quad(a2))
         c_1 = jnp.minimum(c_o, c_s)
         pos = c_1 > tiny
         ratio = jnp.where(pos, c_m / jnp.where(pos, c_1, 1.0), 1.0)
