@@ -728,3 +728,63 @@ def test_depletion_time_varying_plant_between_zero_and_lookback():
         d_ti, _ = _depletion_and_lookback(const, cov, t, 0.0, -2.5, 3.0)
         assert 0.0 <= d_tv <= lb_tv * (1 + 1e-12)
         np.testing.assert_allclose(d_tv, d_ti, rtol=0.05)
+
+
+def _forward_chain_factor(hazard, state, inputs, walls):
+    """The depletion factor of the lower wall by the forward chain (round 3's order: the
+    survivors' law moved from the oldest sample to now), in numpy."""
+    m, edges = hazard.num_samples, np.linspace(0.0, hazard.span, hazard.num_cells + 1)
+    K, rho, scale, tau = (np.asarray(x) for x in (state.kernel, state.rho, state.scale,
+                                                  state.lookback.tau[0]))
+    age = float((inputs.t - inputs.t0) / tau)
+    active = np.clip(age - np.arange(1, m + 1) + 1.0, 0.0, 1.0)
+    ell = np.asarray(state.lookback.moments.quadrature)
+    s_now = 0.5 * (float(inputs.cov_y) + ell @ np.asarray(inputs.cov) @ ell) / scale
+    back = min(age, m)
+    s_start = max(1.0 - (1.0 - s_now) * rho ** (-2.0 * back), 0.0)
+
+    def cells(j):  # the chain's Rayleigh law at sample j (j = back: the start)
+        s = 1.0 - (1.0 - s_start) * rho ** (2.0 * max(back - j, 0.0))
+        cdf = -np.expm1(-0.5 * edges**2 / s) if s > 0 else (edges > 0).astype(float)
+        return np.diff(cdf)
+
+    def inside(d):
+        r = min(abs(d) / np.sqrt(scale), 2.0 * hazard.span) if np.isfinite(d) else 99.0
+        return np.clip((r - edges[:-1]) / np.diff(edges), 0.0, 1.0)
+
+    own, opp = inside(float(walls.lower)), inside(float(walls.upper))
+    exit_now = K @ (1.0 - own)
+
+    def kill(phi, j):
+        return phi * (1.0 - active[j - 1] * (1.0 - (opp if j % 2 else own)))
+
+    def move(phi, j):
+        return active[j - 1] * (phi @ K) + (1.0 - active[j - 1]) * phi
+
+    phi = cells(back)
+    for j in range(m, 1, -1):
+        phi = move(kill(phi, j), j)
+    c_m = kill(phi, 1) @ exit_now / kill(phi, 1).sum()
+    one = kill(cells(1), 1)
+    two = move(kill(cells(2), 2), 2)
+    c_1 = min(one @ exit_now / one.sum(), two @ exit_now / two.sum())
+    return np.clip(active[0] * c_m / c_1 + 1.0 - active[0], 0.0, 1.0)
+
+
+@pytest.mark.parametrize("age_steps", [0.4, 1.7, 7.3, 25.5, 80.0])
+def test_depletion_backward_form_matches_forward_chain(age_steps):
+    # `DepletionHazard` evaluates the chain backwards (functions of the cells, invariant in
+    # a solve); the forward chain moves the survivors' law. The same products in another
+    # order: equal to round-off, for a partly active oldest sample (fractional age), a
+    # window that reaches the start and a full one (one-sided: the factor is the ratio).
+    system = _unit(jnp.float64)
+    dep = DepletionHazard()
+    state = dep.init(system)
+    t = jnp.asarray(age_steps * float(state.lookback.tau[0]))
+    cov = 0.8 * stationary_covariance(system.A.value, system.G.value)
+    inputs = HazardInputs.from_covariance(t, cov, system.A.value, system.C, jnp.asarray(0.0))
+    walls = fxjax.Corridor(-2.5, jnp.inf).walls_at(t)
+    ratio = dep(inputs, walls, state) / LookbackHazard()(inputs, walls, state.lookback)
+    ref = _forward_chain_factor(dep, state, inputs, walls)
+    assert age_steps < 5.0 or ref < 0.99  # a real correction once the window is long
+    np.testing.assert_allclose(float(ratio), ref, rtol=1e-12)

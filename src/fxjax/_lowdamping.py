@@ -694,6 +694,11 @@ class DepletionHazard(AbstractHazard):
       `t0` (`HazardInputs.t0 = None`) the whole window counts.
     - Numerics: `num_cells` cells on `[0, span]` (in `σ`), the kernel once in `init`
       (frozen at `t`, per evaluation, for a time-varying plant).
+      The chain is evaluated in its backward (function) form: the products of the kernel
+      and the walls' kills over the window depend on neither `t` nor `Σ(t)`, so for a
+      time-invariant plant and fixed walls they are loop invariants of the solve (computed
+      once by XLA's loop-invariant code motion); an evaluation adds a gather and three
+      reductions of length `num_cells` (the same values as the forward chain).
     - Broad band (`ρ → 0`): `c_m = c_1`, so `h = "lookback"` (which tends to `"rice"`).
     """
 
