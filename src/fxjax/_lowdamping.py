@@ -640,12 +640,13 @@ def _rician_kernel(rho, edges):
 
 
 def _rayleigh_cells(edges, s):
-    """Cell masses of the Rayleigh law of scale² `s` (0: all mass in the first cell)."""
+    """Cell masses of the Rayleigh law of scale² `s` (0: all mass in the first cell);
+    broadcasts, the cells on the last axis."""
     pos = s > 0
     inv = jnp.where(pos, 1.0 / jnp.where(pos, s, 1.0), 0.0)
     cdf = -jnp.expm1(-0.5 * edges * edges * inv)
     cdf = jnp.where(pos, cdf, jnp.where(edges > 0, 1.0, 0.0))
-    return jnp.diff(cdf)
+    return jnp.diff(cdf, axis=-1)
 
 
 def _inside_cells(edges, r):
@@ -693,6 +694,11 @@ class DepletionHazard(AbstractHazard):
       `t0` (`HazardInputs.t0 = None`) the whole window counts.
     - Numerics: `num_cells` cells on `[0, span]` (in `σ`), the kernel once in `init`
       (frozen at `t`, per evaluation, for a time-varying plant).
+      The chain is evaluated in its backward (function) form: the products of the kernel
+      and the walls' kills over the window depend on neither `t` nor `Σ(t)`, so for a
+      time-invariant plant and fixed walls they are loop invariants of the solve (computed
+      once by XLA's loop-invariant code motion); an evaluation adds a gather and three
+      reductions of length `num_cells` (the same values as the forward chain).
     - Broad band (`ρ → 0`): `c_m = c_1`, so `h = "lookback"` (which tends to `"rice"`).
     """
 
@@ -763,38 +769,72 @@ class DepletionHazard(AbstractHazard):
         r_l, r_u = level(walls.lower), level(walls.upper)
         own = jnp.stack([r_l, r_u])  # wall w's level; rows: lower, upper
         opp = jnp.stack([r_u, r_l])
-        kill_own = jax.vmap(lambda r: _inside_cells(edges, r))(own)  # (2, n)
-        kill_opp = jax.vmap(lambda r: _inside_cells(edges, r))(opp)
-        exit_now = (1.0 - kill_own) @ K.T  # P(a_0 beyond wall w's level | a_1 in cell i)
+        keep_own = jax.vmap(lambda r: _inside_cells(edges, r))(own).T  # (n, 2)
+        keep_opp = jax.vmap(lambda r: _inside_cells(edges, r))(opp).T
 
-        def survive(j, phi):  # sample j: the opposite wall if j is odd, else wall w
-            keep = jnp.where(j % 2 == 1, kill_opp, kill_own)
-            return phi * (1.0 - active[j - 1] * (1.0 - keep))
+        # ---- the chain in its backward (function) form. With `G_j = diag(keep at sample
+        # j)` (the opposite wall's at odd j, wall w's at even j) the survivors' law now is
+        # `π G_m K G_{m-1} … K G_1`, so `c_m = ⟨π, V⟩/⟨π, U⟩` with `V_L = G_L K V_{L-1}`,
+        # `V_0 = K(1 - keep_own)` (a crossing now) and `U` the same from `U_0 = 1`. These
+        # depend on the plant and the walls only, not on `t` or `Σ(t)`: no `t`-dependent
+        # operand enters the recursion, so for a time-invariant plant and fixed walls it is
+        # invariant across the solve (XLA's loop-invariant code motion takes it out of the
+        # solver's loop), and what each evaluation adds is one gather and a few vectors. ----
+        exit_now = K @ (1.0 - keep_own)  # (n, 2): P(a_0 beyond wall w's level | a_1 = cell)
+        ones = jnp.ones_like(exit_now)
+        VU0 = jnp.concatenate([exit_now, ones], axis=1)  # (n, 4): V, U per wall
+        keeps = (jnp.concatenate([keep_opp, keep_opp], axis=1),
+                 jnp.concatenate([keep_own, keep_own], axis=1))
 
-        def older_to_newer(i, phi):  # kill at sample j = m - i, then move to sample j - 1
-            j = m - i
-            phi = survive(j, phi)
-            return active[j - 1] * (phi @ K) + (1.0 - active[j - 1]) * phi
+        # Unrolled (a static Python loop: no loop in the compiled vector field that would
+        # keep the invariant products inside the solver's loop).
+        moved, kept, VU = [], [], VU0
+        for j in range(1, m + 1):  # from sample j - 1 to sample j
+            move = VU if j == 1 else K @ VU  # no move between sample 1 and its kill
+            VU = keeps[(j + 1) % 2] * move  # odd j: the opposite wall
+            moved.append(move)
+            kept.append(VU)
+        # Window of `age` steps: samples 1…L fully active, sample J = L + 1 a fraction f,
+        # its kill and its move each weighted by f (the forward chain's linear ramps):
+        # `((1 - f) + f G_J) ∘ ((1 - f) V_L + f K V_L)`, a quadratic in f with the
+        # coefficients `(V_L, G_J V_L + K V_L, G_J K V_L)` (also invariant); beyond the
+        # window nothing more.
+        prevs = [VU0] + kept[:-1]
+        table = jnp.stack([jnp.concatenate(
+            [p, keeps[j % 2] * p + mv, kp], axis=1)  # J = j + 1 odd: the opposite wall
+            for j, (p, mv, kp) in enumerate(zip(prevs, moved, kept, strict=True))])
+        # What "lookback" conditions on, in the chain: sample 1 (opposite wall) inside, or
+        # sample 2 (wall w) inside and moved on (each weighted by its active fraction).
+        Kexit = K @ exit_now
+        lag_o = jnp.concatenate([VU0, keep_opp * exit_now, keep_opp], axis=1)
+        lag_s = jnp.concatenate([VU0, keep_own * exit_now + Kexit, 1.0 + keep_own,
+                                 keep_own * Kexit, keep_own], axis=1)
 
-        phi = jnp.broadcast_to(_rayleigh_cells(edges, s_start), (2, self.num_cells))
-        phi = survive(1, jax.lax.fori_loop(0, m - 1, older_to_newer, phi))
+        # ---- what depends on t: the window's length and the chain's start laws ----
+        age_c = jnp.clip(jnp.where(jnp.isfinite(age), age, float(m)), 0.0, float(m))
+        L = jnp.minimum(jnp.floor(age_c).astype(jnp.int32), m - 1)
+        f = age_c - L.astype(dtype)
+        a1, a2 = active[0], active[1]
+        pis = _rayleigh_cells(edges[None, :], jnp.stack([s_start, s_chain(1), s_chain(2)])
+                              [:, None])  # (3, n)
 
-        def hazard_given(phi):  # the chain's P(a_0 beyond wall w's level | the past in phi)
-            return jnp.sum(phi * exit_now, axis=1) / jnp.maximum(jnp.sum(phi, axis=1), tiny)
+        def given(num, w):  # Σ_k w_k ⟨π, V_k⟩ / Σ_k w_k ⟨π, U_k⟩ per wall
+            num = w @ num.reshape(w.shape[0], 4)
+            return num[:2] / jnp.maximum(num[2:], tiny)
 
-        def fresh(j):
-            return jnp.broadcast_to(_rayleigh_cells(edges, s_chain(j)), (2, self.num_cells))
+        def quad(x):
+            return jnp.stack([(1.0 - x) ** 2, x * (1.0 - x), x * x])
 
-        # What "lookback" conditions on, in the chain: sample 1 (opposite wall) or sample 2
-        # (wall w) inside, the Fréchet min of the two as in `LookbackHazard`.
-        c_o = hazard_given(survive(1, fresh(1)))
-        two = survive(2, fresh(2))
-        c_s = hazard_given(active[1] * (two @ K) + (1.0 - active[1]) * two)
+        def dot(pi, V):  # ⟨π, V⟩ as a reduction (fused: no small matrix product per call)
+            return jnp.sum(pi[:, None] * V, axis=0)
+
+        c_m = given(dot(pis[0], table[L]), quad(f))
+        c_o = given(dot(pis[1], lag_o), jnp.stack([1.0 - a1, a1]))
+        c_s = given(dot(pis[2], lag_s), quad(a2))
         c_1 = jnp.minimum(c_o, c_s)
-        c_m = hazard_given(phi)
         pos = c_1 > tiny
         ratio = jnp.where(pos, c_m / jnp.where(pos, c_1, 1.0), 1.0)
-        factor = jnp.clip(active[0] * ratio + (1.0 - active[0]), 0.0, 1.0)
+        factor = jnp.clip(a1 * ratio + (1.0 - a1), 0.0, 1.0)
         factor = jnp.where(ok, factor, 1.0)
         return h_l * factor[0] + h_u * factor[1]
 
