@@ -15,7 +15,7 @@ from jaxtyping import Array, Float
 
 from .._corridor import Corridor
 from .._walls import AbstractSmoothWall
-from ._geometry import ray_clearance_walls
+from ._geometry import ray_clearance_walls, tangent_slots
 from ._obstacles import AbstractObstacle, _cross
 from ._path import BSplinePath
 
@@ -161,7 +161,9 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
     speed = path.speed
     concrete = not any(isinstance(x, Tracer) for x in (bad, speed))
     if walls == "exact":
-        lower, upper, count = ray_clearance_walls(path, obstacles, num_samples, max_jumps)
+        lower, upper, count, tangencies = ray_clearance_walls(path, obstacles, num_samples,
+                                                              max_jumps)
+        slots = tangent_slots(lower.geometry.prims, max_jumps)
         concrete = concrete and not isinstance(count, Tracer)
     if concrete:
         bad_np = np.asarray(bad)
@@ -176,6 +178,10 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
         if walls == "exact" and int(count) > max_jumps:
             raise ValueError(f"a wall switches obstacle {int(count)} times, more than "
                              f"`max_jumps` = {max_jumps}; raise `max_jumps`")
+        if walls == "exact" and int(count) <= max_jumps and int(tangencies) > slots:
+            raise ValueError(f"a wall's ray grazes a disc {int(tangencies)} times, more than "
+                             f"two per disc ({slots}); the path winds round a disc, which "
+                             f"the tangent ladders do not support")
     elif _check:
         s = eqx.error_if(s, bad[0], "the path starts inside an obstacle")
         s = eqx.error_if(s, jnp.any(bad), "the path enters or crosses an obstacle")
@@ -183,6 +189,10 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
         if walls == "exact":
             s = eqx.error_if(s, count > max_jumps, "a clearance wall switches obstacle more "
                              "times than `max_jumps`; raise `max_jumps`")
+            s = eqx.error_if(s, (count <= max_jumps) & (tangencies > slots),
+                             "a clearance wall's ray grazes a disc more than twice per disc; "
+                             "the path winds round a disc, which the tangent ladders do not "
+                             "support")
     speed_safe = jnp.where(speed > 0, speed, 1.0)
     knots = s / speed_safe
     if walls == "interpolated":

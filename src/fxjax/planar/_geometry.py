@@ -293,7 +293,8 @@ class RayClearanceWall(AbstractWall):
 
 
 def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
-    """`(breaks (J,), pieces (J+1,), count)` of one side."""
+    """`(breaks (J,), soft_breaks (L,), pieces (J+1,), count, tangencies)` of one side:
+    `count` switches, `tangencies` of them where a disc appears or vanishes."""
     knots = geometry.knots
     N = knots.shape[0]
     none = geometry.prims.size
@@ -354,9 +355,27 @@ def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
     T = knots[-1]
     breaks = jnp.where(used, tau, T)
     pieces = jnp.concatenate([hits[:1], b])
+    # Tangent ladders only where a disc appears or vanishes: the switches of that kind are
+    # gathered into `tangent_slots(...)` slots (two per disc), so the unused ladders that
+    # would otherwise become empty quadrature panels (five per switch slot) are not built.
+    prim = jnp.where(kind == 1, a, b)
+    num_segments = geometry.prims.starts.shape[0]
+    tangent = used & (kind > 0) & (prim >= num_segments) & (prim < none)
+    tangencies = jnp.sum(tangent)
+    slots = tangent_slots(geometry.prims, max_jumps)
+    if slots == 0:
+        return breaks, jnp.zeros((0,), knots.dtype), pieces, count, tangencies
+    (which,) = jnp.nonzero(tangent, size=slots, fill_value=0)
+    on = jnp.arange(slots) < tangencies
     soft = jax.vmap(functools.partial(_tangent_ladder, geometry, sign, knots))(
-        jnp.where(used, tau, T), jnp.where(kind == 1, a, b), kind, used)
-    return breaks, soft.reshape(-1), pieces, count
+        jnp.where(on, tau[which], T), prim[which], kind[which], on)
+    return breaks, soft.reshape(-1), pieces, count, tangencies
+
+
+def tangent_slots(prims: Primitives, max_jumps: int) -> int:
+    """Tangent-ladder slots per wall (static): two per disc (a ray meets a disc's edge
+    where the disc appears and where it vanishes), at most `max_jumps`."""
+    return min(max_jumps, 2 * prims.centres.shape[0])
 
 
 def _tangent_ladder(geometry: PathGeometry, sign, knots, tau, prim, kind, used):
@@ -395,12 +414,15 @@ def _tangent_ladder(geometry: PathGeometry, sign, knots, tau, prim, kind, used):
 
 
 def ray_clearance_walls(path: BSplinePath, obstacles, num_samples: int, max_jumps: int):
-    """`(lower, upper, count)`: the two `RayClearanceWall`s and the number of switches found
-    (for the check that `max_jumps` slots suffice)."""
+    """`(lower, upper, count, tangencies)`: the two `RayClearanceWall`s, the number of
+    switches found and how many of them are disc tangencies, the larger of the two walls
+    each (for the checks that `max_jumps` and `tangent_slots` suffice)."""
     geometry = path_geometry(path, obstacles, num_samples)
-    walls, counts = [], []
+    walls, counts, tangents = [], [], []
     for sign in (-1.0, 1.0):
-        breaks, soft, pieces, count = _locate_switches(geometry, sign, max_jumps)
+        breaks, soft, pieces, count, tangencies = _locate_switches(geometry, sign, max_jumps)
         walls.append(RayClearanceWall(geometry, breaks, soft, pieces, sign))
         counts.append(count)
-    return walls[0], walls[1], jnp.maximum(counts[0], counts[1])
+        tangents.append(tangencies)
+    return (walls[0], walls[1], jnp.maximum(counts[0], counts[1]),
+            jnp.maximum(tangents[0], tangents[1]))
