@@ -160,6 +160,8 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
     bad = _crossings(points, obstacles)
     speed = path.speed
     concrete = not any(isinstance(x, Tracer) for x in (bad, speed))
+    count = tangencies = jnp.zeros((), jnp.int32)
+    slots = 0
     if walls == "exact":
         lower, upper, count, tangencies = ray_clearance_walls(path, obstacles, num_samples,
                                                               max_jumps)
