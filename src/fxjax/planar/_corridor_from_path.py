@@ -136,7 +136,10 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
       `"interpolated"`: the former `ClearanceWall`s, C¹ Hermite curves through the samples
       that take each switch over one sample interval as a steep ramp.
     - `max_jumps`: switch slots per wall (static; unused slots sit at `T`, where they do
-      nothing). A path with more switches on one side raises at run time.
+      nothing). A path with more switches on one side raises at run time. Of these, at most
+      two per disc (where its edge appears or vanishes) get the refined panels beside a
+      tangency; a path winding round a disc so that one wall grazes it more often raises
+      (use `walls="interpolated"` for it).
 
     **Returns:** a `Corridor` that `first_excursion` and `first_excursion_batch` accept.
 
@@ -182,8 +185,9 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
                              f"`max_jumps` = {max_jumps}; raise `max_jumps`")
         if walls == "exact" and int(count) <= max_jumps and int(tangencies) > slots:
             raise ValueError(f"a wall's ray grazes a disc {int(tangencies)} times, more than "
-                             f"two per disc ({slots}); the path winds round a disc, which "
-                             f"the tangent ladders do not support")
+                             f"two per disc ({slots}): the path winds round a disc, which "
+                             f"exact walls do not support; use `walls='interpolated'` for "
+                             f"this path")
     elif _check:
         s = eqx.error_if(s, bad[0], "the path starts inside an obstacle")
         s = eqx.error_if(s, jnp.any(bad), "the path enters or crosses an obstacle")
@@ -193,8 +197,8 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
                              "times than `max_jumps`; raise `max_jumps`")
             s = eqx.error_if(s, (count <= max_jumps) & (tangencies > slots),
                              "a clearance wall's ray grazes a disc more than twice per disc; "
-                             "the path winds round a disc, which the tangent ladders do not "
-                             "support")
+                             "the path winds round a disc, which exact walls do not "
+                             "support; use walls='interpolated' for this path")
     speed_safe = jnp.where(speed > 0, speed, 1.0)
     knots = s / speed_safe
     if walls == "interpolated":
