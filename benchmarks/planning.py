@@ -42,7 +42,12 @@ STRAIGHT = jnp.stack([jnp.linspace(0.0, 40.0, 8), jnp.zeros(8)], -1)
 
 
 def main():
-    lines = [f"# Planning benchmark ({'quick' if QUICK else 'full'})", ""]
+    lines = [f"# Planning benchmark ({'quick' if QUICK else 'full'})", "",
+             "Notebook channel (banks ±2, two rocks, a ledge; Example 1 plant, U = 1, 8 control "
+             f"points, {NUM_SAMPLES} samples, float64); written by `PYTHONPATH=src python "
+             "benchmarks/planning.py`. Targets (issue 10): value and gradient ≤ 5 ms and ≤ 3× "
+             "forward, compile ≤ 10 s, `optimise_path` ≤ 1 s, `optimise_paths` 64 × 60 ≤ 5 s "
+             "with best J ≤ 40.090.", ""]
     info = machine()
     load = os.getloadavg()
     lines += [f"Machine: {info['cpu']}, {info['cores']} cores, jax {info['jax']}; load average "
