@@ -604,20 +604,55 @@ register_hazard("lookback", LookbackHazard)
 # ======================================================================================
 
 
-def _coherence(A, G, C, moments: SpectralMoments, tau):
-    """`(ρ, σ²)`: the coherence `|E[z(t) z̄(t-τ)]| / E|z|²` of the analytic signal
-    `z = y + iŷ` of the stationary plant at lag `τ`, and `σ² = E|z|²/2` (the Rayleigh scale
-    of the envelope `|z|`)."""
+def _coherence(A, G, C, moments: SpectralMoments, tau, num_samples: int):
+    """`(ρ, σ²)`: the one-step coherence of the envelope chain and `σ² = E|z|²/2` (the
+    Rayleigh scale of the envelope `|z|`) of the analytic signal `z = y + iŷ` of the
+    stationary plant, for samples `τ` apart.
+
+    The exact coherences `γ_k = |E[z(t) z̄(t-kτ)]| / E|z|²` over the window (`k = 1…m`) are
+    not a geometric sequence for several modes (their phases drift apart and realign, their
+    decay rates differ); the chain's `ρ^k` is. `γ_k²` is the correlation of the squared
+    envelope `|z|²` at lag `kτ` (exact for a circular complex Gaussian `z`), `ρ^{2k}` the
+    chain's, so `ρ` is taken such that the two have the same sum over the window,
+    `Σ_k ρ^{2k} = Σ_k γ_k²` (the squared envelope's memory over the window; the integral
+    time scale matched, as in fitting an AR(1) model). One lightly damped mode: `γ_k ≈ γ_1^k`,
+    so `ρ ≈ γ_1 ≈ e^{-ζωτ}`. Differentiable: the root by bisection, then one Newton step
+    (the implicit-function gradient)."""
     from ._spectral import stationary_covariance
 
+    dtype = A.dtype
     cov = stationary_covariance(A, G)
     ell = moments.quadrature
-    R = expm(A * tau) @ cov  # Cov(x(t), x(t-τ))
-    re = C @ R @ C + ell @ R @ ell
-    im = ell @ R @ C - C @ R @ ell
+    Phi = expm(A * tau)
     power = C @ cov @ C + ell @ cov @ ell  # E|z|²
-    rho = jnp.sqrt(re * re + im * im) / power
-    return jnp.clip(rho, 0.0, 1.0 - 1e-6), 0.5 * power
+    R, total = cov, jnp.zeros((), dtype)
+    for _ in range(num_samples):
+        R = Phi @ R  # Cov(x(t), x(t - kτ))
+        re = C @ R @ C + ell @ R @ ell
+        im = ell @ R @ C - C @ R @ ell
+        total = total + (re * re + im * im)
+    ok = power > jnp.finfo(dtype).tiny
+    power_s = jnp.where(ok, power, 1.0)
+    x_max = (1.0 - 1e-6) ** 2
+    ks = jnp.arange(1, num_samples + 1, dtype=dtype)
+    target = jnp.clip(jnp.where(ok, total / (power_s * power_s), 0.0), 0.0,
+                      jnp.sum(x_max**ks))
+
+    def f(x):  # Σ_k x^k, x = ρ²
+        return jnp.sum(x ** ks)
+
+    def bisect(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        below = f(mid) < target
+        return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, 60, bisect, (jnp.zeros((), dtype), jnp.asarray(x_max, dtype)))
+    x0 = jax.lax.stop_gradient(0.5 * (lo + hi))
+    df = jnp.sum(ks * x0 ** (ks - 1.0))
+    x = jnp.clip(x0 - (f(x0) - target) / df, 0.0, x_max)
+    rho = jnp.sqrt(jnp.maximum(x, jnp.finfo(dtype).tiny))
+    return rho, 0.5 * power
 
 
 def _cell_edges(num_cells: int, span: float, dtype):
@@ -719,7 +754,8 @@ class DepletionHazard(AbstractHazard):
         if not isinstance(state, _OpportunityTI):
             return state
         A = system.A.value
-        rho, scale = _coherence(A, system.G.value, system.C, state.moments, state.tau[0])
+        rho, scale = _coherence(A, system.G.value, system.C, state.moments, state.tau[0],
+                                 self.num_samples)
         edges = _cell_edges(self.num_cells, self.span, A.dtype)
         return _ChainConstants(state, rho, scale, _rician_kernel(rho, edges))
 
@@ -728,12 +764,14 @@ class DepletionHazard(AbstractHazard):
         if isinstance(state, _ChainConstants):
             h_l, h_u, moments = self.lookback.wall_terms(inputs, walls, state.lookback)
             rho, scale, K, tau = state.rho, state.scale, state.kernel, state.lookback.tau[0]
+            past_scale = None
         else:
             h_l, h_u, moments = self.lookback.wall_terms(inputs, walls, state)
             A, G = inputs.A, state.G(inputs.t)
             tau = jnp.pi / moments.centroid_frequency  # frozen: half a period
-            rho, scale = _coherence(A, G, inputs.C, moments, tau)
+            rho, scale = _coherence(A, G, inputs.C, moments, tau, self.num_samples)
             K = _rician_kernel(rho, _cell_edges(self.num_cells, self.span, dtype))
+            past_scale = self._past_scales(inputs, state, moments, tau, scale)
         edges = _cell_edges(self.num_cells, self.span, dtype)
         ok = moments.valid & jnp.isfinite(rho) & (scale > 0)
         scale = jnp.where(ok, scale, 1.0)
@@ -759,18 +797,36 @@ class DepletionHazard(AbstractHazard):
         def s_chain(j):  # the chain's own (unkilled) variance at sample j
             return 1.0 - (1.0 - s_start) * jnp.exp(2.0 * log_rho * jnp.maximum(back - j, 0.0))
 
-        sd = jnp.sqrt(scale)
         big = jnp.asarray(2.0 * self.span, dtype)
-
-        def level(d):
-            return jnp.where(jnp.isfinite(d), jnp.minimum(jnp.abs(d) / sd, big), big)
-
         tiny = jnp.finfo(dtype).tiny
-        r_l, r_u = level(walls.lower), level(walls.upper)
-        own = jnp.stack([r_l, r_u])  # wall w's level; rows: lower, upper
-        opp = jnp.stack([r_u, r_l])
-        keep_own = jax.vmap(lambda r: _inside_cells(edges, r))(own).T  # (n, 2)
-        keep_opp = jax.vmap(lambda r: _inside_cells(edges, r))(opp).T
+
+        def keeps_for(sd):  # the kept fractions of the cells, own and opposite wall, (n, 2)
+            def level(d):
+                return jnp.where(jnp.isfinite(d), jnp.minimum(jnp.abs(d) / sd, big), big)
+
+            r_l, r_u = level(walls.lower), level(walls.upper)
+            own = jnp.stack([r_l, r_u])  # wall w's level; rows: lower, upper
+            opp = jnp.stack([r_u, r_l])
+            return (jax.vmap(lambda r: _inside_cells(edges, r))(own).T,
+                    jax.vmap(lambda r: _inside_cells(edges, r))(opp).T)
+
+        # Time-invariant plant: one envelope scale over the window. Time-varying plant: the
+        # chain's cells are in units of the frozen stationary scale at each sample's time
+        # (the kernel is the present one), so sample j kills at its own level
+        # |d| / σ(t - jτ) (a growing variance brings the walls nearer over the window).
+        if past_scale is None:
+            keep_own, keep_opp = keeps_for(jnp.sqrt(scale))
+            own_at = [keep_own] * (m + 1)
+            opp_at = [keep_opp] * (m + 1)
+        else:
+            own_all, opp_all = jax.vmap(keeps_for)(jnp.sqrt(past_scale))  # (m + 1, n, 2)
+            own_at = [own_all[j] for j in range(m + 1)]
+            opp_at = [opp_all[j] for j in range(m + 1)]
+            keep_own, keep_opp = own_at[0], opp_at[0]
+
+        def keep4(j):  # sample j's kill (odd j: the opposite wall), for V and U: (n, 4)
+            kp = opp_at[j] if j % 2 == 1 else own_at[j]
+            return jnp.concatenate([kp, kp], axis=1)
 
         # ---- the chain in its backward (function) form. With `G_j = diag(keep at sample
         # j)` (the opposite wall's at odd j, wall w's at even j) the survivors' law now is
@@ -783,15 +839,13 @@ class DepletionHazard(AbstractHazard):
         exit_now = K @ (1.0 - keep_own)  # (n, 2): P(a_0 beyond wall w's level | a_1 = cell)
         ones = jnp.ones_like(exit_now)
         VU0 = jnp.concatenate([exit_now, ones], axis=1)  # (n, 4): V, U per wall
-        keeps = (jnp.concatenate([keep_opp, keep_opp], axis=1),
-                 jnp.concatenate([keep_own, keep_own], axis=1))
 
         # Unrolled (a static Python loop: no loop in the compiled vector field that would
         # keep the invariant products inside the solver's loop).
         moved, kept, VU = [], [], VU0
         for j in range(1, m + 1):  # from sample j - 1 to sample j
             move = VU if j == 1 else K @ VU  # no move between sample 1 and its kill
-            VU = keeps[(j + 1) % 2] * move  # odd j: the opposite wall
+            VU = keep4(j) * move  # odd j: the opposite wall
             moved.append(move)
             kept.append(VU)
         # Window of `age` steps: samples 1…L fully active, sample J = L + 1 a fraction f,
@@ -801,14 +855,14 @@ class DepletionHazard(AbstractHazard):
         # window nothing more.
         prevs = [VU0] + kept[:-1]
         table = jnp.stack([jnp.concatenate(
-            [p, keeps[j % 2] * p + mv, kp], axis=1)  # J = j + 1 odd: the opposite wall
+            [p, keep4(j + 1) * p + mv, kp], axis=1)
             for j, (p, mv, kp) in enumerate(zip(prevs, moved, kept, strict=True))])
         # What "lookback" conditions on, in the chain: sample 1 (opposite wall) inside, or
         # sample 2 (wall w) inside and moved on (each weighted by its active fraction).
         Kexit = K @ exit_now
-        lag_o = jnp.concatenate([VU0, keep_opp * exit_now, keep_opp], axis=1)
-        lag_s = jnp.concatenate([VU0, keep_own * exit_now + Kexit, 1.0 + keep_own,
-                                 keep_own * Kexit, keep_own], axis=1)
+        k1, k2 = opp_at[1], own_at[2]
+        lag_o = jnp.concatenate([VU0, k1 * exit_now, k1], axis=1)
+        lag_s = jnp.concatenate([VU0, k2 * exit_now + Kexit, 1.0 + k2, k2 * Kexit, k2], axis=1)
 
         # ---- what depends on t: the window's length and the chain's start laws ----
         age_c = jnp.clip(jnp.where(jnp.isfinite(age), age, float(m)), 0.0, float(m))
@@ -837,6 +891,32 @@ class DepletionHazard(AbstractHazard):
         factor = jnp.clip(a1 * ratio + (1.0 - a1), 0.0, 1.0)
         factor = jnp.where(ok, factor, 1.0)
         return h_l * factor[0] + h_u * factor[1]
+
+
+    def _past_scales(self, inputs: HazardInputs, state: _TimeVaryingPlant, moments, tau,
+                     scale):
+        """`σ²(t - jτ)`, `j = 0…m`, of a time-varying plant: the frozen stationary envelope
+        scale `E|z|²/2` of the plant at each sample's time (`ŷ`'s projection frozen at `t`),
+        clamped to the solve's start `t0` (the plant before it is not asked for: samples
+        there kill nothing). Where `t0` is unknown, or a frozen plant has no stationary
+        covariance (unstable), the present scale."""
+        from ._spectral import stationary_covariance
+
+        dtype = inputs.cov_y.dtype
+        js = jnp.arange(self.num_samples + 1, dtype=dtype)
+        if inputs.t0 is None:
+            return jnp.full(js.shape, scale, dtype)
+        times = jnp.maximum(inputs.t - js * tau, inputs.t0)
+        ell = moments.quadrature
+        C = inputs.C
+
+        def at(s):
+            cov = stationary_covariance(state.A(s), state.G(s))
+            return 0.5 * (C @ cov @ C + ell @ cov @ ell)
+
+        past = jax.vmap(at)(times)
+        ok = jnp.isfinite(past) & (past > variance_floor(dtype) * scale)
+        return jnp.where(ok, past, scale).at[0].set(scale)
 
 
 register_hazard("depletion", DepletionHazard)
