@@ -764,14 +764,12 @@ class DepletionHazard(AbstractHazard):
         if isinstance(state, _ChainConstants):
             h_l, h_u, moments = self.lookback.wall_terms(inputs, walls, state.lookback)
             rho, scale, K, tau = state.rho, state.scale, state.kernel, state.lookback.tau[0]
-            past_scale = None
         else:
             h_l, h_u, moments = self.lookback.wall_terms(inputs, walls, state)
             A, G = inputs.A, state.G(inputs.t)
             tau = jnp.pi / moments.centroid_frequency  # frozen: half a period
             rho, scale = _coherence(A, G, inputs.C, moments, tau, self.num_samples)
             K = _rician_kernel(rho, _cell_edges(self.num_cells, self.span, dtype))
-            past_scale = self._past_scales(inputs, state, moments, tau, scale)
         edges = _cell_edges(self.num_cells, self.span, dtype)
         ok = moments.valid & jnp.isfinite(rho) & (scale > 0)
         scale = jnp.where(ok, scale, 1.0)
@@ -797,36 +795,18 @@ class DepletionHazard(AbstractHazard):
         def s_chain(j):  # the chain's own (unkilled) variance at sample j
             return 1.0 - (1.0 - s_start) * jnp.exp(2.0 * log_rho * jnp.maximum(back - j, 0.0))
 
+        sd = jnp.sqrt(scale)
         big = jnp.asarray(2.0 * self.span, dtype)
+
+        def level(d):
+            return jnp.where(jnp.isfinite(d), jnp.minimum(jnp.abs(d) / sd, big), big)
+
         tiny = jnp.finfo(dtype).tiny
-
-        def keeps_for(sd):  # the kept fractions of the cells, own and opposite wall, (n, 2)
-            def level(d):
-                return jnp.where(jnp.isfinite(d), jnp.minimum(jnp.abs(d) / sd, big), big)
-
-            r_l, r_u = level(walls.lower), level(walls.upper)
-            own = jnp.stack([r_l, r_u])  # wall w's level; rows: lower, upper
-            opp = jnp.stack([r_u, r_l])
-            return (jax.vmap(lambda r: _inside_cells(edges, r))(own).T,
-                    jax.vmap(lambda r: _inside_cells(edges, r))(opp).T)
-
-        # Time-invariant plant: one envelope scale over the window. Time-varying plant: the
-        # chain's cells are in units of the frozen stationary scale at each sample's time
-        # (the kernel is the present one), so sample j kills at its own level
-        # |d| / σ(t - jτ) (a growing variance brings the walls nearer over the window).
-        if past_scale is None:
-            keep_own, keep_opp = keeps_for(jnp.sqrt(scale))
-            own_at = [keep_own] * (m + 1)
-            opp_at = [keep_opp] * (m + 1)
-        else:
-            own_all, opp_all = jax.vmap(keeps_for)(jnp.sqrt(past_scale))  # (m + 1, n, 2)
-            own_at = [own_all[j] for j in range(m + 1)]
-            opp_at = [opp_all[j] for j in range(m + 1)]
-            keep_own, keep_opp = own_at[0], opp_at[0]
-
-        def keep4(j):  # sample j's kill (odd j: the opposite wall), for V and U: (n, 4)
-            kp = opp_at[j] if j % 2 == 1 else own_at[j]
-            return jnp.concatenate([kp, kp], axis=1)
+        r_l, r_u = level(walls.lower), level(walls.upper)
+        own = jnp.stack([r_l, r_u])  # wall w's level; rows: lower, upper
+        opp = jnp.stack([r_u, r_l])
+        keep_own = jax.vmap(lambda r: _inside_cells(edges, r))(own).T  # (n, 2)
+        keep_opp = jax.vmap(lambda r: _inside_cells(edges, r))(opp).T
 
         # ---- the chain in its backward (function) form. With `G_j = diag(keep at sample
         # j)` (the opposite wall's at odd j, wall w's at even j) the survivors' law now is
@@ -839,13 +819,15 @@ class DepletionHazard(AbstractHazard):
         exit_now = K @ (1.0 - keep_own)  # (n, 2): P(a_0 beyond wall w's level | a_1 = cell)
         ones = jnp.ones_like(exit_now)
         VU0 = jnp.concatenate([exit_now, ones], axis=1)  # (n, 4): V, U per wall
+        keeps = (jnp.concatenate([keep_opp, keep_opp], axis=1),
+                 jnp.concatenate([keep_own, keep_own], axis=1))
 
         # Unrolled (a static Python loop: no loop in the compiled vector field that would
         # keep the invariant products inside the solver's loop).
         moved, kept, VU = [], [], VU0
         for j in range(1, m + 1):  # from sample j - 1 to sample j
             move = VU if j == 1 else K @ VU  # no move between sample 1 and its kill
-            VU = keep4(j) * move  # odd j: the opposite wall
+            VU = keeps[(j + 1) % 2] * move  # odd j: the opposite wall
             moved.append(move)
             kept.append(VU)
         # Window of `age` steps: samples 1…L fully active, sample J = L + 1 a fraction f,
@@ -855,14 +837,14 @@ class DepletionHazard(AbstractHazard):
         # window nothing more.
         prevs = [VU0] + kept[:-1]
         table = jnp.stack([jnp.concatenate(
-            [p, keep4(j + 1) * p + mv, kp], axis=1)
+            [p, keeps[j % 2] * p + mv, kp], axis=1)  # J = j + 1 odd: the opposite wall
             for j, (p, mv, kp) in enumerate(zip(prevs, moved, kept, strict=True))])
         # What "lookback" conditions on, in the chain: sample 1 (opposite wall) inside, or
         # sample 2 (wall w) inside and moved on (each weighted by its active fraction).
         Kexit = K @ exit_now
-        k1, k2 = opp_at[1], own_at[2]
-        lag_o = jnp.concatenate([VU0, k1 * exit_now, k1], axis=1)
-        lag_s = jnp.concatenate([VU0, k2 * exit_now + Kexit, 1.0 + k2, k2 * Kexit, k2], axis=1)
+        lag_o = jnp.concatenate([VU0, keep_opp * exit_now, keep_opp], axis=1)
+        lag_s = jnp.concatenate([VU0, keep_own * exit_now + Kexit, 1.0 + keep_own,
+                                 keep_own * Kexit, keep_own], axis=1)
 
         # ---- what depends on t: the window's length and the chain's start laws ----
         age_c = jnp.clip(jnp.where(jnp.isfinite(age), age, float(m)), 0.0, float(m))
@@ -891,32 +873,6 @@ class DepletionHazard(AbstractHazard):
         factor = jnp.clip(a1 * ratio + (1.0 - a1), 0.0, 1.0)
         factor = jnp.where(ok, factor, 1.0)
         return h_l * factor[0] + h_u * factor[1]
-
-
-    def _past_scales(self, inputs: HazardInputs, state: _TimeVaryingPlant, moments, tau,
-                     scale):
-        """`σ²(t - jτ)`, `j = 0…m`, of a time-varying plant: the frozen stationary envelope
-        scale `E|z|²/2` of the plant at each sample's time (`ŷ`'s projection frozen at `t`),
-        clamped to the solve's start `t0` (the plant before it is not asked for: samples
-        there kill nothing). Where `t0` is unknown, or a frozen plant has no stationary
-        covariance (unstable), the present scale."""
-        from ._spectral import stationary_covariance
-
-        dtype = inputs.cov_y.dtype
-        js = jnp.arange(self.num_samples + 1, dtype=dtype)
-        if inputs.t0 is None:
-            return jnp.full(js.shape, scale, dtype)
-        times = jnp.maximum(inputs.t - js * tau, inputs.t0)
-        ell = moments.quadrature
-        C = inputs.C
-
-        def at(s):
-            cov = stationary_covariance(state.A(s), state.G(s))
-            return 0.5 * (C @ cov @ C + ell @ cov @ ell)
-
-        past = jax.vmap(at)(times)
-        ok = jnp.isfinite(past) & (past > variance_floor(dtype) * scale)
-        return jnp.where(ok, past, scale).at[0].set(scale)
 
 
 register_hazard("depletion", DepletionHazard)
