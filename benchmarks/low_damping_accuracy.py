@@ -393,14 +393,23 @@ def main():
     parser.add_argument("--max-paths", type=int, default=1_500_000)
     parser.add_argument("--part", choices=PARTS, default=None,
                         help="only fill the MC cache of this part")
+    parser.add_argument("--columns", nargs="+", choices=COLUMNS, default=None,
+                        help="recompute only these columns, the others from the previous "
+                             "results/low_damping.json (the timing is always rerun)")
     args = parser.parse_args()
     cache = fill_mc(args.target_se, args.max_paths, args.part)
     if args.mc_only:
         return
+    previous = {}
+    if args.columns is not None:
+        old = json.loads((RESULTS / "low_damping.json").read_text())
+        previous = {r["case"]["name"]: r["p"] for r in old["rows"]}
     rows = []
     for case in cases():
         mc = cache[case["name"]]
-        p = run_methods(case)
+        p = run_methods(case, args.columns)
+        if args.columns is not None:
+            p = {m: p[m] if m in p else previous[case["name"]][m] for m in COLUMNS}
         rel = {m: p[m] / mc["p"] - 1.0 for m in COLUMNS}
         rows.append(dict(case=case, mc=mc, p=p, rel_err=rel))
     timing = time_methods(next(c for c in cases() if c["name"] == "aubeck_b1.6"))
