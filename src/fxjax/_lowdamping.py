@@ -764,12 +764,14 @@ class DepletionHazard(AbstractHazard):
         if isinstance(state, _ChainConstants):
             h_l, h_u, moments = self.lookback.wall_terms(inputs, walls, state.lookback)
             rho, scale, K, tau = state.rho, state.scale, state.kernel, state.lookback.tau[0]
+            past = None
         else:
             h_l, h_u, moments = self.lookback.wall_terms(inputs, walls, state)
             A, G = inputs.A, state.G(inputs.t)
             tau = jnp.pi / moments.centroid_frequency  # frozen: half a period
             rho, scale = _coherence(A, G, inputs.C, moments, tau, self.num_samples)
             K = _rician_kernel(rho, _cell_edges(self.num_cells, self.span, dtype))
+            past = self._past_chain(inputs, state, moments, tau, rho)
         edges = _cell_edges(self.num_cells, self.span, dtype)
         ok = moments.valid & jnp.isfinite(rho) & (scale > 0)
         scale = jnp.where(ok, scale, 1.0)
@@ -795,18 +797,46 @@ class DepletionHazard(AbstractHazard):
         def s_chain(j):  # the chain's own (unkilled) variance at sample j
             return 1.0 - (1.0 - s_start) * jnp.exp(2.0 * log_rho * jnp.maximum(back - j, 0.0))
 
-        sd = jnp.sqrt(scale)
         big = jnp.asarray(2.0 * self.span, dtype)
-
-        def level(d):
-            return jnp.where(jnp.isfinite(d), jnp.minimum(jnp.abs(d) / sd, big), big)
-
         tiny = jnp.finfo(dtype).tiny
-        r_l, r_u = level(walls.lower), level(walls.upper)
-        own = jnp.stack([r_l, r_u])  # wall w's level; rows: lower, upper
-        opp = jnp.stack([r_u, r_l])
-        keep_own = jax.vmap(lambda r: _inside_cells(edges, r))(own).T  # (n, 2)
-        keep_opp = jax.vmap(lambda r: _inside_cells(edges, r))(opp).T
+
+        def keeps_for(var):  # the kept fractions of the cells, own and opposite wall, (n, 2)
+            pos = var > tiny
+            inv_sd = jnp.where(pos, jax.lax.rsqrt(jnp.where(pos, var, 1.0)), 0.0)
+
+            def level(d):
+                r = jnp.where(jnp.isfinite(d), jnp.abs(d), 0.0) * inv_sd
+                return jnp.where(jnp.isfinite(d) & pos, jnp.minimum(r, big), big)
+
+            r_l, r_u = level(walls.lower), level(walls.upper)
+            own = jnp.stack([r_l, r_u])  # wall w's level; rows: lower, upper
+            opp = jnp.stack([r_u, r_l])
+            return (jax.vmap(lambda r: _inside_cells(edges, r))(own).T,
+                    jax.vmap(lambda r: _inside_cells(edges, r))(opp).T)
+
+        # Time-invariant plant: cells in units of the stationary envelope scale, one kernel,
+        # the chain's own variance from the start law. Time-varying plant: cells at sample j
+        # in units of the true envelope variance there, `P_j` (from the true past
+        # covariance), so every start law is the unit Rayleigh, sample j kills at
+        # `|d| / √P_j`, and the move from sample j + 1 to j has the coherence
+        # `ρ √(P_{j+1}/P_j)` (the same Markov signal, changed variables: a growing variance
+        # is partly new, so the normalised envelope remembers less).
+        if past is None:
+            keep_own, keep_opp = keeps_for(scale)
+            own_at = [keep_own] * (m + 1)
+            opp_at = [keep_opp] * (m + 1)
+            kernels = [K] * m
+        else:
+            P, K_steps = past
+            own_all, opp_all = jax.vmap(keeps_for)(P)  # (m + 1, n, 2)
+            own_at = [own_all[j] for j in range(m + 1)]
+            opp_at = [opp_all[j] for j in range(m + 1)]
+            keep_own, keep_opp = own_at[0], opp_at[0]
+            kernels = [K_steps[j] for j in range(m)]
+
+        def keep4(j):  # sample j's kill (odd j: the opposite wall), for V and U: (n, 4)
+            kp = opp_at[j] if j % 2 == 1 else own_at[j]
+            return jnp.concatenate([kp, kp], axis=1)
 
         # ---- the chain in its backward (function) form. With `G_j = diag(keep at sample
         # j)` (the opposite wall's at odd j, wall w's at even j) the survivors' law now is
@@ -816,18 +846,17 @@ class DepletionHazard(AbstractHazard):
         # operand enters the recursion, so for a time-invariant plant and fixed walls it is
         # invariant across the solve (XLA's loop-invariant code motion takes it out of the
         # solver's loop), and what each evaluation adds is one gather and a few vectors. ----
-        exit_now = K @ (1.0 - keep_own)  # (n, 2): P(a_0 beyond wall w's level | a_1 = cell)
+        # (n, 2): P(a_0 beyond wall w's level | a_1 = cell)
+        exit_now = kernels[0] @ (1.0 - keep_own)
         ones = jnp.ones_like(exit_now)
         VU0 = jnp.concatenate([exit_now, ones], axis=1)  # (n, 4): V, U per wall
-        keeps = (jnp.concatenate([keep_opp, keep_opp], axis=1),
-                 jnp.concatenate([keep_own, keep_own], axis=1))
 
         # Unrolled (a static Python loop: no loop in the compiled vector field that would
         # keep the invariant products inside the solver's loop).
         moved, kept, VU = [], [], VU0
         for j in range(1, m + 1):  # from sample j - 1 to sample j
-            move = VU if j == 1 else K @ VU  # no move between sample 1 and its kill
-            VU = keeps[(j + 1) % 2] * move  # odd j: the opposite wall
+            move = VU if j == 1 else kernels[j - 1] @ VU  # none between sample 1 and its kill
+            VU = keep4(j) * move  # odd j: the opposite wall
             moved.append(move)
             kept.append(VU)
         # Window of `age` steps: samples 1…L fully active, sample J = L + 1 a fraction f,
@@ -837,22 +866,23 @@ class DepletionHazard(AbstractHazard):
         # window nothing more.
         prevs = [VU0] + kept[:-1]
         table = jnp.stack([jnp.concatenate(
-            [p, keeps[j % 2] * p + mv, kp], axis=1)  # J = j + 1 odd: the opposite wall
+            [p, keep4(j + 1) * p + mv, kp], axis=1)
             for j, (p, mv, kp) in enumerate(zip(prevs, moved, kept, strict=True))])
         # What "lookback" conditions on, in the chain: sample 1 (opposite wall) inside, or
         # sample 2 (wall w) inside and moved on (each weighted by its active fraction).
-        Kexit = K @ exit_now
-        lag_o = jnp.concatenate([VU0, keep_opp * exit_now, keep_opp], axis=1)
-        lag_s = jnp.concatenate([VU0, keep_own * exit_now + Kexit, 1.0 + keep_own,
-                                 keep_own * Kexit, keep_own], axis=1)
+        Kexit = kernels[1 % m] @ exit_now
+        k1, k2 = opp_at[1 % (m + 1)], own_at[2 % (m + 1)]
+        lag_o = jnp.concatenate([VU0, k1 * exit_now, k1], axis=1)
+        lag_s = jnp.concatenate([VU0, k2 * exit_now + Kexit, 1.0 + k2, k2 * Kexit, k2], axis=1)
 
         # ---- what depends on t: the window's length and the chain's start laws ----
         age_c = jnp.clip(jnp.where(jnp.isfinite(age), age, float(m)), 0.0, float(m))
         L = jnp.minimum(jnp.floor(age_c).astype(jnp.int32), m - 1)
         f = age_c - L.astype(dtype)
         a1, a2 = active[0], active[1]
-        pis = _rayleigh_cells(edges[None, :], jnp.stack([s_start, s_chain(1), s_chain(2)])
-                              [:, None])  # (3, n)
+        starts = (jnp.stack([s_start, s_chain(1), s_chain(2)]) if past is None
+                  else jnp.ones((3,), dtype))  # time-varying: unit (true-variance cells)
+        pis = _rayleigh_cells(edges[None, :], starts[:, None])  # (3, n)
 
         def given(num, w):  # Σ_k w_k ⟨π, V_k⟩ / Σ_k w_k ⟨π, U_k⟩ per wall
             num = w @ num.reshape(w.shape[0], 4)
@@ -873,6 +903,45 @@ class DepletionHazard(AbstractHazard):
         factor = jnp.clip(a1 * ratio + (1.0 - a1), 0.0, 1.0)
         factor = jnp.where(ok, factor, 1.0)
         return h_l * factor[0] + h_u * factor[1]
+
+
+    def _past_chain(self, inputs: HazardInputs, state: _TimeVaryingPlant, moments, tau,
+                    rho):
+        """`(P, K)` of a time-varying plant: the envelope variance `P_j = E|z|²/2` at the
+        samples `t - jτ`, `j = 0…m`, from the true past covariance (RK4 backwards from
+        `Σ(t)` with the true `A(s), G(s)`, as `"lookback"`; `ŷ`'s projection frozen at
+        `t`; the times clamped to the solve's start `t0`, before which samples kill
+        nothing), and the kernels `K_j` of the moves from sample `j + 1` to `j`
+        (coherence `ρ √(P_{j+1}/P_j)`, clipped to `[0, 1)`)."""
+        dtype = inputs.cov_y.dtype
+        m = self.num_samples
+        ell = moments.quadrature
+        C = inputs.C
+        tiny = jnp.finfo(dtype).tiny
+        edges = _cell_edges(self.num_cells, self.span, dtype)
+
+        def env(S):
+            return jnp.maximum(0.5 * (C @ S @ C + ell @ S @ ell), 0.0)
+
+        def clamp(s):
+            return s if inputs.t0 is None else jnp.maximum(s, inputs.t0)
+
+        def step(S, j):
+            s_hi = clamp(inputs.t - j * tau)
+            s_lo = clamp(inputs.t - (j + 1.0) * tau)
+            S, _ = _backward_transition(state.A, state.G, s_hi, s_hi - s_lo, S,
+                                        self.lookback.num_steps)
+            S = 0.5 * (S + S.T)
+            return S, env(S)
+
+        _, P_past = jax.lax.scan(step, inputs.cov, jnp.arange(m, dtype=dtype))
+        P = jnp.concatenate([env(inputs.cov)[None], P_past])
+        later, earlier = P[:-1], P[1:]
+        ok = (later > tiny) & (earlier > tiny)
+        ratio = jnp.where(ok, earlier / jnp.where(ok, later, 1.0), 0.0)
+        kappa = jnp.clip(rho * jnp.sqrt(jnp.where(ok, ratio, 1.0)), 0.0, 1.0 - 1e-6)
+        kappa = jnp.where(ok, kappa, 0.0)
+        return P, jax.vmap(lambda r: _rician_kernel(r, edges))(kappa)
 
 
 register_hazard("depletion", DepletionHazard)
