@@ -788,3 +788,142 @@ def test_depletion_backward_form_matches_forward_chain(age_steps):
     ref = _forward_chain_factor(dep, state, inputs, walls)
     assert age_steps < 5.0 or ref < 0.99  # a real correction once the window is long
     np.testing.assert_allclose(float(ratio), ref, rtol=1e-12)
+
+
+def _numpy_window_coherence(system, tau, m=40):
+    """The chain's `ρ` by an independent route: the analytic signal's exact coherences
+    `γ_k` at lags `kτ` (scipy `expm`, scipy's Lyapunov solve, scipy `logm` for the Hilbert
+    partner) and the root of `Σ_k ρ^{2k} = Σ_k γ_k²` by `brentq`; and `γ_1`."""
+    import scipy.optimize
+
+    A = np.asarray(system.A(0.0))
+    G = np.asarray(system.G(0.0))
+    C = np.asarray(system.C)
+    cov = scipy.linalg.solve_continuous_lyapunov(A, -G @ G.T)
+    h = (cov @ scipy.linalg.logm(-A.T) - scipy.linalg.logm(-A) @ cov).real @ C / np.pi
+    ell = np.linalg.solve(cov, h)
+    power = C @ cov @ C + ell @ cov @ ell
+    gamma = []
+    for k in range(1, m + 1):
+        R = scipy.linalg.expm(A * k * tau) @ cov
+        re, im = C @ R @ C + ell @ R @ ell, ell @ R @ C - C @ R @ ell
+        gamma.append(np.hypot(re, im) / power)
+    gamma = np.asarray(gamma)
+    ks = np.arange(1, m + 1)
+    root = scipy.optimize.brentq(lambda r: np.sum(r ** (2 * ks)) - np.sum(gamma**2), 0.0, 1.0,
+                                 xtol=1e-14)
+    return root, gamma[0]
+
+
+@pytest.mark.parametrize("row", ["stat_z0.02_k3.5", "fr_modes_three_stat", "ho_modes_close"])
+def test_depletion_chain_coherence_matches_the_window_memory(row):
+    # The chain's one-step coherence is such that its squared-envelope correlations ρ^{2k}
+    # sum over the window to the analytic signal's exact Σ_k γ_k² (independent numpy/scipy
+    # route). One mode: γ_k is nearly geometric, ρ = γ_1. Three modes (1, 1.6, 3.5): the
+    # phases realign, γ_k falls far slower than γ_1^k, so the chain remembers longer; two
+    # close modes beat (γ_7 ≈ 0), so it remembers less.
+    case = next(c for c in _BENCH.cases() if c["name"] == row)
+    system, _, _ = _BENCH.build(case)
+    state = DepletionHazard().init(system)
+    ref, gamma1 = _numpy_window_coherence(system, float(state.lookback.tau[0]))
+    np.testing.assert_allclose(float(state.rho), ref, rtol=1e-7)
+    if row.startswith("stat"):
+        np.testing.assert_allclose(ref, gamma1, rtol=1e-4)
+    elif row == "fr_modes_three_stat":
+        assert ref > gamma1 + 0.1
+    else:
+        assert ref < gamma1 - 0.01
+
+
+def test_depletion_chain_coherence_gradient_matches_central_difference():
+    # The root is found by bisection (no gradient) and one Newton step (the implicit-function
+    # gradient): d ρ / d ζ of the second mode of a two-mode plant against central differences.
+    def rho(z):
+        A = (jnp.zeros((4, 4)).at[0, 1].set(1.0).at[1, 0].set(-1.0).at[1, 1].set(-0.04)
+             .at[2, 3].set(1.0).at[3, 2].set(-1.6**2).at[3, 3].set(-3.2 * z))
+        G = (jnp.zeros((4, 2)).at[1, 0].set(np.sqrt(0.04))
+             .at[3, 1].set(jnp.sqrt(2.0 * z * 1.6**3)))
+        system = fxjax.LinearSystem(A, G, jnp.array([1.0, 0.0, 1.0, 0.0]))
+        return DepletionHazard().init(system).rho
+
+    z = jnp.asarray(0.03)
+    g = float(jax.grad(rho)(z))
+    eps = 1e-5
+    fd = (float(rho(z + eps)) - float(rho(z - eps))) / (2 * eps)
+    assert np.isfinite(g) and abs(g) > 1e-3
+    np.testing.assert_allclose(g, fd, rtol=1e-4)
+
+
+def _mass_varying(name):
+    case = next(c for c in _BENCH.cases() if c["name"] == name)
+    return _BENCH.build(case)[0]
+
+
+def _scipy_cov_path(system, t):
+    """`Σ(s)` from rest on `[0, t]` (dense), scipy DOP853 on `Σ' = AΣ + ΣAᵀ + GGᵀ`."""
+    GG = np.asarray(system.G(0.0)) @ np.asarray(system.G(0.0)).T
+
+    def rhs(s, x):
+        A = np.asarray(system.A(s))
+        S = x.reshape(2, 2)
+        return (A @ S + S @ A.T + GG).ravel()
+
+    sol = scipy.integrate.solve_ivp(rhs, (0.0, t), np.zeros(4), method="DOP853",
+                                    rtol=1e-11, atol=1e-13, dense_output=True)
+    return lambda s: sol.sol(s).reshape(2, 2)
+
+
+@pytest.mark.parametrize("name", ["ho_massvar_b", "massvar_a"])
+def test_depletion_time_varying_past_variance_matches_scipy(name):
+    # A time-varying plant's chain is in units of the true envelope variance at each sample
+    # t - jτ (clamped to t0), from Σ(t) by RK4 backwards (8 steps per half period): against
+    # scipy's forward solve from rest, on the growing- and decreasing-mass plants of the
+    # benchmark, a window that reaches the start (t = 60 < mτ).
+    system = _mass_varying(name)
+    t = 60.0
+    path = _scipy_cov_path(system, t)
+    dep = DepletionHazard()
+    inputs = HazardInputs.from_covariance(jnp.asarray(t), jnp.asarray(path(t)), system.A(t),
+                                          system.C, jnp.asarray(0.0))
+    moments = spectral_moments(system.A(t), system.G(t), system.C)
+    tau = float(np.pi / moments.centroid_frequency)
+    rho = 0.9
+    P, K = dep._past_chain(inputs, dep.init(system), moments, jnp.asarray(tau), rho)
+    ell, C = np.asarray(moments.quadrature), np.asarray(system.C)
+    times = np.maximum(t - tau * np.arange(dep.num_samples + 1), 0.0)
+    ref = np.array([0.5 * (C @ path(s) @ C + ell @ path(s) @ ell) for s in times])
+    assert ref[-1] == 0.0 and np.all(np.asarray(P) >= 0.0)
+    # RK4 at ωh = π/8, backwards over up to 60 time units (the backward flow amplifies its
+    # error by up to e^{2ζωΔt} ≈ 5): measured 1.9e-3 of the present variance; the frozen
+    # stationary scale instead is off by 30 % to 50 % at ten samples back.
+    np.testing.assert_allclose(P, ref, rtol=0, atol=5e-3 * ref[0])
+    # Rows of the per-step kernels are distributions.
+    np.testing.assert_allclose(np.asarray(K).sum(axis=-1), 1.0, rtol=1e-12)
+
+
+def test_depletion_time_varying_gradients_finite_and_float32():
+    # The growing-mass plant from rest: the hazard and its gradients (walls, Σ) are finite
+    # along the build-up and before the window reaches back a full sample; float32 agrees.
+    system = _mass_varying("ho_massvar_b")
+    dep = DepletionHazard()
+    state = dep.init(system)
+    path = _scipy_cov_path(system, 60.0)
+
+    def rate(level, cov, t):
+        return hazard_rate(dep, state, system, fxjax.Corridor(-level, level), t, cov,
+                           t0=jnp.zeros((), cov.dtype))
+
+    value_and_grad = jax.jit(jax.value_and_grad(rate, argnums=(0, 1)))
+    lb = LookbackHazard()
+    lb_state = lb.init(system)
+    for t in [0.0, 1.0, 20.0, 60.0]:
+        cov = jnp.asarray(path(t))
+        h, (g_level, g_cov) = value_and_grad(jnp.asarray(5.0), cov, jnp.asarray(t))
+        assert np.isfinite(h) and h >= 0
+        assert np.isfinite(g_level) and np.all(np.isfinite(g_cov)), t
+        h_lb = hazard_rate(lb, lb_state, system, fxjax.Corridor(-5.0, 5.0), t, cov, t0=0.0)
+        assert h <= h_lb * (1 + 1e-12)
+        h32 = rate(jnp.asarray(5.0, jnp.float32), cov.astype(jnp.float32),
+                   jnp.asarray(t, jnp.float32))
+        assert h32.dtype == jnp.float32
+        np.testing.assert_allclose(h32, h, rtol=2e-3, atol=1e-7)

@@ -13,7 +13,9 @@ crossing of a clump as a new excursion (paper, Remark 2). See `docs/low_damping.
   the autocovariance (several modes: where their phases realign); no empirical constant.
 - `"depletion"` (`DepletionHazard`): `"lookback"` times the factor by which the survivors'
   depleted envelope lowers it, from a Markov chain of envelope samples (Rician transitions,
-  killed at the walls) over the last 20 periods; no empirical constant.
+  killed at the walls) over the last 20 periods, its memory that of the exact coherences
+  over the window (a time-varying plant: in units of the true past envelope variance); no
+  empirical constant.
 - `"auto"`: the recommended method, `"lookback"` (see `AutoHazard`).
 
 All are pure functions of `(HazardInputs, WallState)` and the plant constants returned by
@@ -711,7 +713,8 @@ class DepletionHazard(AbstractHazard):
     The envelope `a = |z|`, `z = y + iŷ`, sampled every `τ_o` (the previous opportunity of
     the opposite wall), is modelled as the Markov chain of the envelope of a circular
     complex Gaussian Markov signal, `z_{k+1} = ρ e^{iθ} z_k + √(1-ρ²) σ ξ` (`ρ`: the
-    coherence at `τ_o`; Rician transitions), killed when a sample exceeds its wall's level
+    window's memory of the exact coherences, `_coherence`; Rician transitions), killed
+    when a sample exceeds its wall's level
     (the walls alternate from sample to sample; a missing wall kills nothing). With
     `c_m = P(a_0 > r_w | a_1 < r_{w'}, a_2 < r_w, …, a_m inside)` (the chain's crossing
     probability of wall `w` now, given the last `m` samples inside) the hazard of wall `w` is
@@ -727,8 +730,13 @@ class DepletionHazard(AbstractHazard):
       and the chain starts from the Rayleigh law of the envelope variance at
       `max(t0, t - mτ_o)` (from `Σ(t)` through the chain's own variance recursion). Without
       `t0` (`HazardInputs.t0 = None`) the whole window counts.
+    - Time-varying plant: the cells of sample `j` in units of the true envelope variance
+      `P_j` there (the true past covariance, RK4 backwards over the window), so each
+      sample kills at its own level `|d|/√P_j`, every start law is the unit Rayleigh, and
+      the move from sample `j + 1` to `j` has the coherence `ρ √(P_{j+1}/P_j)` (`ρ`, `τ`
+      frozen at `t`; `_past_chain`). For a constant plant it is the chain above.
     - Numerics: `num_cells` cells on `[0, span]` (in `σ`), the kernel once in `init`
-      (frozen at `t`, per evaluation, for a time-varying plant).
+      (`num_samples` kernels per evaluation for a time-varying plant).
       The chain is evaluated in its backward (function) form: the products of the kernel
       and the walls' kills over the window depend on neither `t` nor `Σ(t)`, so for a
       time-invariant plant and fixed walls they are loop invariants of the solve (computed
