@@ -916,6 +916,18 @@ def test_depletion_time_varying_gradients_finite_and_float32():
     value_and_grad = jax.jit(jax.value_and_grad(rate, argnums=(0, 1)))
     lb = LookbackHazard()
     lb_state = lb.init(system)
+    f32 = jnp.float32
+    system32 = fxjax.LinearSystem(  # the same plant in float32 (benchmark: mass_varying)
+        fxjax.examples.MassVaryingOscillator(*(jnp.asarray(x, f32)
+                                               for x in (0.6, -0.008, 0.03, 1.0))),
+        jnp.array([[0.0], [np.sqrt(0.06) / 0.6]], f32), jnp.array([1.0, 0.0], f32))
+    state32 = dep.init(system32)
+
+    @jax.jit
+    def rate32(level, cov, t):
+        return hazard_rate(dep, state32, system32, fxjax.Corridor(-level, level), t, cov,
+                           t0=jnp.zeros((), f32))
+
     for t in [0.0, 1.0, 20.0, 60.0]:
         cov = jnp.asarray(path(t))
         h, (g_level, g_cov) = value_and_grad(jnp.asarray(5.0), cov, jnp.asarray(t))
@@ -923,7 +935,7 @@ def test_depletion_time_varying_gradients_finite_and_float32():
         assert np.isfinite(g_level) and np.all(np.isfinite(g_cov)), t
         h_lb = hazard_rate(lb, lb_state, system, fxjax.Corridor(-5.0, 5.0), t, cov, t0=0.0)
         assert h <= h_lb * (1 + 1e-12)
-        h32 = rate(jnp.asarray(5.0, jnp.float32), cov.astype(jnp.float32),
-                   jnp.asarray(t, jnp.float32))
+        h32 = rate32(jnp.asarray(5.0, jnp.float32), cov.astype(jnp.float32),
+                     jnp.asarray(t, jnp.float32))
         assert h32.dtype == jnp.float32
         np.testing.assert_allclose(h32, h, rtol=2e-3, atol=1e-7)

@@ -939,7 +939,7 @@ class DepletionHazard(AbstractHazard):
             s_lo = clamp(inputs.t - (j + 1.0) * tau)
             S, _ = _backward_transition(state.A, state.G, s_hi, s_hi - s_lo, S,
                                         self.lookback.num_steps)
-            S = 0.5 * (S + S.T)
+            S = (0.5 * (S + S.T)).astype(dtype)  # a plant of another dtype: Σ's
             return S, env(S)
 
         _, P_past = jax.lax.scan(step, inputs.cov, jnp.arange(m, dtype=dtype))
