@@ -28,6 +28,7 @@ Writes `benchmarks/results/low_damping.{md,json}` and `low_damping.png`.
 
     python benchmarks/low_damping_accuracy.py            # everything (MC from cache if there)
     python benchmarks/low_damping_accuracy.py --mc-only  # just fill the MC cache
+    python benchmarks/low_damping_accuracy.py --columns depletion  # only that column anew
 
 Enables float64 (a script, not the library).
 """
