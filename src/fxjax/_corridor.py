@@ -13,7 +13,7 @@ from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float
 
 from ._gaussian import log_prob_inside
-from ._walls import AbstractWall, ConstantWall, _float_array, as_wall
+from ._walls import AbstractWall, ConstantWall, _float_array, as_wall, value_and_velocity_pair
 
 
 class WallState(eqx.Module):
@@ -137,8 +137,20 @@ class Corridor(eqx.Module):
         """The walls at time `t` (`side="right"`: the value from `t` on; `"left"`: just
         before `t`), `∓inf` with zero velocity where a wall does not exist: before `t_on`
         and from its removal time on."""
-        d_l, v_l = self.lower.value_and_velocity(t, side)
-        d_u, v_u = self.upper.value_and_velocity(t, side)
+        lower, upper = value_and_velocity_pair(self.lower, self.upper, t, side)
+        return self._switched(t, side, lower, upper)
+
+    def walls_around(self, t: Float[ArrayLike, ""]) -> tuple[WallState, WallState]:
+        """`(walls_at(t, "left"), walls_at(t, "right"))`, from one evaluation of each wall
+        where the wall allows it (`AbstractWall.value_and_velocity_around`)."""
+        lower, upper = value_and_velocity_pair(self.lower, self.upper, t, "around")
+        return (self._switched(t, "left", lower[0], upper[0]),
+                self._switched(t, "right", lower[1], upper[1]))
+
+    def _switched(self, t, side, lower, upper) -> WallState:
+        """The walls' `(d, ḋ)` as seen at `t` from `side`: `∓inf` with zero velocity before
+        `t_on` and from a wall's removal on."""
+        (d_l, v_l), (d_u, v_u) = lower, upper
         on = jnp.ones(jnp.shape(t), bool) if self.t_on is None else _after(t, self.t_on, side)
         lower_on = on if self.t_off_lower is None else on & ~_after(t, self.t_off_lower, side)
         upper_on = on if self.t_off_upper is None else on & ~_after(t, self.t_off_upper, side)
@@ -198,8 +210,11 @@ def log_jump_factor(corridor: Corridor, t, cov_y, mean_y=None):
     `n(max(d_L−, d_L+), min(d_U−, d_U+)) / n(d_L−, d_U−)`. Switch-on is the jump from no
     walls (`n(t_on)`), removal and outward jumps give exactly 0. With an output mean `m_y`
     (continuous at the jump) both sides are the walls of the fluctuation, `d∓ - m_y`."""
-    left = fluctuation_walls(corridor, t, "left", mean_y)
-    right = fluctuation_walls(corridor, t, "right", mean_y)
+    left, right = corridor.walls_around(t)
+    if mean_y is not None:
+        # The same shift as `fluctuation_walls` (the mean is continuous at a jump).
+        zero = jnp.zeros_like(mean_y)
+        left, right = left.shifted(mean_y, zero), right.shifted(mean_y, zero)
     both = WallState(jnp.maximum(left.lower, right.lower), jnp.minimum(left.upper, right.upper),
                      right.lower_velocity, right.upper_velocity)
     return log_prob_inside_walls(both, cov_y) - log_prob_inside_walls(left, cov_y)

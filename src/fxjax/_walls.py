@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable, Sequence
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +35,9 @@ class AbstractWall(AbstractTimeFunction):
     `AbstractSmoothWall`, which supplies the last two.
     """
 
+    # Opt in to `value_and_velocity_pair`'s joint evaluation of a corridor's two walls.
+    evaluate_as_pair: ClassVar[bool] = False
+
     @abc.abstractmethod
     def __call__(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         """`d(t)`, a scalar."""
@@ -56,6 +60,35 @@ class AbstractWall(AbstractTimeFunction):
         # An infinite wall has no velocity; avoid inf - inf in its tangent.
         v = jnp.where(jnp.isfinite(d), v, 0.0)
         return d, v
+
+    def value_and_velocity_around(self, t: Float[ArrayLike, ""]):
+        """`((d(t−), ḋ(t−)), (d(t), ḋ(t)))`: both one-sided values at `t` (a jump law needs
+        both). Walls whose two sides share most of their work override it."""
+        return self.value_and_velocity(t, "left"), self.value_and_velocity(t, "right")
+
+
+def value_and_velocity_pair(lower: AbstractWall, upper: AbstractWall, t, side: str = "right"):
+    """`(lower's, upper's)` `value_and_velocity(t, side)` (or `value_and_velocity_around(t)`
+    for `side="around"`). Walls of one class that sets `evaluate_as_pair` and of identical
+    pytree structure (e.g. the two clearance walls of one planar path) are evaluated
+    together, in one `vmap` over the pair: the same numbers, with one copy of an expensive
+    wall in the compiled program instead of two."""
+    def one(w):
+        return w.value_and_velocity_around(t) if side == "around" else w.value_and_velocity(
+            t, side)
+
+    if getattr(lower, "evaluate_as_pair", False) and _same_layout(lower, upper):
+        pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), lower, upper)
+        both = jax.vmap(one)(pair)
+        return jax.tree.map(lambda x: x[0], both), jax.tree.map(lambda x: x[1], both)
+    return one(lower), one(upper)
+
+
+def _same_layout(a, b) -> bool:
+    if type(a) is not type(b) or jax.tree.structure(a) != jax.tree.structure(b):
+        return False
+    return all(jnp.shape(x) == jnp.shape(y) and jnp.result_type(x) == jnp.result_type(y)
+               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
 class AbstractSmoothWall(AbstractWall):

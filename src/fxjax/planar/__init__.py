@@ -1,6 +1,7 @@
 """Planar path planning: a path through differentiable control points, obstacles, the corridor
 of lateral clearances seen by the cross-track error, and risk-cost optimisation."""
 
+from ._compile import compiler_options as compiler_options
 from ._corridor_from_path import (
     ClearanceWall as ClearanceWall,
     clearances as clearances,

@@ -18,6 +18,7 @@ respect to the control points and `U`.
 from __future__ import annotations
 
 import functools
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -53,21 +54,29 @@ def _span_polynomials(num_control: int) -> np.ndarray:
     return M
 
 
-def _point_and_derivatives(control_points, u):
-    """`(p, p', p'')` of the clamped cubic B-spline at a scalar `u ∈ [0, 1]` (clipped), each
-    `(2,)`: one span's cubic (`_span_polynomials`), a few operations where Cox-de Boor with
-    traced `u` takes hundreds (compile time and run time of every ray evaluation)."""
+def _span_coefficients(control_points):
+    """`(n - 3, 4, 2)`: the monomial coefficients `c_0 … c_3` (in `x = u / h - j`) of the
+    spline's cubic on each span (`_span_polynomials` times the span's four control points),
+    computed once per path so that an evaluation is one gather and a Horner sum."""
     n = control_points.shape[0]
-    spans = n - DEGREE
     M = jnp.asarray(_span_polynomials(n), control_points.dtype)
-    v = jnp.clip(u, 0.0, 1.0) * spans
-    j = jnp.clip(jnp.floor(v), 0, spans - 1).astype(jnp.int32)
+    idx = np.arange(n - DEGREE)[:, None] + np.arange(DEGREE + 1)[None, :]
+    return jnp.einsum("jab,jbc->jac", M, control_points[idx])
+
+
+def _point_and_derivatives(spans, u):
+    """`(p, p', p'')` of the clamped cubic B-spline with span coefficients `spans`
+    (`_span_coefficients`) at a scalar `u ∈ [0, 1]` (clipped), each `(2,)`: one span's cubic,
+    a few operations where Cox-de Boor with traced `u` takes hundreds (compile time and run
+    time of every ray evaluation)."""
+    num_spans = spans.shape[0]
+    v = jnp.clip(u, 0.0, 1.0) * num_spans
+    j = jnp.clip(jnp.floor(v), 0, num_spans - 1).astype(jnp.int32)
     x = v - j
-    coeffs = M[j] @ jax.lax.dynamic_slice_in_dim(control_points, j, DEGREE + 1)  # (4, 2)
-    c0, c1, c2, c3 = coeffs
+    c0, c1, c2, c3 = spans[j]
     p = c0 + x * (c1 + x * (c2 + x * c3))
-    dp = (c1 + x * (2.0 * c2 + x * 3.0 * c3)) * spans
-    ddp = (2.0 * c2 + 6.0 * x * c3) * spans**2
+    dp = (c1 + x * (2.0 * c2 + x * 3.0 * c3)) * num_spans
+    ddp = (2.0 * c2 + 6.0 * x * c3) * num_spans**2
     return p, dp, ddp
 
 
@@ -125,7 +134,7 @@ class Primitives(eqx.Module):
         e = self.ends - self.starts
         ap = self.starts - origin
         denom = _cross(direction[None], e)
-        length = jnp.sqrt(jnp.sum(e * e, axis=-1))
+        length = jnp.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1])
         parallel = jnp.abs(denom) <= 1e3 * jnp.finfo(dtype).eps * length
         denom_safe = jnp.where(parallel, 1.0, denom)
         lam = _cross(ap, e) / denom_safe
@@ -136,8 +145,8 @@ class Primitives(eqx.Module):
         seg_smooth = jnp.where(parallel, jnp.inf, lam)
         # Discs: |o + λ n - c|² = r²: λ = -b ± sqrt(b² - c0), b = n·(o - c).
         oc = origin - self.centres
-        b = oc @ direction
-        c0 = jnp.sum(oc * oc, axis=-1) - self.radii**2
+        b = oc[:, 0] * direction[0] + oc[:, 1] * direction[1]  # not a dot: fuses
+        c0 = oc[:, 0] * oc[:, 0] + oc[:, 1] * oc[:, 1] - self.radii**2
         disc = b * b - c0
         pos = disc > 0
         root = jnp.where(pos, jnp.sqrt(jnp.where(pos, disc, 1.0)), 0.0)
@@ -184,14 +193,17 @@ class PathGeometry(eqx.Module):
     time derivatives (`U / |p'|` and `-U² p'·p'' / |p'|⁴`, exact) at the sample times
     `t_i = s_i / U`, so the motion is `C²` and at speed `U` up to the interpolation error."""
 
-    control_points: Float[Array, "n 2"]
+    spans: Float[Array, "n-3 4 2"]  # `_span_coefficients` of the control points
     knots: Float[Array, " N"]
     coefficients: Float[Array, "N-1 6"]
     prims: Primitives
 
     def spline_parameter(self, t):
         k = self.knots
-        i = jnp.clip(jnp.searchsorted(k, t, side="right") - 1, 0, k.shape[0] - 2)
+        # "compare_all": no while loop per evaluation (the default scan's loops dominated
+        # the compile time of the many ray evaluations); N compares are cheap here.
+        i = jnp.searchsorted(k, t, side="right", method="compare_all")
+        i = jnp.clip(i - 1, 0, k.shape[0] - 2)
         h = k[i + 1] - k[i]
         h = jnp.where(h > 0, h, 1.0)
         s = jnp.clip((t - k[i]) / h, 0.0, 1.0)
@@ -200,8 +212,8 @@ class PathGeometry(eqx.Module):
 
     def frame(self, t):
         u = self.spline_parameter(t)
-        p, dp, _ = _point_and_derivatives(self.control_points, u)
-        norm2 = jnp.sum(dp * dp)
+        p, dp, _ = _point_and_derivatives(self.spans, u)
+        norm2 = dp[0] * dp[0] + dp[1] * dp[1]
         ok = norm2 > jnp.finfo(dp.dtype).tiny
         tangent = jnp.where(ok, dp / jnp.sqrt(jnp.where(ok, norm2, 1.0)),
                             jnp.array([1.0, 0.0], dp.dtype))
@@ -211,6 +223,16 @@ class PathGeometry(eqx.Module):
     def ray(self, t, sign):
         p, normal = self.frame(t)
         return self.prims.ray(p, sign * normal)
+
+    def disc_q(self, t, sign, disc):
+        """The tangency measure `q` (`Primitives.ray`'s `exist`) of disc number `disc` alone
+        for the ray at `t`."""
+        p, normal = self.frame(t)
+        oc = p - self.prims.centres[disc]
+        b = sign * (oc[0] * normal[0] + oc[1] * normal[1])
+        r = self.prims.radii[disc]
+        r_safe = jnp.maximum(r, jnp.finfo(r.dtype).tiny)
+        return (b * b - (oc[0] * oc[0] + oc[1] * oc[1]) + r * r) / r_safe**2
 
 
 def _quintic_hermite(knots, u, du, ddu):
@@ -235,7 +257,8 @@ def path_geometry(path: BSplinePath, obstacles, num_samples: int) -> PathGeometr
     _, _, s = path.sample(num_samples)
     u = jnp.linspace(0.0, 1.0, num_samples, dtype=dtype)
 
-    _, dp, ddp = jax.vmap(lambda v: _point_and_derivatives(cp, v))(u)
+    spans = _span_coefficients(cp)
+    _, dp, ddp = jax.vmap(lambda v: _point_and_derivatives(spans, v))(u)
     speed = path.speed
     norm2 = jnp.sum(dp * dp, axis=-1)
     ok = norm2 > jnp.finfo(dtype).tiny
@@ -244,7 +267,7 @@ def path_geometry(path: BSplinePath, obstacles, num_samples: int) -> PathGeometr
     ddu = jnp.where(ok, -speed**2 * jnp.sum(dp * ddp, axis=-1) / norm2_safe**2, 0.0)
     speed_safe = jnp.where(speed > 0, speed, 1.0)
     knots = s / speed_safe
-    return PathGeometry(cp, knots, _quintic_hermite(knots, u, du, ddu),
+    return PathGeometry(spans, knots, _quintic_hermite(knots, u, du, ddu),
                         primitives(obstacles, dtype))
 
 
@@ -267,14 +290,31 @@ class RayClearanceWall(AbstractWall):
     breaks: Float[Array, " J"]
     soft_breaks: Float[Array, " L"]
     pieces: Int[Array, " J+1"]
-    sign: float = eqx.field(static=True)
+    sign: Float[Array, ""]  # a leaf, so the two walls of a path stack (`evaluate_as_pair`)
+
+    evaluate_as_pair: ClassVar[bool] = True
 
     def _value(self, t, side):
         t = jnp.asarray(t, self.breaks.dtype)
-        piece = self.pieces[jnp.searchsorted(self.breaks, t, side=side)]
+        piece = self.pieces[jnp.searchsorted(self.breaks, t, side=side, method="compare_all")]
         _, _, smooth = self.geometry.ray(t, self.sign)
         lam = jnp.take(smooth, piece)
         return self.sign * lam
+
+    def value_and_velocity_around(self, t):
+        # One ray for both sides: only the primitive taken differs.
+        t = jnp.asarray(t, self.breaks.dtype)
+
+        def both(t):
+            _, _, smooth = self.geometry.ray(t, self.sign)
+            pieces = [self.pieces[jnp.searchsorted(self.breaks, t, side=side,
+                                                   method="compare_all")]
+                      for side in ("left", "right")]
+            return jnp.stack([self.sign * jnp.take(smooth, k) for k in pieces])
+
+        d, v = jax.jvp(both, (t,), (jnp.ones_like(t),))
+        v = jnp.where(jnp.isfinite(d), v, 0.0)
+        return (d[0], v[0]), (d[1], v[1])
 
     def __call__(self, t):
         if jnp.ndim(t):
@@ -328,8 +368,7 @@ def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
     def refine(lo, hi, a, b):
         # Classify the switch at the bracket, then one Newton step on its condition g(t) = 0
         # from the (constant) bisection point: exact gradient by the implicit function theorem.
-        strict_hi, _, _ = frozen.ray(hi, sign)
-        strict_lo, _, _ = frozen.ray(lo, sign)
+        strict_lo, strict_hi = jax.vmap(lambda t: frozen.ray(t, sign)[0])(jnp.stack([lo, hi]))
         a_at_hi = jnp.isfinite(strict_hi[a])
         b_at_lo = jnp.isfinite(strict_lo[b])
         crossing = a_at_hi & b_at_lo
@@ -381,31 +420,34 @@ def tangent_slots(prims: Primitives, max_jumps: int) -> int:
 def _tangent_ladder(geometry: PathGeometry, sign, knots, tau, prim, kind, used):
     """Soft breaks beside a switch at `tau` (`(1 + TANGENT_LAYERS,)`): where a disc `prim`
     appears (`kind == 2`, after `tau`) or vanishes (`kind == 1`, before), the window edge
-    `q = TANGENT_Q` and a geometric ladder beyond it; all at `T` (harmless) otherwise."""
+    `q = TANGENT_Q` and a geometric ladder beyond it; all at `T` (harmless) otherwise.
+
+    No gradient flows through them: the wall is smooth across a soft break, so the integral
+    does not depend on where the panel ends are (the quadrature's dependence is at its error
+    level); the ladder follows `tau` only through the values. This keeps the ladder out of
+    the reverse pass (compile time)."""
     prims = geometry.prims
     num_segments = prims.starts.shape[0]
     is_disc = used & (kind > 0) & (prim >= num_segments) & (prim < prims.size)
     side = jnp.where(kind == 1, -1.0, 1.0)
     T = knots[-1]
-
-    def q(g, t):
-        return g.ray(t, sign)[1][prim]
-
     frozen = jax.lax.stop_gradient(geometry)
-    t_frozen = jax.lax.stop_gradient(tau)
-    slope = jax.jvp(lambda t: q(frozen, t), (t_frozen,), (jnp.ones_like(t_frozen),))[1]
-    ok = jnp.isfinite(slope) & (jnp.abs(slope) > 0)
-    h = knots[1] - knots[0]
-    guess = jnp.clip(TANGENT_Q / jnp.where(ok, jnp.abs(slope), 1.0), 0.0, h)
-    edge = t_frozen + side * guess
+    tau = jax.lax.stop_gradient(tau)
+    disc = jnp.clip(prim - num_segments, 0, max(prims.centres.shape[0] - 1, 0))
 
-    def newton(g, t):
-        value, d = jax.jvp(lambda s: q(g, s) - TANGENT_Q, (t,), (jnp.ones_like(t),))
+    def newton(t):
+        # q(t) - TANGENT_Q = 0 for this disc's q alone (not every primitive's ray).
+        value, d = jax.jvp(lambda s: frozen.disc_q(s, sign, disc) - TANGENT_Q, (t,),
+                           (jnp.ones_like(t),))
         good = jnp.isfinite(d) & (jnp.abs(d) > 0) & jnp.isfinite(value)
-        return t - jnp.where(good, value / jnp.where(good, d, 1.0), 0.0)
+        return t - jnp.where(good, value / jnp.where(good, d, 1.0), 0.0), jnp.abs(d)
 
-    edge = jax.lax.fori_loop(0, 2, lambda _, e: newton(frozen, e), edge)
-    edge = newton(geometry, jax.lax.stop_gradient(edge))  # the IFT gradient of the edge
+    # At the tangency q(τ) = 0, so Newton's first step from τ is the linear guess
+    # τ ± TANGENT_Q / |q'(τ)|, kept within one sample interval on the right side.
+    h = knots[1] - knots[0]
+    _, slope = newton(tau)
+    guess = jnp.clip(TANGENT_Q / jnp.where(slope > 0, slope, 1.0), 0.0, h)
+    edge, _ = newton(tau + side * guess)
     width = jnp.clip(side * (edge - tau), 1e-3 * guess, h)
     width = jnp.where(is_disc & (width > 0), width, h)
     ratio = (TANGENT_REACH * h / width) ** (1.0 / TANGENT_LAYERS)
@@ -418,11 +460,11 @@ def ray_clearance_walls(path: BSplinePath, obstacles, num_samples: int, max_jump
     switches found and how many of them are disc tangencies, the larger of the two walls
     each (for the checks that `max_jumps` and `tangent_slots` suffice)."""
     geometry = path_geometry(path, obstacles, num_samples)
-    walls, counts, tangents = [], [], []
-    for sign in (-1.0, 1.0):
-        breaks, soft, pieces, count, tangencies = _locate_switches(geometry, sign, max_jumps)
-        walls.append(RayClearanceWall(geometry, breaks, soft, pieces, sign))
-        counts.append(count)
-        tangents.append(tangencies)
-    return (walls[0], walls[1], jnp.maximum(counts[0], counts[1]),
-            jnp.maximum(tangents[0], tangents[1]))
+    # Both sides in one vmap over the ray's sign: one copy of every ray evaluation in the
+    # program instead of two (compile time); the frame does not depend on the sign.
+    signs = jnp.array([-1.0, 1.0], geometry.knots.dtype)
+    breaks, soft, pieces, count, tangencies = jax.vmap(
+        lambda sign: _locate_switches(geometry, sign, max_jumps))(signs)
+    lower = RayClearanceWall(geometry, breaks[0], soft[0], pieces[0], signs[0])
+    upper = RayClearanceWall(geometry, breaks[1], soft[1], pieces[1], signs[1])
+    return lower, upper, jnp.max(count), jnp.max(tangencies)

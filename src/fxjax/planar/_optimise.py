@@ -21,6 +21,7 @@ from .._batch import first_excursion_batch
 from .._first_excursion import first_excursion
 from .._spectral import stationary_covariance
 from .._system import LinearSystem
+from ._compile import compiler_options
 from ._corridor_from_path import corridor_from_path, path_is_clear
 from ._current import CurrentDrift, check_current, current_direction, with_current
 from ._geometry import path_geometry
@@ -230,9 +231,7 @@ def optimise_paths(paths: BSplinePath, obstacles, system, *, steps: int = 60,
     batch = cps0.shape[0]
     speeds0 = jnp.broadcast_to(jnp.asarray(paths.speed, cps0.dtype), (batch,))
     obstacles = tuple(obstacles)
-    clear = np.asarray(jax.vmap(lambda cp, u: path_is_clear(BSplinePath(cp, u), obstacles,
-                                                            num_samples=num_samples))(
-        cps0, speeds0))
+    clear = np.asarray(_paths_clear(cps0, speeds0, obstacles, int(num_samples)))
     if not clear.any():
         raise ValueError("every start enters or crosses an obstacle")
     # Dropped starts ride along as copies of a clear one (their values are discarded).
@@ -251,9 +250,10 @@ def optimise_paths(paths: BSplinePath, obstacles, system, *, steps: int = 60,
                   current_input=current_input)
     if current is not None:
         current = check_current(current, cps0.dtype)
-    out = _run(cps_in, speeds_in, jnp.asarray(clear), jnp.log(lo_u), jnp.log(hi_u), obstacles,
-               system, opt, current, steps=int(steps), fix_ends=bool(fix_ends),
-               optimise_speed=bool(optimise_speed), **config)
+    run = _compiled_run(tuple(sorted(compiler_options().items())))
+    out = run(cps_in, speeds_in, jnp.asarray(clear), jnp.log(lo_u), jnp.log(hi_u), obstacles,
+              system, opt, current, steps=int(steps), fix_ends=bool(fix_ends),
+              optimise_speed=bool(optimise_speed), **config)
     costs, hits, durations, iter_cps, iter_speeds, rejected = out
     costs = jnp.where(jnp.asarray(clear)[:, None], costs, jnp.inf)
     best_step = jnp.argmin(costs, axis=1)
@@ -267,6 +267,18 @@ def optimise_paths(paths: BSplinePath, obstacles, system, *, steps: int = 60,
 
 
 @eqx.filter_jit
+def _paths_clear(cps, speeds, obstacles, num_samples):
+    """`path_is_clear` of each path `(B,)`, compiled once (not op by op on every call)."""
+    return jax.vmap(lambda cp, u: path_is_clear(BSplinePath(cp, u), obstacles,
+                                                num_samples=num_samples))(cps, speeds)
+
+
+@functools.cache
+def _compiled_run(options: tuple):
+    """`_run`, jit-compiled with the XLA `options` (`compiler_options()`)."""
+    return eqx.filter_jit(_run, compiler_options=dict(options))
+
+
 def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, current, *, steps,
          fix_ends, optimise_speed, num_samples, cov0, method, engine, num_panels,
          nodes_per_panel, max_jumps, solve_kwargs, current_input):
@@ -336,7 +348,8 @@ def optimise_path(path: BSplinePath, obstacles, system, *, steps: int = 60,
     if cp.ndim != 2:
         raise ValueError(f"`optimise_path` takes one path (control points (n, 2)), got "
                          f"{cp.shape}; use `optimise_paths` for many starts")
-    if not bool(path_is_clear(path, obstacles, num_samples=num_samples)):
+    speed = jnp.asarray(path.speed, cp.dtype)
+    if not bool(_paths_clear(cp[None], speed[None], tuple(obstacles), int(num_samples))[0]):
         # The same message as corridor_from_path, for concrete inputs.
         corridor_from_path(path, obstacles, num_samples=num_samples)
         raise ValueError("the initial path enters or crosses an obstacle")
