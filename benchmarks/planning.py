@@ -57,16 +57,41 @@ def main():
         return planar.path_risk_cost(planar.BSplinePath(cp, 1.0), OBSTACLES, SYSTEM,
                                      num_samples=NUM_SAMPLES)
 
+    # Compile times: wall time of the first call (trace, compile, one run) and the CPU time
+    # of this process meanwhile (less sensitive to other load on a shared machine); with a
+    # plain `jax.jit` and with `planar.compiler_options()` (what optimise_path(s) use).
+    def first_call(fn):
+        cpu = time.process_time()
+        wall = compile_time(fn)
+        return wall, time.process_time() - cpu
+
+    options = planar.compiler_options()
     fwd = jax.jit(cost)
     vg = jax.jit(jax.value_and_grad(cost))
-    c_fwd = compile_time(lambda: fwd(STRAIGHT))
-    c_vg = compile_time(lambda: vg(STRAIGHT))
-    times = alternating({"forward": lambda: fwd(STRAIGHT), "value_and_grad": lambda: vg(STRAIGHT)})
+    c_fwd = first_call(lambda: fwd(STRAIGHT))
+    c_vg = first_call(lambda: vg(STRAIGHT))
+    fwd_o = jax.jit(cost, compiler_options=options)
+    vg_o = jax.jit(jax.value_and_grad(cost), compiler_options=options)
+    c_fwd_o = first_call(lambda: fwd_o(STRAIGHT))
+    c_vg_o = first_call(lambda: vg_o(STRAIGHT))
+    times = alternating({"forward": lambda: fwd(STRAIGHT), "value_and_grad": lambda: vg(STRAIGHT),
+                         "forward_o": lambda: fwd_o(STRAIGHT),
+                         "value_and_grad_o": lambda: vg_o(STRAIGHT)})
+
+    def compiled(c):
+        return f"compile {c[0]:.1f} s wall, {c[1]:.1f} s CPU"
+
     lines += ["## One path, `log J` (batched engine, exact walls)", "",
-              f"- forward: {1e3 * times['forward']:.2f} ms (compile {c_fwd:.1f} s)",
+              "`jax.jit`:", "",
+              f"- forward: {1e3 * times['forward']:.2f} ms ({compiled(c_fwd)})",
               f"- value and gradient: {1e3 * times['value_and_grad']:.2f} ms "
-              f"({times['value_and_grad'] / times['forward']:.1f}× forward; compile "
-              f"{c_vg:.1f} s)", ""]
+              f"({times['value_and_grad'] / times['forward']:.1f}× forward; "
+              f"{compiled(c_vg)})", "",
+              f"`jax.jit(..., compiler_options=planar.compiler_options())` ({options}):", "",
+              f"- forward: {1e3 * times['forward_o']:.2f} ms ({compiled(c_fwd_o)})",
+              f"- value and gradient: {1e3 * times['value_and_grad_o']:.2f} ms "
+              f"({times['value_and_grad_o'] / times['forward_o']:.1f}× forward; "
+              f"{compiled(c_vg_o)})", ""]
 
     # Agreement with the joint engine at tight tolerance.
     corridor = planar.corridor_from_path(planar.BSplinePath(STRAIGHT, 1.0), OBSTACLES,
@@ -81,28 +106,26 @@ def main():
 
     path = planar.BSplinePath(STRAIGHT, 1.0)
     kw = dict(num_samples=NUM_SAMPLES, steps=STEPS)
-    start = time.perf_counter()
+    c_one = first_call(lambda: planar.optimise_path(path, OBSTACLES, SYSTEM, **kw).cost)
     one = planar.optimise_path(path, OBSTACLES, SYSTEM, **kw)
-    one.cost.block_until_ready()
-    c_one = time.perf_counter() - start
     t_one = alternating({"one": lambda: planar.optimise_path(path, OBSTACLES, SYSTEM,
                                                              **kw).cost}, repeats=3)["one"]
     lines += [f"## `optimise_path`, one start, {STEPS} steps", "",
-              f"- {t_one:.2f} s after compilation (first call {c_one:.1f} s); J "
+              f"- {t_one:.2f} s after compilation (first call {c_one[0]:.1f} s wall, "
+              f"{c_one[1]:.1f} s CPU); J "
               f"{float(one.cost[0]):.3f} -> {float(one.cost[one.best_step]):.3f} "
               f"(step {one.best_step})", ""]
 
     starts = planar.diverse_starts([0.0, 0.0], [40.0, 0.0], OBSTACLES, num_starts=NUM_STARTS,
                                    num_control=8, spread=0.7, num_samples=NUM_SAMPLES)
-    start = time.perf_counter()
+    c_many = first_call(lambda: planar.optimise_paths(starts, OBSTACLES, SYSTEM, **kw).cost)
     many = planar.optimise_paths(starts, OBSTACLES, SYSTEM, **kw)
-    many.cost.block_until_ready()
-    c_many = time.perf_counter() - start
     t_many = alternating({"many": lambda: planar.optimise_paths(starts, OBSTACLES, SYSTEM,
                                                                 **kw).cost},
                          repeats=1 if not QUICK else 3, min_seconds=0.0)["many"]
     lines += [f"## `optimise_paths`, {NUM_STARTS} starts × {STEPS} steps", "",
-              f"- {t_many:.2f} s after compilation (first call {c_many:.1f} s); best J over "
+              f"- {t_many:.2f} s after compilation (first call {c_many[0]:.1f} s wall, "
+              f"{c_many[1]:.1f} s CPU); best J over "
               f"starts {float(jnp.min(many.cost[:, 0])):.3f} at step 0 -> "
               f"{float(jnp.min(many.cost)):.3f} (start {int(many.best_start)}); "
               f"dropped {int(jnp.sum(many.dropped))}, rejected steps "

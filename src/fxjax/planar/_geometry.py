@@ -421,33 +421,32 @@ def _tangent_ladder(geometry: PathGeometry, sign, knots, tau, prim, kind, used):
     """Soft breaks beside a switch at `tau` (`(1 + TANGENT_LAYERS,)`): where a disc `prim`
     appears (`kind == 2`, after `tau`) or vanishes (`kind == 1`, before), the window edge
     `q = TANGENT_Q` and a geometric ladder beyond it; all at `T` (harmless) otherwise.
-
-    No gradient flows through them: the wall is smooth across a soft break, so the integral
-    does not depend on where the panel ends are (the quadrature's dependence is at its error
-    level); the ladder follows `tau` only through the values. This keeps the ladder out of
-    the reverse pass (compile time)."""
+    Only that disc's `q` is evaluated (`PathGeometry.disc_q`), not every primitive's ray."""
     prims = geometry.prims
     num_segments = prims.starts.shape[0]
     is_disc = used & (kind > 0) & (prim >= num_segments) & (prim < prims.size)
     side = jnp.where(kind == 1, -1.0, 1.0)
     T = knots[-1]
-    frozen = jax.lax.stop_gradient(geometry)
-    tau = jax.lax.stop_gradient(tau)
     disc = jnp.clip(prim - num_segments, 0, max(prims.centres.shape[0] - 1, 0))
 
-    def newton(t):
-        # q(t) - TANGENT_Q = 0 for this disc's q alone (not every primitive's ray).
-        value, d = jax.jvp(lambda s: frozen.disc_q(s, sign, disc) - TANGENT_Q, (t,),
+    def newton(g, t):
+        value, d = jax.jvp(lambda s: g.disc_q(s, sign, disc) - TANGENT_Q, (t,),
                            (jnp.ones_like(t),))
         good = jnp.isfinite(d) & (jnp.abs(d) > 0) & jnp.isfinite(value)
         return t - jnp.where(good, value / jnp.where(good, d, 1.0), 0.0), jnp.abs(d)
 
     # At the tangency q(τ) = 0, so Newton's first step from τ is the linear guess
-    # τ ± TANGENT_Q / |q'(τ)|, kept within one sample interval on the right side.
+    # τ ± TANGENT_Q / |q'(τ)|, kept within one sample interval on the right side; one more
+    # step on the frozen geometry, then one on the live geometry from that (constant) point,
+    # which carries the implicit-function gradient of the edge (the quadrature's panel ends
+    # move with the path, so its gradient is that of the computed value).
+    frozen = jax.lax.stop_gradient(geometry)
+    t_frozen = jax.lax.stop_gradient(tau)
     h = knots[1] - knots[0]
-    _, slope = newton(tau)
+    _, slope = newton(frozen, t_frozen)
     guess = jnp.clip(TANGENT_Q / jnp.where(slope > 0, slope, 1.0), 0.0, h)
-    edge, _ = newton(tau + side * guess)
+    edge, _ = newton(frozen, t_frozen + side * guess)
+    edge, _ = newton(geometry, jax.lax.stop_gradient(edge))
     width = jnp.clip(side * (edge - tau), 1e-3 * guess, h)
     width = jnp.where(is_disc & (width > 0), width, h)
     ratio = (TANGENT_REACH * h / width) ** (1.0 / TANGENT_LAYERS)
