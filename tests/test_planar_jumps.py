@@ -44,6 +44,34 @@ def test_jump_times_match_the_geometry():
     np.testing.assert_allclose(corridor.lower(31.5), -1.2 - 0.8 * 0.25 / 1.5, atol=1e-6)
 
 
+def test_the_two_walls_evaluated_together_equal_each_wall_on_its_own():
+    # `Corridor.walls_at` / `walls_around` evaluate a path's two RayClearanceWalls in one vmap
+    # over the pair and both sides of a jump from one ray (fewer kernels to compile): the
+    # numbers must be those of each wall's own `value_and_velocity`, to rounding (the same
+    # arithmetic, vectorised differently). At the rock's tangency the wall's velocity is
+    # ~60 m/s, the steep end of the smoothed `sqrt`, which amplifies rounding ~1e3-fold:
+    # measured 1.2e-12 relative there, hence rtol 1e-10.
+    path = planar.BSplinePath(STRAIGHT, 0.5)
+    corridor = planar.corridor_from_path(path, OBSTACLES, num_samples=N)
+    assert type(corridor.lower).evaluate_as_pair
+    jumps = jnp.concatenate([corridor.lower.breaks[:3], corridor.upper.breaks[:2]])
+    ts = jnp.concatenate([jnp.array([1.0, 20.0, 31.5]), jumps])
+    for t in np.asarray(ts):
+        left, right = corridor.walls_around(t)
+        for side, state in (("left", left), ("right", right)):
+            np.testing.assert_allclose(jax.tree.leaves(state),
+                                       jax.tree.leaves(corridor.walls_at(t, side)),
+                                       rtol=1e-10, atol=1e-15)
+            d_l, v_l = corridor.lower.value_and_velocity(t, side)
+            d_u, v_u = corridor.upper.value_and_velocity(t, side)
+            np.testing.assert_allclose([state.lower, state.lower_velocity, state.upper,
+                                        state.upper_velocity], [d_l, v_l, d_u, v_u],
+                                       rtol=1e-10, atol=1e-15)
+    # At a jump the two sides differ (the right ray leaves the ledge at 34 s).
+    left, right = corridor.walls_around(corridor.lower.breaks[2])
+    assert float(left.lower) != float(right.lower)
+
+
 def test_jump_times_on_a_curved_path_match_dense_sampling():
     cp = jnp.array([[0.0, 0.0], [4.0, 0.6], [8.0, -0.5], [12.0, 0.4], [16.0, -0.3],
                     [20.0, 0.0]])

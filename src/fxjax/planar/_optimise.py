@@ -276,7 +276,7 @@ def _paths_clear(cps, speeds, obstacles, num_samples):
 @functools.cache
 def _compiled_run(options: tuple):
     """`_run`, jit-compiled with the XLA `options` (`compiler_options()`)."""
-    return eqx.filter_jit(_run, compiler_options=dict(options))
+    return eqx.filter_jit(_run, compiler_options=dict(options))  # pyright: ignore[reportCallIssue]
 
 
 def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, current, *, steps,
