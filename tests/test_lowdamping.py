@@ -150,10 +150,29 @@ def test_bandwidth_gradient_matches_closed_form():
 # --------------------------------------------------------------------------------------
 
 
+# Test time: hazards are evaluated through these two compiled functions (one program per
+# hazard and plant structure, shared by every test). Eagerly, `init` (spectral moments, look-back
+# lags, the chain's kernel) runs op by op and costs tens of seconds per hazard; inside every
+# test's own jitted function it would be compiled again each time. Python scalars must be passed
+# as arrays (`eqx.filter_jit` makes them static: one compile per value).
+
+
+@eqx.filter_jit
+def _init(hazard, system):
+    """`hazard.init(system)`, compiled."""
+    return hazard.init(system)
+
+
+@eqx.filter_jit
+def _call(hazard, inputs, w, state):
+    """`hazard(inputs, w, state)`, compiled."""
+    return hazard(inputs, w, state)
+
+
 def _bound(hazard, system):
     """`hazard` with its plant constants bound: `f(inputs, walls)`."""
-    state = hazard.init(system)
-    return lambda inputs, w: hazard(inputs, w, state)
+    state = _init(hazard, system)
+    return lambda inputs, w: _call(hazard, inputs, w, state)
 
 
 @pytest.mark.parametrize("zeta", [0.02, 0.1])
@@ -184,25 +203,37 @@ def test_asymmetric_walls_far_wall_gives_one_sided_factor():
     assert sym < 2 * one  # sharing clumps between two walls lowers the per-wall factor
 
 
-@functools.cache
-def _hazard_fn(method):
-    @jax.jit
-    def fn(system, cov, lower, upper, t):
-        hz = fxjax._hazard.resolve_hazard(method)
-        return hazard_rate(hz, hz.init(system), system, fxjax.Corridor(lower, upper), t, cov)
-    return fn
+def _hazard_fn(method, system):
+    """`f(cov, lower, upper, t)`: the hazard `method` of `system` at `Σ(t) = cov`."""
+    hz = fxjax._hazard.resolve_hazard(method)
+    state = _init(hz, system)
+    return lambda cov, lower, upper, t: _rate(hz, state, system, *(
+        jnp.asarray(x, float) for x in (lower, upper, t)), cov)
 
 
-@jax.jit
-def _three_rates(system, cov, d, v):
+@eqx.filter_jit
+def _rate(hazard, state, system, lower, upper, t, cov):
+    return hazard_rate(hazard, state, system, fxjax.Corridor(lower, upper), t, cov)
+
+
+CLUMP_HAZARDS = (fxjax.RiceHazard(), VanmarckeHazard(), EnvelopeHazard(), LookbackHazard(),
+                 DepletionHazard())
+
+
+@eqx.filter_jit
+def _three_rates(states, system, cov, d, v):
     """("rice", "vanmarcke", "envelope", "lookback", "depletion") at walls `d` moving at `v`
-    (`"depletion"` with the start 5 back: `t0 = 0`)."""
+    (`"depletion"` with the start 5 back: `t0 = 0`), `states` their `init`s; and the gradient
+    of their sum in `v` (one compiled program for both)."""
     inp = HazardInputs.from_covariance(jnp.asarray(5.0), cov, system.A(5.0), system.C,
                                        jnp.asarray(0.0))
-    w = fxjax.WallState(d[0], d[1], v[0], v[1])
-    hazards = [fxjax.RiceHazard(), VanmarckeHazard(), EnvelopeHazard(), LookbackHazard(),
-               DepletionHazard()]
-    return jnp.stack([h(inp, w, h.init(system)) for h in hazards])
+
+    def rates(v):
+        w = fxjax.WallState(d[0], d[1], v[0], v[1])
+        return jnp.stack([h(inp, w, s) for h, s in zip(CLUMP_HAZARDS, states)])
+
+    r, pullback = jax.vjp(rates, v)
+    return r, pullback(jnp.ones_like(r))[0]
 
 
 @pytest.mark.parametrize("zeta", [0.02, 0.2])
@@ -210,18 +241,18 @@ def test_clumping_hazards_between_zero_and_rice_symmetric_asymmetric_moving_wall
     # ("auto" is "lookback".) Moving walls enter through the exact Rice
     # flux (with the wall velocity); the clump factors use the current positions.
     system = sdof(zeta)
+    states = tuple(_init(h, system) for h in CLUMP_HAZARDS)
     walls_ = [(-0.5, 0.5), (-2.0, 2.0), (-4.0, 4.0), (-3.5, 2.0), (-1.0, 4.0), (-np.inf, 2.5)]
     for t in [0.3, 7.0, 60.0]:
         cov = jnp.asarray(from_rest_cov(system, t))
         for d in walls_:
             for v in [(0.0, 0.0), (0.5, -0.5), (0.3, 0.3)]:
-                r = np.asarray(_three_rates(system, cov, jnp.array(d), jnp.array(v)))
+                r = np.asarray(_three_rates(states, system, cov, jnp.array(d), jnp.array(v))[0])
                 assert np.all(np.isfinite(r)) and np.all(r >= 0), (t, d, v, r)
                 assert np.all(r[1:] <= r[0] * (1 + 1e-12)), (t, d, v, r)
                 assert r[4] <= r[3] * (1 + 1e-12), (t, d, v, r)  # depletion ≤ lookback
     cov = jnp.asarray(from_rest_cov(system, 10.0))
-    g = jax.grad(lambda v: _three_rates(system, cov, jnp.array([-2.0, 2.0]), v).sum())(
-        jnp.array([0.2, -0.2]))
+    _, g = _three_rates(states, system, cov, jnp.array([-2.0, 2.0]), jnp.array([0.2, -0.2]))
     assert np.all(np.isfinite(g))
 
 
@@ -230,12 +261,16 @@ def test_look_backs_equal_rice_before_the_look_back_reaches_the_start(method):
     # From rest, for t - t0 < τ = π the past state is the (deterministic, zero) initial one:
     # every crossing starts a clump.
     system = sdof(0.02)
+    look_back, rice_ = _hazard_fn(method, system), _hazard_fn("rice", system)
     for t in [0.5, 1.5, 3.0]:
         cov = jnp.asarray(from_rest_cov(system, t))
-        env = _hazard_fn(method)(system, cov, -0.2, 0.2, t)
-        rice = _hazard_fn("rice")(system, cov, -0.2, 0.2, t)
+        env = look_back(cov, -0.2, 0.2, t)
+        rice = rice_(cov, -0.2, 0.2, t)
         # Exact for the point mass (Gauss-Legendre in the probability coordinate; radial).
         np.testing.assert_allclose(env, rice, rtol=1e-8)
+
+
+_lags = eqx.filter_jit(_opportunity_lags)
 
 
 def test_lookback_lags_one_mode_and_two_far_modes():
@@ -244,7 +279,7 @@ def test_lookback_lags_one_mode_and_two_far_modes():
     A, G = system.A(0.0), system.G(0.0)
     m = _moments(A, G, system.C)
     T = 2 * np.pi / float(m.centroid_frequency)
-    tau_o, tau_s = (float(x) for x in _opportunity_lags(A, G, system.C, m))
+    tau_o, tau_s = (float(x) for x in _lags(A, G, system.C, m))
     step = 2.5 * T / 63  # the grid
     assert tau_o == pytest.approx(0.5 * T, abs=1e-12)
     assert tau_s == pytest.approx(2 * np.pi / 2.0, abs=step)
@@ -257,8 +292,8 @@ def test_lookback_lags_one_mode_and_two_far_modes():
     G[1, 0], G[3, 1] = np.sqrt(0.5 * 0.08), np.sqrt(0.5 * 4 * 0.02 * 27)
     C = np.array([1.0, 0.0, 1.0, 0.0])
     m = _moments(A, G, C)
-    tau_o, tau_s = (float(x) for x in _opportunity_lags(jnp.asarray(A), jnp.asarray(G),
-                                                         jnp.asarray(C), m))
+    tau_o, tau_s = (float(x) for x in _lags(jnp.asarray(A), jnp.asarray(G), jnp.asarray(C),
+                                            m))
     T = 2 * np.pi / float(m.centroid_frequency)
     step = 2.5 * T / 63
     assert tau_o == pytest.approx(np.pi, abs=step) and tau_s == pytest.approx(2 * np.pi, abs=step)
@@ -270,13 +305,14 @@ def test_lookback_radial_disk_close_to_quadrature():
     system = sdof(0.02)
     fine = LookbackHazard(radial=False, num_velocity_nodes=12, num_position_nodes=16)
     coarse = LookbackHazard()
+    coarse_rate, fine_rate = _bound(coarse, system), _bound(fine, system)
     for t in [8.0, 20.0, 200.0]:
         cov = jnp.asarray(from_rest_cov(system, t))
         for d in [(-2.5, 2.5), (-3.5, 2.0), (-np.inf, 3.0)]:
             inp = inputs_at(system, cov, t)
             w = walls(*d)
-            a = float(coarse(inp, w, coarse.init(system)))
-            b = float(fine(inp, w, fine.init(system)))
+            a = float(coarse_rate(inp, w))
+            b = float(fine_rate(inp, w))
             np.testing.assert_allclose(a, b, rtol=0.03)
 
 
@@ -354,7 +390,7 @@ def test_envelope_rate_matches_brute_force_integration(start):
     # The grid integral has an indicator (disk) edge: O(grid step) ≈ 1 % error; the
     # 8 x 8 node rule of the hazard is within ~0.3 % of 16 x 16.
     np.testing.assert_allclose(float(hz(inp, w)) * n, ref, rtol=0.02)
-    rice = float(fxjax.RiceHazard()(inp, w))
+    rice = float(_call(fxjax.RiceHazard(), inp, w, None))
     if start == "stationary":
         assert float(hz(inp, w)) < 0.8 * rice  # a real reduction at ζ = 0.05
 
@@ -386,7 +422,7 @@ def test_hazards_compile_without_lapack_calls():
     covs = jnp.stack([jnp.eye(2)] * 3)
     for system in (const, tv):
         for hz in (EnvelopeHazard(), VanmarckeHazard(), LookbackHazard()):
-            state = hz.init(system)
+            state = _init(hz, system)
 
             def rates(covs, hz=hz, state=state, system=system):
                 return jax.vmap(lambda S: hazard_rate(hz, state, system,
@@ -406,9 +442,11 @@ TS = jnp.array([2.0, 10.0, 50.0])
 
 @functools.cache
 def _solve_fn(method, forward=False):
+    """`P_hit` at `TS` of `sdof(zeta)` between `±level`: one compiled program per method
+    (`jax.jit`: `zeta` and `level` are traced, so every value shares it)."""
     adjoint = diffrax.ForwardMode() if forward else None
 
-    @eqx.filter_jit
+    @jax.jit
     def fn(zeta, level):
         system = sdof(zeta)
         corridor = fxjax.Corridor(-level, level)
@@ -417,20 +455,39 @@ def _solve_fn(method, forward=False):
     return fn
 
 
+DIRECTION = jnp.array([1.0, 1.0])
+
+
+@functools.cache
+def _solve_jvp(method):
+    """`x = (ζ, level) ↦ (P_hit, its derivative along DIRECTION)` by forward mode, one compiled
+    program: its primal output is the solve's `P_hit` (the same operations), so the central
+    differences and the time-invariant references below use it too instead of compiling the
+    solve again."""
+    fn = _solve_fn(method, forward=True)
+    return jax.jit(lambda x: jax.jvp(lambda x: fn(x[0], x[1]), (x,), (DIRECTION,)))
+
+
+@eqx.filter_jit
+def _rate_value_and_grad(hazard, state, system, level, cov, t):
+    """The hazard at walls `±level` and its gradient in `(level, cov)` (start `t0 = 0`)."""
+    def rate(level, cov):
+        return hazard_rate(hazard, state, system, fxjax.Corridor(-level, level), t, cov,
+                           t0=0.0)
+
+    return jax.value_and_grad(rate, argnums=(0, 1))(level, cov)
+
+
 @pytest.mark.parametrize("method", ["envelope", "vanmarcke", "lookback", "depletion"])
 def test_hazard_gradients_finite_at_singular_start_and_along_build_up(method):
     # Gradients with respect to the plant through `init` are tested on the solves below.
     system = sdof(0.03)
     hz = fxjax._hazard.resolve_hazard(method)
-    state = hz.init(system)
-
-    def rate(level, cov, t):
-        return hazard_rate(hz, state, system, fxjax.Corridor(-level, level), t, cov, t0=0.0)
-
-    value_and_grad = jax.jit(jax.value_and_grad(rate, argnums=(0, 1)))
+    state = _init(hz, system)
     for t in [0.0, 1e-3, 1.0, 5.0, 30.0]:  # t = 0: Σ = 0, the singular start
         cov = jnp.asarray(from_rest_cov(system, t))
-        h, (g_level, g_cov) = value_and_grad(2.5, cov, t)
+        h, (g_level, g_cov) = _rate_value_and_grad(hz, state, system, jnp.asarray(2.5), cov,
+                                                   jnp.asarray(t))
         assert np.isfinite(h) and h >= 0
         assert np.isfinite(g_level) and np.all(np.isfinite(g_cov)), t
     # (vmap: the batched solve below evaluates the hazard vmapped over candidates and nodes.)
@@ -438,14 +495,13 @@ def test_hazard_gradients_finite_at_singular_start_and_along_build_up(method):
 
 @pytest.mark.parametrize("method", ["envelope", "vanmarcke", "lookback"])
 def test_solve_gradients_from_singular_start_match_central_difference(method):
-    fn = _solve_fn(method, forward=True)
+    fn = _solve_jvp(method)
     x = jnp.array([0.05, 2.5])  # (ζ, level)
-    direction = jnp.array([1.0, 1.0])
-    p, dp = jax.jvp(lambda x: fn(x[0], x[1]), (x,), (direction,))
+    p, dp = fn(x)
     assert np.all(np.isfinite(p)) and np.all(np.diff(p) > 0) and np.all(np.isfinite(dp))
     eps = 1e-4
-    hi, lo = x + eps * direction, x - eps * direction
-    fd = (fn(hi[0], hi[1]) - fn(lo[0], lo[1])) / (2 * eps)
+    hi, lo = x + eps * DIRECTION, x - eps * DIRECTION
+    fd = (fn(hi)[0] - fn(lo)[0]) / (2 * eps)
     # Central difference error O(eps²) plus solver noise ~rtol / eps.
     np.testing.assert_allclose(dp, fd, rtol=1e-3)
 
@@ -475,7 +531,7 @@ def test_time_varying_form_of_a_constant_plant_matches_time_invariant_solve(meth
     tv = fxjax.LinearSystem(lambda t: A + 0.0 * t, const.G(0.0), const.C)
     assert not tv.time_invariant
     corridor = fxjax.Corridor(-2.5, 2.5)
-    a = _solve_fn(method, forward=True)(0.05, 2.5)
+    a = _solve_jvp(method)(jnp.array([0.05, 2.5]))[0]  # the time-invariant solve
     b = fxjax.first_excursion(tv, corridor, 0.0, 50.0, ts=TS, method=method, rtol=1e-8,
                               atol=1e-12)
     rtol = dict(vanmarcke=1e-6, envelope=2e-3, lookback=1e-2)[method]
@@ -494,8 +550,10 @@ def test_look_backs_on_time_varying_example2_between_zero_and_rice_and_float32(m
     for dtype in (jnp.float64, jnp.float32):
         ex = fxjax.examples.example2(dtype)
         ts = jnp.asarray([40.0, 60.0, 80.0], dtype)  # shorter than the example's: test time
+        # ("rice" only in float64: the float32 check is on `method`.)
         out[dtype] = [fxjax.first_excursion(ex.system, ex.corridor, ex.t0, 80.0, ts=ts,
-                                            method=m).p_hit for m in (method, "rice")]
+                                            method=m).p_hit
+                      for m in ((method, "rice") if dtype == jnp.float64 else (method,))]
     env, rice = (np.asarray(x) for x in out[jnp.float64])
     # h ≤ "rice" pointwise; the two adaptive solves (rtol 1e-7) differ by round-off and step
     # choice, so P ≤ P_rice up to 1e-6 relative (where h = "rice" they agree to ~1e-15).
@@ -582,18 +640,20 @@ def test_lookback_float32_and_batched_engine():
 
 
 @eqx.filter_jit
-def _rates_depletion_lookback(system, cov, t, t0, lower, upper):
+def _rates_depletion_lookback(system, state, cov, t, t0, lower, upper):
     w = walls(lower, upper)
     inp = HazardInputs.from_covariance(t, cov, system.A(t), system.C, t0)
-    dep, lb = DepletionHazard(), LookbackHazard()
-    return dep(inp, w, dep.init(system)), lb(inp, w, lb.init(system))
+    # `DepletionHazard().init` holds `LookbackHazard().init` (for a time-varying plant it is
+    # that state itself).
+    lookback = getattr(state, "lookback", state)
+    return DepletionHazard()(inp, w, state), LookbackHazard()(inp, w, lookback)
 
 
 def _depletion_and_lookback(system, cov, t, t0, lower, upper):
     """`("depletion", "lookback")` at `Σ(t) = cov` (`t0` None: unknown), one compiled
     function per plant structure."""
     dep, lb = _rates_depletion_lookback(
-        system, jnp.asarray(cov, float), jnp.asarray(t, float),
+        system, _init(DepletionHazard(), system), jnp.asarray(cov, float), jnp.asarray(t, float),
         None if t0 is None else jnp.asarray(t0, float), jnp.asarray(lower, float),
         jnp.asarray(upper, float))
     return float(dep), float(lb)
@@ -649,7 +709,7 @@ def _numpy_chain_factor(rho, levels, m=40, cells=200, span=8.0):
 def test_depletion_factor_matches_numpy_markov_chain_in_stationarity(levels):
     zeta = 0.02
     system = sdof(zeta)
-    state = DepletionHazard().init(system)
+    state = _init(DepletionHazard(), system)
     rho = float(state.rho)
     # The coherence of a light oscillator's analytic signal over half a period: e^{-ζωτ}.
     np.testing.assert_allclose(rho, np.exp(-zeta * float(state.lookback.tau[0])), rtol=1e-2)
@@ -779,12 +839,13 @@ def test_depletion_backward_form_matches_forward_chain(age_steps):
     # window that reaches the start and a full one (one-sided: the factor is the ratio).
     system = _unit(jnp.float64)
     dep = DepletionHazard()
-    state = dep.init(system)
+    state = _init(dep, system)
     t = jnp.asarray(age_steps * float(state.lookback.tau[0]))
     cov = 0.8 * stationary_covariance(system.A.value, system.G.value)
     inputs = HazardInputs.from_covariance(t, cov, system.A.value, system.C, jnp.asarray(0.0))
     walls = fxjax.Corridor(-2.5, jnp.inf).walls_at(t)
-    ratio = dep(inputs, walls, state) / LookbackHazard()(inputs, walls, state.lookback)
+    ratio = _call(dep, inputs, walls, state) / _call(LookbackHazard(), inputs, walls,
+                                                      state.lookback)
     ref = _forward_chain_factor(dep, state, inputs, walls)
     assert age_steps < 5.0 or ref < 0.99  # a real correction once the window is long
     np.testing.assert_allclose(float(ratio), ref, rtol=1e-12)
