@@ -174,13 +174,15 @@ def test_gradient_matches_central_difference(case):
     # step 1e-5 have truncation error ~1e-10 relative; the quadrature's own error at 32
     # panels is ~1e-11, so 1e-6 relative is a safe tolerance.
     params = CASES[case][3]
-    f = jax.jit(lambda p: _total_log_rel(case, p, num_panels=32))
-    grad = jax.grad(f)(params)
+    # One compiled program: the differences take its value output (the same operations).
+    value_and_grad = jax.jit(jax.value_and_grad(lambda p: _total_log_rel(case, p,
+                                                                         num_panels=32)))
+    _, grad = value_and_grad(params)
     assert np.all(np.isfinite(grad))
     h = 1e-5 * jnp.maximum(1.0, jnp.abs(params))
     for idx in np.ndindex(params.shape):
         e = jnp.zeros_like(params).at[idx].set(h[idx])
-        fd = (f(params + e) - f(params - e)) / (2 * h[idx])
+        fd = (value_and_grad(params + e)[0] - value_and_grad(params - e)[0]) / (2 * h[idx])
         np.testing.assert_allclose(grad[idx], fd, rtol=1e-6, atol=1e-9)
 
 

@@ -316,15 +316,24 @@ def log_cost_ex1(cov0, params, method="paper"):
     return fxjax.risk_cost(sol, log=True)
 
 
-grad_log_cost_ex1 = jax.jit(jax.grad(log_cost_ex1, argnums=(0, 1)),
-                            static_argnames=("method",))
+# One compiled program per method: the central differences take its value output (the same
+# operations as `log_cost_ex1`), so the solve is not compiled a second time (test time).
+value_and_grad_log_cost_ex1 = jax.jit(jax.value_and_grad(log_cost_ex1, argnums=(0, 1)),
+                                      static_argnames=("method",))
+
+
+def grad_log_cost_ex1(cov0, params, method="paper"):
+    return value_and_grad_log_cost_ex1(cov0, params, method=method)[1]
 
 
 def test_gradient_wrt_walls_matches_central_difference_from_singular_start():
     g_cov, grad = grad_log_cost_ex1(ZERO4, P0)
     h = 1e-5
-    fd = np.array([(float(log_cost_ex1(ZERO4, P0.at[i].add(h)))
-                    - float(log_cost_ex1(ZERO4, P0.at[i].add(-h)))) / (2 * h) for i in range(4)])
+
+    def f(p):
+        return float(value_and_grad_log_cost_ex1(ZERO4, p)[0])
+
+    fd = np.array([(f(P0.at[i].add(h)) - f(P0.at[i].add(-h))) / (2 * h) for i in range(4)])
     # Central differences: O(h²) ≈ 1e-10 truncation plus solver noise ~1e-12 / h.
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6)
     assert np.all(np.abs(fd) > 1e-3)
@@ -348,9 +357,10 @@ def test_gradient_wrt_plant_matches_central_difference():
         return fxjax.risk_cost(sol, log=True)
 
     theta = jnp.array([10.0, 1.0])
-    grad = jax.jit(jax.grad(log_cost))(theta)
-    f = jax.jit(log_cost)
-    fd = central_difference(f, theta, 1e-5)
+    # One compiled program: the differences take its value output (the same operations).
+    value_and_grad = jax.jit(jax.value_and_grad(log_cost))
+    _, grad = value_and_grad(theta)
+    fd = central_difference(lambda x: value_and_grad(x)[0], theta, 1e-5)
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
 
 

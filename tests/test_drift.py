@@ -299,9 +299,10 @@ def test_gradients_wrt_drift_and_mean0_match_central_differences():
         return sol.log_reliability[-1]
 
     theta = jnp.array([0.0, F, *M0])
-    grad = jax.jit(jax.grad(log_rel))(theta)
-    f = jax.jit(log_rel)
-    fd = central_difference(f, theta, 1e-5)
+    # One compiled program: the differences take its value output (the same operations).
+    value_and_grad = jax.jit(jax.value_and_grad(log_rel))
+    _, grad = value_and_grad(theta)
+    fd = central_difference(lambda x: value_and_grad(x)[0], theta, 1e-5)
     assert np.all(np.isfinite(np.asarray(grad)))
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
     assert np.all(np.abs(fd) > 1e-3)
@@ -422,9 +423,10 @@ def test_batch_gradients_wrt_drift_and_mean0_match_central_differences():
         return jnp.sum(sol.log_reliability[:, -1])
 
     theta = jnp.array([0.0, F, *M0])
-    grad = jax.jit(jax.grad(total))(theta)
-    f = jax.jit(total)
-    fd = central_difference(f, theta, 1e-5)
+    # One compiled program each: the differences take its value output (the same operations).
+    value_and_grad = jax.jit(jax.value_and_grad(total))
+    _, grad = value_and_grad(theta)
+    fd = central_difference(lambda x: value_and_grad(x)[0], theta, 1e-5)
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8)
     assert np.all(np.abs(fd) > 1e-3)
 
@@ -437,8 +439,8 @@ def test_batch_gradients_wrt_drift_and_mean0_match_central_differences():
         return jnp.sum(sol.log_reliability[:, -1])
 
     forces = jnp.array([0.5, -0.3])
-    grad = jax.jit(jax.grad(per_candidate))(forces)
-    g = jax.jit(per_candidate)
-    fd = central_difference(g, forces, 1e-5)
+    value_and_grad = jax.jit(jax.value_and_grad(per_candidate))
+    _, grad = value_and_grad(forces)
+    fd = central_difference(lambda x: value_and_grad(x)[0], forces, 1e-5)
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
     assert np.all(np.abs(fd) > 1e-3)

@@ -176,11 +176,14 @@ def test_float32_default_call():
 def check_gradient(f, x, reference=None):
     # Central differences of the same (fixed-node) function, step 1e-5 relative: truncation
     # ~1e-10 relative, rounding ~1e-16 / 1e-5 of log J ~ 3, far below the 1e-5 asked for.
-    # `reference`: difference that function instead (the tight joint solve).
-    f = jax.jit(f)
-    grad = jax.grad(f)(x)
+    # `reference`: difference that function instead (the tight joint solve). Otherwise the
+    # differences take the value output of the one compiled value-and-gradient program (the
+    # same operations as `f`): `f` is not compiled a second time (test time).
+    value_and_grad = jax.jit(jax.value_and_grad(f))
+    _, grad = value_and_grad(x)
     assert np.all(np.isfinite(grad))
-    fd = central_difference(jax.jit(reference or f), x, 1e-5 * jnp.maximum(1.0, jnp.abs(x)))
+    fd = central_difference(jax.jit(reference) if reference else lambda y: value_and_grad(y)[0],
+                            x, 1e-5 * jnp.maximum(1.0, jnp.abs(x)))
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9)
 
 

@@ -641,22 +641,26 @@ def test_lookback_float32_and_batched_engine():
 
 @eqx.filter_jit
 def _rates_depletion_lookback(system, state, cov, t, t0, lower, upper):
+    """`("depletion", "lookback", "depletion" with t0 unknown)`: one compiled program for both
+    kinds of start (test time)."""
     w = walls(lower, upper)
     inp = HazardInputs.from_covariance(t, cov, system.A(t), system.C, t0)
+    unknown = HazardInputs.from_covariance(t, cov, system.A(t), system.C, None)
     # `DepletionHazard().init` holds `LookbackHazard().init` (for a time-varying plant it is
     # that state itself).
     lookback = getattr(state, "lookback", state)
-    return DepletionHazard()(inp, w, state), LookbackHazard()(inp, w, lookback)
+    dep = DepletionHazard()
+    return dep(inp, w, state), LookbackHazard()(inp, w, lookback), dep(unknown, w, state)
 
 
 def _depletion_and_lookback(system, cov, t, t0, lower, upper):
-    """`("depletion", "lookback")` at `Σ(t) = cov` (`t0` None: unknown), one compiled
-    function per plant structure."""
-    dep, lb = _rates_depletion_lookback(
+    """`("depletion", "lookback")` at `Σ(t) = cov` (`t0` None: `"depletion"` with the start
+    unknown, `"lookback"` from `t0 = 0`), one compiled function per plant structure."""
+    dep, lb, dep_unknown = _rates_depletion_lookback(
         system, _init(DepletionHazard(), system), jnp.asarray(cov, float), jnp.asarray(t, float),
-        None if t0 is None else jnp.asarray(t0, float), jnp.asarray(lower, float),
+        jnp.asarray(0.0 if t0 is None else t0, float), jnp.asarray(lower, float),
         jnp.asarray(upper, float))
-    return float(dep), float(lb)
+    return float(dep_unknown if t0 is None else dep), float(lb)
 
 
 def test_depletion_is_lookback_until_a_previous_opportunity_is_after_the_start():
