@@ -316,24 +316,17 @@ def log_cost_ex1(cov0, params, method="paper"):
     return fxjax.risk_cost(sol, log=True)
 
 
-# One compiled program per method: the central differences take its value output (the same
-# operations as `log_cost_ex1`), so the solve is not compiled a second time (test time).
-value_and_grad_log_cost_ex1 = jax.jit(jax.value_and_grad(log_cost_ex1, argnums=(0, 1)),
-                                      static_argnames=("method",))
-
-
-def grad_log_cost_ex1(cov0, params, method="paper"):
-    return value_and_grad_log_cost_ex1(cov0, params, method=method)[1]
+grad_log_cost_ex1 = jax.jit(jax.grad(log_cost_ex1, argnums=(0, 1)),
+                            static_argnames=("method",))
 
 
 def test_gradient_wrt_walls_matches_central_difference_from_singular_start():
+    # (The primal is compiled apart from the gradient: 8 evaluations of a tight reverse-mode
+    # solve cost more than that compile; measured.)
     g_cov, grad = grad_log_cost_ex1(ZERO4, P0)
     h = 1e-5
-
-    def f(p):
-        return float(value_and_grad_log_cost_ex1(ZERO4, p)[0])
-
-    fd = np.array([(f(P0.at[i].add(h)) - f(P0.at[i].add(-h))) / (2 * h) for i in range(4)])
+    fd = np.array([(float(log_cost_ex1(ZERO4, P0.at[i].add(h)))
+                    - float(log_cost_ex1(ZERO4, P0.at[i].add(-h)))) / (2 * h) for i in range(4)])
     # Central differences: O(h²) ≈ 1e-10 truncation plus solver noise ~1e-12 / h.
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6)
     assert np.all(np.abs(fd) > 1e-3)

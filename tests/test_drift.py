@@ -299,10 +299,9 @@ def test_gradients_wrt_drift_and_mean0_match_central_differences():
         return sol.log_reliability[-1]
 
     theta = jnp.array([0.0, F, *M0])
-    # One compiled program: the differences take its value output (the same operations).
-    value_and_grad = jax.jit(jax.value_and_grad(log_rel))
-    _, grad = value_and_grad(theta)
-    fd = central_difference(lambda x: value_and_grad(x)[0], theta, 1e-5)
+    grad = jax.jit(jax.grad(log_rel))(theta)
+    f = jax.jit(log_rel)
+    fd = central_difference(f, theta, 1e-5)
     assert np.all(np.isfinite(np.asarray(grad)))
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
     assert np.all(np.abs(fd) > 1e-3)
