@@ -321,6 +321,8 @@ grad_log_cost_ex1 = jax.jit(jax.grad(log_cost_ex1, argnums=(0, 1)),
 
 
 def test_gradient_wrt_walls_matches_central_difference_from_singular_start():
+    # (The primal is compiled apart from the gradient: 8 evaluations of a tight reverse-mode
+    # solve cost more than that compile; measured.)
     g_cov, grad = grad_log_cost_ex1(ZERO4, P0)
     h = 1e-5
     fd = np.array([(float(log_cost_ex1(ZERO4, P0.at[i].add(h)))
@@ -348,9 +350,10 @@ def test_gradient_wrt_plant_matches_central_difference():
         return fxjax.risk_cost(sol, log=True)
 
     theta = jnp.array([10.0, 1.0])
-    grad = jax.jit(jax.grad(log_cost))(theta)
-    f = jax.jit(log_cost)
-    fd = central_difference(f, theta, 1e-5)
+    # One compiled program: the differences take its value output (the same operations).
+    value_and_grad = jax.jit(jax.value_and_grad(log_cost))
+    _, grad = value_and_grad(theta)
+    fd = central_difference(lambda x: value_and_grad(x)[0], theta, 1e-5)
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
 
 
