@@ -188,8 +188,14 @@ def fluctuation_walls(corridor: Corridor, t, side: str = "right", mean_y=None,
     """The walls at `t` as seen by the zero-mean fluctuation `y - m_y`: `d - m_y` moving at
     `ḋ - ṁ_y` (a known drift or initial mean; `WallState.shifted`), or the walls themselves
     when `mean_y` is `None` (the paper's zero-mean plant). The one place every ODE engine
-    shifts the walls: the hazard, `log n(t0)` and the jump factors all go through it."""
-    walls = corridor.walls_at(t, side)
+    shifts the walls: the hazard, `log n(t0)` and the jump factors (`_fluctuation`) all go
+    through it."""
+    return _fluctuation(corridor.walls_at(t, side), mean_y, mean_y_rate)
+
+
+def _fluctuation(walls: WallState, mean_y=None, mean_y_rate=None) -> WallState:
+    """`walls` as the fluctuation sees them (`fluctuation_walls`, for walls already
+    evaluated)."""
     if mean_y is None:
         return walls
     if mean_y_rate is None:
@@ -210,11 +216,7 @@ def log_jump_factor(corridor: Corridor, t, cov_y, mean_y=None):
     `n(max(d_L−, d_L+), min(d_U−, d_U+)) / n(d_L−, d_U−)`. Switch-on is the jump from no
     walls (`n(t_on)`), removal and outward jumps give exactly 0. With an output mean `m_y`
     (continuous at the jump) both sides are the walls of the fluctuation, `d∓ - m_y`."""
-    left, right = corridor.walls_around(t)
-    if mean_y is not None:
-        # The same shift as `fluctuation_walls` (the mean is continuous at a jump).
-        zero = jnp.zeros_like(mean_y)
-        left, right = left.shifted(mean_y, zero), right.shifted(mean_y, zero)
+    left, right = (_fluctuation(w, mean_y) for w in corridor.walls_around(t))
     both = WallState(jnp.maximum(left.lower, right.lower), jnp.minimum(left.upper, right.upper),
                      right.lower_velocity, right.upper_velocity)
     return log_prob_inside_walls(both, cov_y) - log_prob_inside_walls(left, cov_y)

@@ -294,12 +294,14 @@ class RayClearanceWall(AbstractWall):
 
     evaluate_as_pair: ClassVar[bool] = True
 
+    def _piece(self, t, side):
+        """The primitive hit at `t` from `side` (`"left"`: just before a break)."""
+        return self.pieces[jnp.searchsorted(self.breaks, t, side=side, method="compare_all")]
+
     def _value(self, t, side):
         t = jnp.asarray(t, self.breaks.dtype)
-        piece = self.pieces[jnp.searchsorted(self.breaks, t, side=side, method="compare_all")]
         _, _, smooth = self.geometry.ray(t, self.sign)
-        lam = jnp.take(smooth, piece)
-        return self.sign * lam
+        return self.sign * jnp.take(smooth, self._piece(t, side))
 
     def value_and_velocity_around(self, t):
         # One ray for both sides: only the primitive taken differs.
@@ -307,10 +309,8 @@ class RayClearanceWall(AbstractWall):
 
         def both(t):
             _, _, smooth = self.geometry.ray(t, self.sign)
-            pieces = [self.pieces[jnp.searchsorted(self.breaks, t, side=side,
-                                                   method="compare_all")]
-                      for side in ("left", "right")]
-            return jnp.stack([self.sign * jnp.take(smooth, k) for k in pieces])
+            return jnp.stack([self.sign * jnp.take(smooth, self._piece(t, side))
+                              for side in ("left", "right")])
 
         d, v = jax.jvp(both, (t,), (jnp.ones_like(t),))
         v = jnp.where(jnp.isfinite(d), v, 0.0)
