@@ -30,6 +30,7 @@ from typing import Any
 import diffrax
 import equinox as eqx
 import jax
+import jax.extend as jex
 import jax.numpy as jnp
 import numpy as np
 from jax.core import Tracer
@@ -55,6 +56,7 @@ from ._validation import (
     check_problem,
     check_samples,
     default_tolerances,
+    is_concrete,
     make_problem,
 )
 
@@ -472,7 +474,13 @@ def _make_grid(problem: Problem, shared_jumps, *, base=None, **options):
     the grid without jump times (`_base_grid`), if precomputed (`_constant_base_grid`);
     `options` are `_base_grid`'s."""
     if base is None:
-        grid, result, stats = _base_grid(problem, **options)
+        # `Σ(t)` (and a shared mean) do not depend on the horizon: the covariance panels are
+        # laid out on `t1` without its derivative. A traced `t1` (e.g. the latest arrival of
+        # planar paths) would otherwise send a cotangent into the panels' tables, and the
+        # transpose of the gathers from them is a serial scatter-add on CPU (41,472 rows for
+        # 64 planar paths: half the gradient's run time). The report times keep theirs.
+        frozen = problem.replace(t1=jax.lax.stop_gradient(problem.t1))
+        grid, result, stats = _base_grid(frozen, **options)
     else:
         grid, result, stats = base, diffrax.RESULTS.successful, {}
     if shared_jumps is None or not shared_jumps.shape[0]:
@@ -541,11 +549,15 @@ def _grid_key(rest: Problem, options):
     return key
 
 
-def _traced_jump_groups(corridor: Corridor) -> tuple[int, ...]:
-    """Indices of the corridor's jump-time groups that depend on the parameters (traced);
-    the others are constants of the trace and go into the shared grid."""
-    return tuple(i for i, g in enumerate(corridor.jump_time_groups())
-                 if isinstance(g, Tracer))
+def _corridor_and_jump_groups(corridor_fn):
+    """`p -> (corridor_fn(p), its jump-time groups)`, for `_abstract_probe`: the groups that
+    come back concrete are constants (shared by every candidate: panel ends of the shared
+    grid), the others depend on the parameters or on an enclosing trace."""
+    def probe(p):
+        corridor = corridor_fn(p)
+        groups = corridor.jump_time_groups() if isinstance(corridor, Corridor) else ()
+        return corridor, groups
+    return probe
 
 
 class _MeanOptions(eqx.Module):
@@ -772,15 +784,19 @@ def first_excursion_batch(
     if batch == 0:
         raise ValueError("`params` has an empty batch")
     if not any(isinstance(x, Tracer) for x in leaves):
-        # Trace-time checks on the first candidate (type, a constant `t_on` in [t0, t1]).
-        probe = corridor_fn(jax.tree.map(lambda x: jnp.asarray(x)[0], params))
+        # Trace-time checks on the first candidate (type, a constant `t_on` in [t0, t1]),
+        # traced abstractly: run eagerly, a planar corridor costs a compile per operation.
+        first = jax.tree.map(lambda x: jnp.asarray(x)[0], params)
+        probe = _abstract_probe(corridor_fn, first)
         if not isinstance(probe, Corridor):
             raise TypeError(f"`corridor_fn` must return a fxjax.Corridor, got "
                             f"{type(probe).__name__}")
         make_problem(system, probe, t0, t1, ts, cov0, mean0)
         if drift_fn is not None:
-            _candidate_drift(drift_fn, jax.tree.map(lambda x: jnp.asarray(x)[0], params),
-                             system)
+            def check_drift(p):
+                _candidate_drift(drift_fn, p, system)  # raises on a wrong shape
+
+            jax.eval_shape(check_drift, first)
     closed_form_ok = closed_form_applies(system)
     num_panels, nodes_per_panel, grading = check_quadrature_options(
         num_panels, nodes_per_panel, grading,
@@ -818,6 +834,18 @@ def first_excursion_batch(
                         throw=throw, batch=batch, drift_fn=drift_fn, base_grid=base_grid)
 
 
+def _abstract_probe(fn, *args):
+    """`fn(*args)` traced, not run: the output's leaves that are constants of the trace (not
+    depending on `args`) with their values, the others as `jax.ShapeDtypeStruct`s (which the
+    concrete checks skip, as tracers)."""
+    closed, shape = jax.make_jaxpr(fn, return_shape=True)(*args)
+    consts = dict(zip(closed.jaxpr.constvars, closed.consts))
+    leaves, treedef = jax.tree.flatten(shape)
+    values = [v.val if isinstance(v, jex.core.Literal) else consts.get(v, abstract)
+              for v, abstract in zip(closed.jaxpr.outvars, leaves)]
+    return jax.tree.unflatten(treedef, values)
+
+
 def closed_form_applies(system: LinearSystem) -> bool:
     """Whether `Σ` (and the mean) have the closed form: constant `A`, `G` and drift."""
     return system.time_invariant and (system.drift is None or is_time_invariant(system.drift))
@@ -844,12 +872,14 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
     params = jax.tree.map(jnp.asarray, params)
 
     # ---- probe one candidate: its type, and which jump times depend on the parameters ----
-    probe = corridor_fn(jax.tree.map(lambda x: x[0], params))
+    # Traced apart (`_abstract_probe`), not into this program: under `grad` its operations
+    # would be linearised too, and only their structure and the constant groups are used.
+    probe, groups = _abstract_probe(_corridor_and_jump_groups(corridor_fn),
+                                   jax.tree.map(lambda x: x[0], params))
     if not isinstance(probe, Corridor):
         raise TypeError(f"`corridor_fn` must return a fxjax.Corridor, got "
                         f"{type(probe).__name__}")
-    traced_groups = _traced_jump_groups(probe)
-    groups = probe.jump_time_groups()
+    traced_groups = tuple(i for i, g in enumerate(groups) if not is_concrete(g))
     shared = [groups[i] for i in range(len(groups)) if i not in traced_groups]
     shared_jumps = jnp.concatenate(shared).astype(dtype) if shared else None
 

@@ -31,7 +31,8 @@ NUM_CHECK_SAMPLES = 17
 
 
 def is_concrete(*xs) -> bool:
-    return not any(isinstance(x, Tracer) for x in xs)
+    """No tracer and no abstract value (`jax.ShapeDtypeStruct`, from a traced probe)."""
+    return not any(isinstance(x, (Tracer, jax.ShapeDtypeStruct)) for x in xs)
 
 
 def require(x, ok, message: str, *, error: type[Exception] = ValueError):

@@ -8,6 +8,7 @@ obstacle boundary at distances `λ_U` and `λ_L`: the walls are `d_U = λ_U` and
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.core import Tracer
@@ -112,6 +113,23 @@ def path_is_clear(path: BSplinePath, obstacles, *, num_samples: int = 512):
     return ~jnp.any(_crossings(points, tuple(obstacles))) & (path.speed > 0)
 
 
+def _corridor_parts(path: BSplinePath, obstacles: tuple, num_samples: int, walls: str,
+                    max_jumps: int):
+    """The samples, their clearances and crossings, and (`walls="exact"`) the two
+    `RayClearanceWall`s with their switch and tangency counts (`None`, 0 otherwise)."""
+    points, s, d_lower, d_upper = clearances(path, obstacles, num_samples)
+    bad = _crossings(points, obstacles)
+    lower = upper = None
+    count = tangencies = jnp.zeros((), jnp.int32)
+    if walls == "exact":
+        lower, upper, count, tangencies = ray_clearance_walls(path, obstacles, num_samples,
+                                                              max_jumps)
+    return points, s, d_lower, d_upper, bad, lower, upper, count, tangencies
+
+
+_corridor_parts_compiled = eqx.filter_jit(_corridor_parts)
+
+
 def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, t_on=None,
                        remove_at_end: bool = True, walls: str = "exact",
                        max_jumps: int = 8, _check: bool = True) -> Corridor:
@@ -159,17 +177,18 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
         raise ValueError(f"`walls` must be 'exact' or 'interpolated', got {walls!r}")
     if not isinstance(max_jumps, (int, np.integer)) or max_jumps < 1:
         raise ValueError(f"`max_jumps` must be a positive integer, got {max_jumps!r}")
-    points, s, d_lower, d_upper = clearances(path, obstacles, num_samples)
-    bad = _crossings(points, obstacles)
+    # Called on concrete values (a notebook), the construction is one compiled program, not
+    # an XLA compile per operation; inside a trace it is inlined as it stands.
+    eager = not any(isinstance(x, Tracer) for x in jax.tree.leaves((path, obstacles)))
+    build = _corridor_parts_compiled if eager else _corridor_parts
+    points, s, d_lower, d_upper, bad, lower, upper, count, tangencies = build(
+        path, obstacles, num_samples, walls, max_jumps)
     speed = path.speed
-    concrete = not any(isinstance(x, Tracer) for x in (bad, speed))
-    count = tangencies = jnp.zeros((), jnp.int32)
+    concrete = not any(isinstance(x, Tracer) for x in (bad, speed, count))
     slots = 0
     if walls == "exact":
-        lower, upper, count, tangencies = ray_clearance_walls(path, obstacles, num_samples,
-                                                              max_jumps)
+        assert lower is not None and upper is not None
         slots = tangent_slots(lower.geometry.prims, max_jumps)
-        concrete = concrete and not isinstance(count, Tracer)
     if concrete:
         bad_np = np.asarray(bad)
         if bad_np[0]:
@@ -204,5 +223,6 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
     if walls == "interpolated":
         lower = ClearanceWall(knots, d_lower, sign=-1.0)
         upper = ClearanceWall(knots, d_upper, sign=1.0)
+    assert lower is not None and upper is not None
     t_off = knots[-1] if remove_at_end else None
     return Corridor(lower, upper, t_on=t_on, t_off=t_off)
