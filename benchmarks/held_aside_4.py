@@ -34,6 +34,10 @@ MC for ≤ 3 % SE at ≤ ~110,000 paths.
 **MC budget**: if a row's MC (the benchmark's `--part held-aside-4`, ≤ 3 % SE) would take
 more than 15 minutes (estimated from the pilot's seconds × paths needed / 5,000), its `T` is
 halved and the level search repeated.
+
+Its output (the rows in `low_damping_accuracy.cases()`, part `held-aside-4`): levels
+`k` = 3.2, 3.2, 3.4, 3.6, 3.0, 3.0, 3.2 (pilot P 0.090, 0.093, 0.087, 0.095, 0.099, 0.079,
+0.115); no row needed the MC-budget rule (estimates 6-54 s).
 """
 
 from __future__ import annotations

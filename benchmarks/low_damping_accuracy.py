@@ -59,7 +59,7 @@ METHODS = ("paper", "vanmarcke", "envelope", "lookback", "depletion")
 COLUMNS = METHODS + ("vanmarcke_g0",)
 METHOD_ARG = {m: m for m in METHODS} | {"vanmarcke_g0": fxjax.VanmarckeHazard(growth=False)}
 GOAL = 0.15
-PARTS = ("design", "held-aside", "held-aside-2", "held-aside-3")
+PARTS = ("design", "held-aside", "held-aside-2", "held-aside-3", "held-aside-4")
 PILOT_PATHS = 20_000
 
 
@@ -193,6 +193,28 @@ def cases():
         dict(name="h3_modes_three", family="three modes (0.8, 1, 2.5)", part="held-aside-3",
              plant="modes", modes=((0.8, 0.015, 0.3), (1.0, 0.02, 0.4), (2.5, 0.01, 0.3)),
              zeta=0.01, lower=-3.0, upper=3.0, T=60.0),
+    ]
+    # ---- held aside in round 6 (issue 12): drawn by the rule of `held_aside_4.py` (seeded
+    # draws from the issue's ranges, levels from an MC pilot only), committed before any
+    # fxjax hazard was evaluated on them, run once after round 5's `"depletion"` ----
+    out += [
+        _sdof_case("h4_1", "SDOF ω=3.918", 3.918, 0.0193, -3.2, 3.2, 55.0, "held-aside-4"),
+        _sdof_case("h4_2", "SDOF ω=0.655, stationary", 0.655, 0.0227, -3.2, 3.2, 230.0,
+                   "held-aside-4", start="stationary"),
+        dict(name="h4_3", family="two modes, close (1, 1.347), 0.5/0.5", part="held-aside-4",
+             plant="modes", modes=((1.0, 0.014, 0.5), (1.347, 0.0479, 0.5)), zeta=0.014,
+             lower=-3.4, upper=3.4, T=190.0),
+        dict(name="h4_4", family="two modes, far (1, 2.63), 0.778/0.222, stationary",
+             part="held-aside-4", plant="modes",
+             modes=((1.0, 0.0389, 0.778), (2.63, 0.0139, 0.222)), zeta=0.0139,
+             lower=-3.6, upper=3.6, T=220.0, start="stationary"),
+        _sdof_case("h4_5", "SDOF ω=0.579, walls -3.882/+3", 0.579, 0.0236, -3.882, 3.0, 280.0,
+                   "held-aside-4"),
+        _sdof_case("h4_6", "SDOF ω=0.642, one-sided y < 3, stationary", 0.642, 0.0407,
+                   -math.inf, 3.0, 100.0, "held-aside-4", start="stationary"),
+        dict(name="h4_7", family="mass-varying, growing mass, m(T)/m0 = 1.306",
+             part="held-aside-4", plant="mass", mass=(1.0, -0.003363, 0.0508), zeta=0.0254,
+             lower=-3.2, upper=3.2, T=91.0),
     ]
     return out
 
@@ -363,14 +385,14 @@ def plot(rows):
     fig, ax = plt.subplots(figsize=(8.5, 5.6))
     markers = dict(paper="o", vanmarcke="s", envelope="^", lookback="D", depletion="*")
     for mi, m in enumerate(METHODS):
-        for part, fill in zip(PARTS, (True, False, False, False), strict=True):
+        for part, fill in zip(PARTS, (True, False, False, False, False), strict=True):
             rs = [r for r in rows if r["case"]["part"] == part and in_goal(r["mc"]["p"])]
             z = np.array([r["case"]["zeta"] for r in rs])
             e = np.array([r["rel_err"][m] for r in rs])
             ax.scatter(z * (1.0 + 0.05 * (mi - 2.0)), 100 * e, marker=markers[m],
-                       s=70 if part == "held-aside-3" else 36,
+                       s=70 if part == "held-aside-4" else 36,
                        facecolors=f"C{mi}" if fill else "none", edgecolors=f"C{mi}",
-                       linewidths=2.2 if part == "held-aside-3" else 1.0,
+                       linewidths=2.2 if part == "held-aside-4" else 1.0,
                        label=f"{m} ({part})")
     ax.axhspan(-100 * GOAL, 100 * GOAL, color="0.9", zorder=-1)
     ax.set_xscale("log")
@@ -380,8 +402,8 @@ def plot(rows):
     ax.set_ylim(-60, 180)
     ax.set_xlabel("damping ratio ζ (lightest mode)")
     ax.set_ylabel("relative error of P(T) vs MC [%]")
-    ax.set_title("Cases with 1e-3 ≤ P ≤ 0.3 (hollow: held aside; large, thick: round 3's "
-                 "held-aside-3)", fontsize=9)
+    ax.set_title("Cases with 1e-3 ≤ P ≤ 0.3 (hollow: held aside; large, thick: round 6's "
+                 "held-aside-4)", fontsize=9)
     ax.legend(fontsize=6, ncol=3)
     fig.tight_layout()
     fig.savefig(RESULTS / "low_damping.png", dpi=120)
