@@ -29,6 +29,7 @@ Writes `benchmarks/results/low_damping.{md,json}` and `low_damping.png`.
     python benchmarks/low_damping_accuracy.py            # everything (MC from cache if there)
     python benchmarks/low_damping_accuracy.py --mc-only  # just fill the MC cache
     python benchmarks/low_damping_accuracy.py --columns depletion  # only that column anew
+    python benchmarks/low_damping_accuracy.py --part held-aside-4 --skip-timing  # those rows
 
 Enables float64 (a script, not the library).
 """
@@ -415,7 +416,10 @@ def main():
     parser.add_argument("--target-se", type=float, default=0.03)
     parser.add_argument("--max-paths", type=int, default=1_500_000)
     parser.add_argument("--part", choices=PARTS, default=None,
-                        help="only fill the MC cache of this part")
+                        help="only fill the MC cache of this part, and compute only its rows "
+                             "(the others from the previous results/low_damping.json)")
+    parser.add_argument("--skip-timing", action="store_true",
+                        help="take the timing from the previous results/low_damping.json")
     parser.add_argument("--columns", nargs="+", choices=COLUMNS, default=None,
                         help="recompute only these columns, the others from the previous "
                              "results/low_damping.json (the timing is always rerun)")
@@ -423,19 +427,28 @@ def main():
     cache = fill_mc(args.target_se, args.max_paths, args.part)
     if args.mc_only:
         return
-    previous = {}
-    if args.columns is not None:
+    previous, old = {}, None
+    if args.columns is not None or args.part is not None or args.skip_timing:
         old = json.loads((RESULTS / "low_damping.json").read_text())
         previous = {r["case"]["name"]: r["p"] for r in old["rows"]}
     rows = []
     for case in cases():
         mc = cache[case["name"]]
-        p = run_methods(case, args.columns)
-        if args.columns is not None:
-            p = {m: p[m] if m in p else previous[case["name"]][m] for m in COLUMNS}
+        if args.part is not None and case["part"] != args.part:
+            p = previous[case["name"]]
+        else:
+            p = run_methods(case, args.columns)
+            if args.columns is not None:
+                p = {m: p[m] if m in p else previous[case["name"]][m] for m in COLUMNS}
         rel = {m: p[m] / mc["p"] - 1.0 for m in COLUMNS}
         rows.append(dict(case=case, mc=mc, p=p, rel_err=rel))
-    timing = time_methods(next(c for c in cases() if c["name"] == "aubeck_b1.6"))
+        print(f"{case['name']}: " + ", ".join(f"{m} {rel[m]:+.1%}" for m in COLUMNS),
+              flush=True)
+    if args.skip_timing:
+        assert old is not None
+        timing = old["timing"]
+    else:
+        timing = time_methods(next(c for c in cases() if c["name"] == "aubeck_b1.6"))
     write_outputs(rows, cache, timing)
 
 
