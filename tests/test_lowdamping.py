@@ -1004,3 +1004,32 @@ def test_depletion_time_varying_gradients_finite_and_float32():
                      jnp.asarray(t, jnp.float32))
         assert h32.dtype == jnp.float32
         np.testing.assert_allclose(h32, h, rtol=2e-3, atol=1e-7)
+
+
+def test_depletion_steps_to_its_window_kinks_same_probability_fewer_rejections():
+    # The window's ramps bend at t0 + kτ_o (AbstractKinkedHazard.kinks): the joint solve
+    # steps to them (step_ts). Reference: the same solve with a ClipStepSizeController of
+    # its own (no step_ts), which the engine leaves alone. The two differ by the solver's
+    # error only (rtol 1e-8: P to ~1e-9 relative on this row), and the adaptive solver no
+    # longer rejects steps to find the kinks.
+    case = next(c for c in _BENCH.cases() if c["name"] == "aubeck_b1.2")
+    system, corridor, _ = _BENCH.build(case)
+    T = case["T"]
+    state = DepletionHazard().init(system)
+    kinks = np.asarray(DepletionHazard().kinks(state, jnp.asarray(0.0)))
+    tau = np.asarray(state.lookback.tau)
+    np.testing.assert_allclose(kinks[:41], tau[0] * np.arange(41), rtol=1e-12)
+
+    @jax.jit
+    def both(system, corridor):
+        def solve(controller):
+            sol = fxjax.first_excursion(system, corridor, 0.0, T, ts=jnp.array([T]),
+                                        method="depletion", rtol=1e-8, atol=1e-12,
+                                        stepsize_controller=controller, max_steps=100_000)
+            return sol.p_hit[-1], sol.stats["num_rejected_steps"]
+        own = diffrax.ClipStepSizeController(diffrax.PIDController(rtol=1e-8, atol=1e-12))
+        return solve(None), solve(own)
+
+    (p, rejected), (p_own, rejected_own) = both(system, corridor)
+    np.testing.assert_allclose(float(p), float(p_own), rtol=1e-7)
+    assert int(rejected) < int(rejected_own)

@@ -14,6 +14,7 @@ from ._cost import risk_cost as risk_cost
 from ._first_excursion import first_excursion as first_excursion
 from ._hazard import (
     AbstractHazard as AbstractHazard,
+    AbstractKinkedHazard as AbstractKinkedHazard,
     AbstractWallFluxHazard as AbstractWallFluxHazard,
     HazardInputs as HazardInputs,
     PaperHazard as PaperHazard,

@@ -24,7 +24,7 @@ from ._batch import (
     closed_form_applies,
 )
 from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
-from ._hazard import AbstractHazard, hazard_rate, resolve_hazard
+from ._hazard import AbstractHazard, AbstractKinkedHazard, hazard_rate, resolve_hazard
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
 from ._system import LinearSystem, covariance_rhs, mean_rhs
 from ._validation import Problem, check_problem, default_tolerances, make_problem
@@ -199,10 +199,20 @@ def _solve(problem: Problem, hazard: AbstractHazard, *, solver: diffrax.Abstract
         controller = diffrax.PIDController(rtol=rtol, atol=atol)
     else:
         controller = stepsize_controller
-    if has_jumps and not isinstance(controller, diffrax.ClipStepSizeController):
+    # A hazard's kinks (known from its state and t0): step to them, do not search for them.
+    kinks = hazard.kinks(state, t0) if isinstance(hazard, AbstractKinkedHazard) else None
+    if kinks is not None and not (
+            isinstance(controller, diffrax.AbstractAdaptiveStepSizeController)
+            and not isinstance(controller, diffrax.ClipStepSizeController)):
+        kinks = None  # a fixed step, or the caller's own clipping: theirs to choose
+    if kinks is not None:
+        kinks = jnp.sort(jnp.clip(kinks.astype(dtype), t0, t1))
+    if (has_jumps or kinks is not None) and not isinstance(
+            controller, diffrax.ClipStepSizeController):
         # (Jump times need an adaptive controller to clip; diffrax checks that.)
         controller = diffrax.ClipStepSizeController(
-            cast(diffrax.AbstractAdaptiveStepSizeController, controller), jump_ts=jumps_in)
+            cast(diffrax.AbstractAdaptiveStepSizeController, controller), step_ts=kinks,
+            jump_ts=jumps_in if has_jumps else None)
     if has_jumps:
         saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts),
                                       diffrax.SubSaveAt(ts=jumps_in)])

@@ -97,6 +97,22 @@ class AbstractHazard(eqx.Module):
         """The hazard at one time, for walls `walls` (`∓inf` where there is none)."""
 
 
+class AbstractKinkedHazard(AbstractHazard):
+    """A hazard whose rate has kinks (jumps of its time derivative) at times known from its
+    state and the solve's start `t0`, e.g. the edges of a memory window that slides in from
+    `t0`. The joint solve steps exactly to them (diffrax's `step_times`, through
+    `ClipStepSizeController(step_ts=...)`), so the adaptive solver neither rejects steps to
+    find them nor loses its order across them; the result changes only within the solver's
+    tolerance.
+
+    Subclasses implement `kinks` besides `init` and `__call__`."""
+
+    @abc.abstractmethod
+    def kinks(self, state: PyTree, t0: Float[Array, ""]) -> Float[Array, " kinks"] | None:
+        """The kink times (any order, some may lie past the solve's end), or None where the
+        hazard has none known in advance (e.g. a time-varying plant)."""
+
+
 class AbstractWallFluxHazard(AbstractHazard):
     """A hazard of the form `Σ_walls N(d : 0, Σ_y) / n · flux(μ₀, w, Σ_c)` (see module
     docstring). Subclasses implement `flux`; missing walls and the singular start

@@ -35,7 +35,13 @@ from jaxtyping import Array, Float
 
 from ._corridor import WallState
 from ._gaussian import expected_positive_part, log_prob_inside, variance_floor
-from ._hazard import AbstractHazard, HazardInputs, RiceHazard, register_hazard
+from ._hazard import (
+    AbstractHazard,
+    AbstractKinkedHazard,
+    HazardInputs,
+    RiceHazard,
+    register_hazard,
+)
 from ._linalg import expm
 from ._spectral import SpectralMoments, spectral_moments
 from ._system import LinearSystem, covariance_rhs, van_loan
@@ -702,7 +708,7 @@ class _ChainConstants(eqx.Module):
     kernel: Float[Array, "n n"]
 
 
-class DepletionHazard(AbstractHazard):
+class DepletionHazard(AbstractKinkedHazard):
     r"""`"lookback"` corrected for the depletion of the survivors' envelope: the look-back
     sees one previous crossing opportunity, a Markov chain of envelope samples sees the last
     `num_samples` of them.
@@ -766,6 +772,16 @@ class DepletionHazard(AbstractHazard):
                                  self.num_samples)
         edges = _cell_edges(self.num_cells, self.span, A.dtype)
         return _ChainConstants(state, rho, scale, _rician_kernel(rho, edges))
+
+    def kinks(self, state, t0) -> Float[Array, " kinks"] | None:
+        """Where the window's linear ramps (and the look-back's start) bend, for a
+        time-invariant plant: `t0 + kτ_o`, `k = 0…m + 1`, and `t0 + τ_s`. A time-varying
+        plant's `τ` follows the frozen plant at `t`: None."""
+        if not isinstance(state, _ChainConstants):
+            return None
+        tau = state.lookback.tau
+        k = jnp.arange(self.num_samples + 2, dtype=tau.dtype)
+        return jnp.concatenate([t0 + k * tau[0], t0 + tau[1:]])
 
     def __call__(self, inputs: HazardInputs, walls: WallState, state) -> Float[Array, ""]:
         dtype = inputs.cov_y.dtype
