@@ -15,6 +15,14 @@ Two parts, reported separately:
   `"lookback"` was frozen): SDOF ω = 1.5, ζ = 0.01; two modes (1, 2.2) one dominating; three
   modes from stationarity; a one-sided wall from stationarity; far modes with asymmetric
   walls.
+- **held aside, round 3** (`held-aside-3`: chosen before any result, run once after round
+  3's `"depletion"`; seen in round 5): SDOF ω = 4; two close modes from stationarity;
+  asymmetric walls from stationarity; a mass-varying plant; three modes from rest.
+- **held aside, round 6** (`held-aside-4`: seven rows drawn by the seeded rule of
+  `held_aside_4.py` from the issue's ranges, levels from an MC pilot only, rule and rows
+  committed before any hazard was evaluated on them, run once with round 5's methods):
+  SDOF from rest and from stationarity, two close modes, two far modes one dominating from
+  stationarity, asymmetric walls, a one-sided wall from stationarity, a growing mass.
 
 Levels are in units of the stationary (or, for the mass-varying plants, initial frozen)
 standard deviation of `y`. Monte Carlo: `fxjax.monte_carlo` (exact discretisation, Hermite
@@ -30,6 +38,7 @@ Writes `benchmarks/results/low_damping.{md,json}` and `low_damping.png`.
     python benchmarks/low_damping_accuracy.py --mc-only  # just fill the MC cache
     python benchmarks/low_damping_accuracy.py --columns depletion  # only that column anew
     python benchmarks/low_damping_accuracy.py --part held-aside-4 --skip-timing  # those rows
+    python benchmarks/low_damping_accuracy.py --timing-only  # the rows from the last run
 
 Enables float64 (a script, not the library).
 """
@@ -39,6 +48,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import pathlib
 import time
 
@@ -297,14 +307,16 @@ def time_methods(case, repeats=5):
             s, c, 0.0, case["T"], ts=ts, method=METHOD_ARG[name], rtol=1e-8, atol=1e-12,
             max_steps=100_000))
         sol = jax.block_until_ready(solves[name](system, corridor))
-        steps[name] = int(sol.stats["num_steps"])
+        steps[name] = (int(sol.stats["num_steps"]), int(sol.stats["num_rejected_steps"]))
     times = {name: [] for name in COLUMNS}
     for _ in range(repeats):
         for name, solve in solves.items():
             times[name] += timeit.repeat(
                 lambda solve=solve: jax.block_until_ready(solve(system, corridor)),
                 number=1, repeat=1)
-    return {name: dict(seconds=float(np.median(times[name])), num_steps=steps[name])
+    load = os.getloadavg()[0]
+    return {name: dict(seconds=float(np.median(times[name])), num_steps=steps[name][0],
+                       num_rejected_steps=steps[name][1], load_average=load)
             for name in COLUMNS}
 
 
@@ -368,7 +380,13 @@ def write_outputs(rows, cache, timing):
               "jobs, contenders alternated, median of 5):", ""]
     base = timing["paper"]["seconds"]
     lines += [f"- `{m}`: {t['seconds'] * 1e3:.1f} ms ({t['seconds'] / base:.1f}x paper), "
-              f"{t['num_steps']} steps" for m, t in timing.items()]
+              f"{t['num_steps']} steps"
+              + (f" ({t['num_rejected_steps']} rejected)" if "num_rejected_steps" in t else "")
+              for m, t in timing.items()]
+    load = next(iter(timing.values())).get("load_average")
+    if load is not None:
+        lines.append(f"- load average (1 min) after the timing: {load:.1f} on "
+                     f"{os.cpu_count()} cores")
     lines.append("")
     (RESULTS / "low_damping.md").write_text("\n".join(lines))
     (RESULTS / "low_damping.json").write_text(json.dumps(
@@ -418,6 +436,9 @@ def main():
     parser.add_argument("--part", choices=PARTS, default=None,
                         help="only fill the MC cache of this part, and compute only its rows "
                              "(the others from the previous results/low_damping.json)")
+    parser.add_argument("--timing-only", action="store_true",
+                        help="rerun only the timing, the rows from the previous "
+                             "results/low_damping.json")
     parser.add_argument("--skip-timing", action="store_true",
                         help="take the timing from the previous results/low_damping.json")
     parser.add_argument("--columns", nargs="+", choices=COLUMNS, default=None,
@@ -428,13 +449,14 @@ def main():
     if args.mc_only:
         return
     previous, old = {}, None
-    if args.columns is not None or args.part is not None or args.skip_timing:
+    if (args.columns is not None or args.part is not None or args.skip_timing
+            or args.timing_only):
         old = json.loads((RESULTS / "low_damping.json").read_text())
         previous = {r["case"]["name"]: r["p"] for r in old["rows"]}
     rows = []
     for case in cases():
         mc = cache[case["name"]]
-        if args.part is not None and case["part"] != args.part:
+        if args.timing_only or (args.part is not None and case["part"] != args.part):
             p = previous[case["name"]]
         else:
             p = run_methods(case, args.columns)

@@ -197,7 +197,7 @@ def _corridor(lower, upper_early, upper_late):
     return fxjax.Corridor(lower, upper, t_on=1.0)
 
 
-# The wall-flux family ("paper"; "rice" shares its code) and the look-back "envelope" (= "auto"):
+# The wall-flux family ("paper"; "rice" shares its code) and the look-back "envelope":
 # hazards see only `WallState`, so the shift is theirs too ("vanmarcke" likewise; left out for
 # test time).
 @pytest.mark.parametrize("method", ["paper", "envelope"])

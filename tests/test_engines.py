@@ -99,7 +99,9 @@ def test_quadrature_matches_tight_joint_solve_to_1e8(case, method):
     assert max_error(solve(case, method, **TIGHT_QUAD), solve(case, method, **TIGHT_JOINT)) < 1e-8
 
 
-@pytest.mark.parametrize("method", ["vanmarcke", "envelope", "auto"])
+# ("lookback", "auto" until round 6; "auto" is now "depletion", whose window bends every
+# half period, so panels straddling the bends converge only algebraically: not tested here.)
+@pytest.mark.parametrize("method", ["vanmarcke", "envelope", "lookback"])
 @pytest.mark.parametrize("case", ["example1", "switch_on_and_upper_removal", "one_sided"])
 def test_low_damping_methods_match_tight_joint_solve(case, method):
     # These hazards hold a `min` (Vanmarcke's cap), so C(t) is only piecewise smooth and

@@ -1,4 +1,5 @@
-"""Clumping-aware hazards (`"vanmarcke"`, `"envelope"`, `"auto"`) and spectral moments.
+"""Clumping-aware hazards (`"vanmarcke"`, `"envelope"`, `"lookback"`, `"depletion"`, `"auto"`)
+and spectral moments.
 
 References: closed forms (Vanmarcke's SDOF bandwidth, Vanmarcke's stationary hazard), scipy
 (`solve_continuous_lyapunov`, `quad` of the autocovariance integral, `expm`), a brute-force
@@ -238,7 +239,7 @@ def _three_rates(states, system, cov, d, v):
 
 @pytest.mark.parametrize("zeta", [0.02, 0.2])
 def test_clumping_hazards_between_zero_and_rice_symmetric_asymmetric_moving_walls(zeta):
-    # ("auto" is "lookback".) Moving walls enter through the exact Rice
+    # ("auto" is "depletion".) Moving walls enter through the exact Rice
     # flux (with the wall velocity); the clump factors use the current positions.
     system = sdof(zeta)
     states = tuple(_init(h, system) for h in CLUMP_HAZARDS)
@@ -514,9 +515,13 @@ def test_batched_path_agrees_with_joint_solve():
     # -3.4e-8 at t = 2 (P = 4.5e-8, the exp(-c/t³) rise from rest) for every method, and by
     # 4e-8 to 1.2e-7 at t = 10 for "lookback" and "paper" alike; 64 panels: ≤ 1e-11
     # (measured against a joint solve at rtol 1e-10).
+    # "lookback" (smooth in t after its look-backs reach the start): "depletion"'s window
+    # bends every τ_o, which the joint solve steps to (its kinks) but the batched engine's
+    # panels straddle, so its Gauss-Legendre sums converge only algebraically there
+    # (1.5e-5 relative at t = 10 with 64 panels; see test_depletion_against_cached_...).
     batch = fxjax.first_excursion_batch(system, lambda k: fxjax.Corridor(-k, k), levels, 0.0,
-                                        50.0, ts=TS, method="auto", num_panels=64)
-    joint = [_solve_fn("auto")(0.05, k) for k in levels]
+                                        50.0, ts=TS, method="lookback", num_panels=64)
+    joint = [_solve_fn("lookback")(0.05, k) for k in levels]
     # Adaptive joint solve at rtol 1e-8, atol 1e-12: P to ~1e-12 absolute.
     np.testing.assert_allclose(batch.p_hit, np.stack(joint), rtol=1e-6, atol=1e-10)
 
@@ -579,8 +584,8 @@ def test_auto_agrees_with_small_monte_carlo_and_paper_does_not():
     def p(method):
         return float(_solve_fn(method)(zeta, level)[-1])
 
-    # 3 MC standard errors plus the model error measured for "lookback" on this row in
-    # benchmarks/results/low_damping.md (+13 %; rounded up to 15 %).
+    # 3 MC standard errors plus the issue's 15 % goal, which "auto" ("depletion") meets on
+    # all 47 goal rows of benchmarks/results/low_damping.md (+1 % on this row).
     assert abs(p("auto") - p_mc) < 3 * se + 0.15 * p_mc
     # Eq. (1) is ~+75 % off here: the tolerance discriminates.
     assert abs(p("paper") - p_mc) > 3 * se + 0.15 * p_mc

@@ -16,7 +16,7 @@ crossing of a clump as a new excursion (paper, Remark 2). See `docs/low_damping.
   killed at the walls) over the last 20 periods, its memory that of the exact coherences
   over the window (a time-varying plant: in units of the true past envelope variance); no
   empirical constant.
-- `"auto"`: the recommended method, `"lookback"` (see `AutoHazard`).
+- `"auto"`: the recommended method, `"depletion"` (see `AutoHazard`).
 
 All are pure functions of `(HazardInputs, WallState)` and the plant constants returned by
 `init(system)` (computed once per solve), so the joint and the batched solves use them
@@ -971,20 +971,25 @@ class DepletionHazard(AbstractKinkedHazard):
 register_hazard("depletion", DepletionHazard)
 
 
-class AutoHazard(AbstractHazard):
-    r"""`"auto"`: the recommended clumping hazard, today `LookbackHazard()` with its
-    defaults (the smallest worst case on the design and round-1 held-aside parts of
-    `benchmarks/low_damping_accuracy.py`, on a par with `"vanmarcke"` on the round-2
-    held-aside part, and no constant fitted to it). It does not meet the 15 % goal on
-    lightly damped two-wall plants near stationarity (see `docs/low_damping.md`)."""
+class AutoHazard(AbstractKinkedHazard):
+    r"""`"auto"`: the recommended clumping hazard, today `DepletionHazard()` with its
+    defaults: within 15 % of Monte Carlo on all 47 goal rows of
+    `benchmarks/low_damping_accuracy.py`, including the part `held-aside-4`, drawn by a
+    committed rule and run once after the method was frozen (worst 4.2 % there; 14.2 % over
+    all parts), with no constant fitted to them. It costs about twice `"lookback"` (which
+    was `"auto"` until round 6, and is 26 % to 41 % off on lightly damped two-wall rows near
+    stationarity); see `docs/low_damping.md`."""
 
-    lookback: LookbackHazard = LookbackHazard()
+    depletion: DepletionHazard = DepletionHazard()
 
     def init(self, system: LinearSystem):
-        return self.lookback.init(system)
+        return self.depletion.init(system)
+
+    def kinks(self, state, t0) -> Float[Array, " kinks"] | None:
+        return self.depletion.kinks(state, t0)
 
     def __call__(self, inputs: HazardInputs, walls: WallState, state) -> Float[Array, ""]:
-        return self.lookback(inputs, walls, state)
+        return self.depletion(inputs, walls, state)
 
 
 register_hazard("auto", AutoHazard)
