@@ -15,6 +15,14 @@ Two parts, reported separately:
   `"lookback"` was frozen): SDOF ω = 1.5, ζ = 0.01; two modes (1, 2.2) one dominating; three
   modes from stationarity; a one-sided wall from stationarity; far modes with asymmetric
   walls.
+- **held aside, round 3** (`held-aside-3`: chosen before any result, run once after round
+  3's `"depletion"`; seen in round 5): SDOF ω = 4; two close modes from stationarity;
+  asymmetric walls from stationarity; a mass-varying plant; three modes from rest.
+- **held aside, round 6** (`held-aside-4`: seven rows drawn by the seeded rule of
+  `held_aside_4.py` from the issue's ranges, levels from an MC pilot only, rule and rows
+  committed before any hazard was evaluated on them, run once with round 5's methods):
+  SDOF from rest and from stationarity, two close modes, two far modes one dominating from
+  stationarity, asymmetric walls, a one-sided wall from stationarity, a growing mass.
 
 Levels are in units of the stationary (or, for the mass-varying plants, initial frozen)
 standard deviation of `y`. Monte Carlo: `fxjax.monte_carlo` (exact discretisation, Hermite
@@ -29,6 +37,8 @@ Writes `benchmarks/results/low_damping.{md,json}` and `low_damping.png`.
     python benchmarks/low_damping_accuracy.py            # everything (MC from cache if there)
     python benchmarks/low_damping_accuracy.py --mc-only  # just fill the MC cache
     python benchmarks/low_damping_accuracy.py --columns depletion  # only that column anew
+    python benchmarks/low_damping_accuracy.py --part held-aside-4 --skip-timing  # those rows
+    python benchmarks/low_damping_accuracy.py --timing-only  # the rows from the last run
 
 Enables float64 (a script, not the library).
 """
@@ -38,6 +48,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import pathlib
 import time
 
@@ -59,7 +70,7 @@ METHODS = ("paper", "vanmarcke", "envelope", "lookback", "depletion")
 COLUMNS = METHODS + ("vanmarcke_g0",)
 METHOD_ARG = {m: m for m in METHODS} | {"vanmarcke_g0": fxjax.VanmarckeHazard(growth=False)}
 GOAL = 0.15
-PARTS = ("design", "held-aside", "held-aside-2", "held-aside-3")
+PARTS = ("design", "held-aside", "held-aside-2", "held-aside-3", "held-aside-4")
 PILOT_PATHS = 20_000
 
 
@@ -194,6 +205,28 @@ def cases():
              plant="modes", modes=((0.8, 0.015, 0.3), (1.0, 0.02, 0.4), (2.5, 0.01, 0.3)),
              zeta=0.01, lower=-3.0, upper=3.0, T=60.0),
     ]
+    # ---- held aside in round 6 (issue 12): drawn by the rule of `held_aside_4.py` (seeded
+    # draws from the issue's ranges, levels from an MC pilot only), committed before any
+    # fxjax hazard was evaluated on them, run once after round 5's `"depletion"` ----
+    out += [
+        _sdof_case("h4_1", "SDOF ω=3.918", 3.918, 0.0193, -3.2, 3.2, 55.0, "held-aside-4"),
+        _sdof_case("h4_2", "SDOF ω=0.655, stationary", 0.655, 0.0227, -3.2, 3.2, 230.0,
+                   "held-aside-4", start="stationary"),
+        dict(name="h4_3", family="two modes, close (1, 1.347), 0.5/0.5", part="held-aside-4",
+             plant="modes", modes=((1.0, 0.014, 0.5), (1.347, 0.0479, 0.5)), zeta=0.014,
+             lower=-3.4, upper=3.4, T=190.0),
+        dict(name="h4_4", family="two modes, far (1, 2.63), 0.778/0.222, stationary",
+             part="held-aside-4", plant="modes",
+             modes=((1.0, 0.0389, 0.778), (2.63, 0.0139, 0.222)), zeta=0.0139,
+             lower=-3.6, upper=3.6, T=220.0, start="stationary"),
+        _sdof_case("h4_5", "SDOF ω=0.579, walls -3.882/+3", 0.579, 0.0236, -3.882, 3.0, 280.0,
+                   "held-aside-4"),
+        _sdof_case("h4_6", "SDOF ω=0.642, one-sided y < 3, stationary", 0.642, 0.0407,
+                   -math.inf, 3.0, 100.0, "held-aside-4", start="stationary"),
+        dict(name="h4_7", family="mass-varying, growing mass, m(T)/m0 = 1.306",
+             part="held-aside-4", plant="mass", mass=(1.0, -0.003363, 0.0508), zeta=0.0254,
+             lower=-3.2, upper=3.2, T=91.0),
+    ]
     return out
 
 
@@ -274,14 +307,16 @@ def time_methods(case, repeats=5):
             s, c, 0.0, case["T"], ts=ts, method=METHOD_ARG[name], rtol=1e-8, atol=1e-12,
             max_steps=100_000))
         sol = jax.block_until_ready(solves[name](system, corridor))
-        steps[name] = int(sol.stats["num_steps"])
+        steps[name] = (int(sol.stats["num_steps"]), int(sol.stats["num_rejected_steps"]))
     times = {name: [] for name in COLUMNS}
     for _ in range(repeats):
         for name, solve in solves.items():
             times[name] += timeit.repeat(
                 lambda solve=solve: jax.block_until_ready(solve(system, corridor)),
                 number=1, repeat=1)
-    return {name: dict(seconds=float(np.median(times[name])), num_steps=steps[name])
+    load = os.getloadavg()[0]
+    return {name: dict(seconds=float(np.median(times[name])), num_steps=steps[name][0],
+                       num_rejected_steps=steps[name][1], load_average=load)
             for name in COLUMNS}
 
 
@@ -345,7 +380,13 @@ def write_outputs(rows, cache, timing):
               "jobs, contenders alternated, median of 5):", ""]
     base = timing["paper"]["seconds"]
     lines += [f"- `{m}`: {t['seconds'] * 1e3:.1f} ms ({t['seconds'] / base:.1f}x paper), "
-              f"{t['num_steps']} steps" for m, t in timing.items()]
+              f"{t['num_steps']} steps"
+              + (f" ({t['num_rejected_steps']} rejected)" if "num_rejected_steps" in t else "")
+              for m, t in timing.items()]
+    load = next(iter(timing.values())).get("load_average")
+    if load is not None:
+        lines.append(f"- load average (1 min) after the timing: {load:.1f} on "
+                     f"{os.cpu_count()} cores")
     lines.append("")
     (RESULTS / "low_damping.md").write_text("\n".join(lines))
     (RESULTS / "low_damping.json").write_text(json.dumps(
@@ -363,14 +404,14 @@ def plot(rows):
     fig, ax = plt.subplots(figsize=(8.5, 5.6))
     markers = dict(paper="o", vanmarcke="s", envelope="^", lookback="D", depletion="*")
     for mi, m in enumerate(METHODS):
-        for part, fill in zip(PARTS, (True, False, False, False), strict=True):
+        for part, fill in zip(PARTS, (True, False, False, False, False), strict=True):
             rs = [r for r in rows if r["case"]["part"] == part and in_goal(r["mc"]["p"])]
             z = np.array([r["case"]["zeta"] for r in rs])
             e = np.array([r["rel_err"][m] for r in rs])
             ax.scatter(z * (1.0 + 0.05 * (mi - 2.0)), 100 * e, marker=markers[m],
-                       s=70 if part == "held-aside-3" else 36,
+                       s=70 if part == "held-aside-4" else 36,
                        facecolors=f"C{mi}" if fill else "none", edgecolors=f"C{mi}",
-                       linewidths=2.2 if part == "held-aside-3" else 1.0,
+                       linewidths=2.2 if part == "held-aside-4" else 1.0,
                        label=f"{m} ({part})")
     ax.axhspan(-100 * GOAL, 100 * GOAL, color="0.9", zorder=-1)
     ax.set_xscale("log")
@@ -380,8 +421,8 @@ def plot(rows):
     ax.set_ylim(-60, 180)
     ax.set_xlabel("damping ratio ζ (lightest mode)")
     ax.set_ylabel("relative error of P(T) vs MC [%]")
-    ax.set_title("Cases with 1e-3 ≤ P ≤ 0.3 (hollow: held aside; large, thick: round 3's "
-                 "held-aside-3)", fontsize=9)
+    ax.set_title("Cases with 1e-3 ≤ P ≤ 0.3 (hollow: held aside; large, thick: round 6's "
+                 "held-aside-4)", fontsize=9)
     ax.legend(fontsize=6, ncol=3)
     fig.tight_layout()
     fig.savefig(RESULTS / "low_damping.png", dpi=120)
@@ -393,7 +434,13 @@ def main():
     parser.add_argument("--target-se", type=float, default=0.03)
     parser.add_argument("--max-paths", type=int, default=1_500_000)
     parser.add_argument("--part", choices=PARTS, default=None,
-                        help="only fill the MC cache of this part")
+                        help="only fill the MC cache of this part, and compute only its rows "
+                             "(the others from the previous results/low_damping.json)")
+    parser.add_argument("--timing-only", action="store_true",
+                        help="rerun only the timing, the rows from the previous "
+                             "results/low_damping.json")
+    parser.add_argument("--skip-timing", action="store_true",
+                        help="take the timing from the previous results/low_damping.json")
     parser.add_argument("--columns", nargs="+", choices=COLUMNS, default=None,
                         help="recompute only these columns, the others from the previous "
                              "results/low_damping.json (the timing is always rerun)")
@@ -401,19 +448,29 @@ def main():
     cache = fill_mc(args.target_se, args.max_paths, args.part)
     if args.mc_only:
         return
-    previous = {}
-    if args.columns is not None:
+    previous, old = {}, None
+    if (args.columns is not None or args.part is not None or args.skip_timing
+            or args.timing_only):
         old = json.loads((RESULTS / "low_damping.json").read_text())
         previous = {r["case"]["name"]: r["p"] for r in old["rows"]}
     rows = []
     for case in cases():
         mc = cache[case["name"]]
-        p = run_methods(case, args.columns)
-        if args.columns is not None:
-            p = {m: p[m] if m in p else previous[case["name"]][m] for m in COLUMNS}
+        if args.timing_only or (args.part is not None and case["part"] != args.part):
+            p = previous[case["name"]]
+        else:
+            p = run_methods(case, args.columns)
+            if args.columns is not None:
+                p = {m: p[m] if m in p else previous[case["name"]][m] for m in COLUMNS}
         rel = {m: p[m] / mc["p"] - 1.0 for m in COLUMNS}
         rows.append(dict(case=case, mc=mc, p=p, rel_err=rel))
-    timing = time_methods(next(c for c in cases() if c["name"] == "aubeck_b1.6"))
+        print(f"{case['name']}: " + ", ".join(f"{m} {rel[m]:+.1%}" for m in COLUMNS),
+              flush=True)
+    if args.skip_timing:
+        assert old is not None
+        timing = old["timing"]
+    else:
+        timing = time_methods(next(c for c in cases() if c["name"] == "aubeck_b1.6"))
     write_outputs(rows, cache, timing)
 
 
