@@ -10,6 +10,7 @@ import numpy as np
 
 import fxjax
 from fxjax import planar
+from fxjax.planar import _geometry as planar_geometry
 
 EX1 = fxjax.examples.example1()
 BANKS = [planar.Polyline([[-2.0, -2.0], [22.0, -2.0]]),
@@ -151,3 +152,37 @@ def test_many_starts_equal_a_loop_of_single_starts():
     b = int(many.best_start)
     assert float(many.cost[b, many.best_step[b]]) == float(jnp.min(many.cost))
     assert not bool(jnp.any(many.dropped))
+
+
+def test_every_disc_edge_gets_its_tangent_ladder_however_the_bracket_rounds():
+    # The notebook's channel: each wall's ray passes over one rock, so each wall has one
+    # switch where the rock appears and one where it vanishes, each with a ladder of soft
+    # panel ends. At the bisection's bracket (2^-44 of a sample interval) the ray meets the
+    # disc or not by rounding, so classifying the switch there made a vanishing rock pass
+    # for a crossing at some speeds (the ladder dropped: J jumped by ~1e-5 relative and its
+    # gradient in U was 3x off at U = 1.3). Classified at the samples, it cannot flicker.
+    obstacles = [planar.Polyline([[-2.0, -2.0], [42.0, -2.0]]),
+                 planar.Polyline([[-2.0, 2.0], [42.0, 2.0]]),
+                 planar.Disc([14.0, 0.75], 0.6), planar.Disc([27.0, -0.75], 0.6),
+                 planar.Polygon([[33.0, -2.0], [37.0, -2.0], [35.0, -1.3]])]
+    cp = jnp.stack([jnp.linspace(0.0, 40.0, 8), jnp.zeros(8)], -1)
+    cp = cp.at[1:-1, 1].add(jnp.array([0.3, -0.2, 0.25, -0.3, 0.1, 0.05]))
+
+    @jax.jit
+    def ladders_and_cost(U):
+        path = planar.BSplinePath(cp, U)
+        corridor = planar.corridor_from_path(path, obstacles, num_samples=192)
+        T = corridor.t_off_upper
+        count = [jnp.sum(w.soft_breaks < T) / (1 + planar_geometry.TANGENT_LAYERS)
+                 for w in (corridor.lower, corridor.upper)]
+        cost = planar.path_risk_cost(path, obstacles, EX1.system, num_samples=192)
+        return jnp.stack(count), cost
+
+    speeds = np.linspace(1.2999, 1.3001, 9)  # two of these dropped a ladder before
+    out = [ladders_and_cost(jnp.asarray(u)) for u in speeds]
+    for counts, _ in out:
+        np.testing.assert_array_equal(counts, [2.0, 2.0])
+    values = np.array([float(c) for _, c in out])
+    # Smooth in U: second differences at this spacing are ~h² J'' ~ 1e-9; the dropped
+    # ladder made them ~3e-5.
+    assert np.max(np.abs(np.diff(values, 2))) < 1e-7

@@ -340,12 +340,15 @@ def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
     none = geometry.prims.size
     frozen = jax.lax.stop_gradient(geometry)
 
-    def first_hit(g, t):
-        strict, _, _ = g.ray(t, sign)
+    def first_of(strict):
         # Ties: the first index; nothing hit: the last ('none'), not argmin's 0.
         return jnp.where(jnp.isfinite(jnp.min(strict)), jnp.argmin(strict), none)
 
-    hits = jax.vmap(lambda t: first_hit(frozen, t))(jax.lax.stop_gradient(knots))
+    def first_hit(g, t):
+        return first_of(g.ray(t, sign)[0])
+
+    strict_at_knots = jax.vmap(lambda t: frozen.ray(t, sign)[0])(jax.lax.stop_gradient(knots))
+    hits = jax.vmap(first_of)(strict_at_knots)
     switch = hits[:-1] != hits[1:]
     count = jnp.sum(switch)
     (idx,) = jnp.nonzero(switch, size=max_jumps, fill_value=N - 2)
@@ -365,10 +368,12 @@ def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
 
     lo, hi = jax.vmap(bisect)(lo0, hi0, a)
 
-    def refine(lo, hi, a, b):
-        # Classify the switch at the bracket, then one Newton step on its condition g(t) = 0
-        # from the (constant) bisection point: exact gradient by the implicit function theorem.
-        strict_lo, strict_hi = jax.vmap(lambda t: frozen.ray(t, sign)[0])(jnp.stack([lo, hi]))
+    def refine(lo, hi, a, b, strict_lo, strict_hi):
+        # Classify the switch at the samples on either side (the evaluations that found it,
+        # so consistent with `hits`: at the bisection's bracket a ray tangent to a disc meets
+        # it or not by rounding, and a vanishing disc could pass for a crossing), then one
+        # Newton step on its condition g(t) = 0 from the (constant) bisection point: exact
+        # gradient by the implicit function theorem.
         a_at_hi = jnp.isfinite(strict_hi[a])
         b_at_lo = jnp.isfinite(strict_lo[b])
         crossing = a_at_hi & b_at_lo
@@ -390,7 +395,7 @@ def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
         kind = jnp.where(crossing, 0, jnp.where(vanish, 1, 2))
         return t_star - step, kind
 
-    tau, kind = jax.vmap(refine)(lo, hi, a, b)
+    tau, kind = jax.vmap(refine)(lo, hi, a, b, strict_at_knots[idx], strict_at_knots[idx + 1])
     T = knots[-1]
     breaks = jnp.where(used, tau, T)
     pieces = jnp.concatenate([hits[:1], b])
