@@ -478,7 +478,7 @@ def _make_grid(problem: Problem, shared_jumps, *, base=None, **options):
         # laid out on `t1` without its derivative. A traced `t1` (e.g. the latest arrival of
         # planar paths) would otherwise send a cotangent into the panels' tables, and the
         # transpose of the gathers from them is a serial scatter-add on CPU (41,472 rows for
-        # 64 planar paths: half the gradient's run time). The report times keep theirs.
+        # 64 planar paths' value and gradient: 229 -> 206 ms). The report times keep theirs.
         frozen = problem.replace(t1=jax.lax.stop_gradient(problem.t1))
         grid, result, stats = _base_grid(frozen, **options)
     else:
