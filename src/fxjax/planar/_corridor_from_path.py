@@ -179,8 +179,15 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
         raise ValueError(f"`max_jumps` must be a positive integer, got {max_jumps!r}")
     # Called on concrete values (a notebook), the construction is one compiled program, not
     # an XLA compile per operation; inside a trace it is inlined as it stands.
+    # (Numbers become arrays first: `filter_jit` would hold a Python float, e.g. `U = 1.0`, as
+    # static and compile again for every other value.)
     eager = not any(isinstance(x, Tracer) for x in jax.tree.leaves((path, obstacles)))
-    build = _corridor_parts_compiled if eager else _corridor_parts
+    build = _corridor_parts
+    if eager:
+        build = _corridor_parts_compiled
+        path, obstacles = jax.tree.map(
+            lambda x: jnp.asarray(x) if isinstance(x, (int, float, np.ndarray, np.generic))
+            else x, (path, obstacles))
     points, s, d_lower, d_upper, bad, lower, upper, count, tangencies = build(
         path, obstacles, num_samples, walls, max_jumps)
     speed = path.speed
