@@ -474,13 +474,7 @@ def _make_grid(problem: Problem, shared_jumps, *, base=None, **options):
     the grid without jump times (`_base_grid`), if precomputed (`_constant_base_grid`);
     `options` are `_base_grid`'s."""
     if base is None:
-        # `Σ(t)` (and a shared mean) do not depend on the horizon: the covariance panels are
-        # laid out on `t1` without its derivative. A traced `t1` (e.g. the latest arrival of
-        # planar paths) would otherwise send a cotangent into the panels' tables, and the
-        # transpose of the gathers from them is a serial scatter-add on CPU (41,472 rows for
-        # 64 planar paths' value and gradient: 229 -> 206 ms). The report times keep theirs.
-        frozen = problem.replace(t1=jax.lax.stop_gradient(problem.t1))
-        grid, result, stats = _base_grid(frozen, **options)
+        grid, result, stats = _base_grid(problem, **options)
     else:
         grid, result, stats = base, diffrax.RESULTS.successful, {}
     if shared_jumps is None or not shared_jumps.shape[0]:
