@@ -46,8 +46,8 @@ def test_jump_times_match_the_geometry():
 
 
 def test_the_two_walls_evaluated_together_equal_each_wall_on_its_own():
-    # `Corridor.walls_at` / `walls_around` evaluate a path's two RayClearanceWalls in one vmap
-    # over the pair and both sides of a jump from one ray (fewer kernels to compile): the
+    # `Corridor.walls_at` / `walls_around` evaluate a path's two RayClearanceWalls from one
+    # frame of the path, each wall one primitive, both sides of a jump together: the
     # numbers must be those of each wall's own `value_and_velocity`, to rounding (the same
     # arithmetic, vectorised differently). At the rock's tangency the wall's velocity is
     # ~60 m/s, the steep end of the smoothed `sqrt`, which amplifies rounding ~1e3-fold:
@@ -68,9 +68,15 @@ def test_the_two_walls_evaluated_together_equal_each_wall_on_its_own():
             np.testing.assert_allclose([state.lower, state.lower_velocity, state.upper,
                                         state.upper_velocity], [d_l, v_l, d_u, v_u],
                                        rtol=1e-10, atol=1e-15)
-    # At a jump the two sides differ (the right ray leaves the ledge at 34 s).
+    # The two walls share the path's frame (one evaluation for both), not the generic pair.
+    assert type(corridor.lower).pair_value_and_velocity(corridor.lower, corridor.upper, 1.0,
+                                                        "right") is not None
+    # At a jump the two sides differ: at 34 s the right ray leaves the ledge's slanted edge
+    # (falling at 0.8 / 1.5 * U = 0.27 m/s) for the bank; the distance is -2 on both sides
+    # (the edge meets the bank there), the velocity is not.
     left, right = corridor.walls_around(corridor.lower.breaks[2])
-    assert float(left.lower) != float(right.lower)
+    np.testing.assert_allclose([left.lower_velocity, right.lower_velocity],
+                               [-0.8 / 1.5 * 0.5, 0.0], atol=1e-6)
 
 
 def test_jump_times_on_a_curved_path_match_dense_sampling():

@@ -385,6 +385,25 @@ def _interpolate(grid: _SharedGrid, t, values=None):
     return jnp.sum(basis.reshape(basis.shape + (1,) * extra) * panels, axis=basis.ndim - 1)
 
 
+def _interpolate_panels(grid: _SharedGrid, nodes, values=None):
+    """`_interpolate` at the nodes `(P, K')` of panels that each lie inside one covariance
+    panel (the quadrature panels: the covariance panels split at jump times). Each row's
+    interpolant is gathered once, not once per node: an eighth of the data gathered, and in
+    reverse mode of the scatter-add that is its transpose (a serial loop on CPU). A row's
+    panel is that of its middle node (all its nodes share it, up to rounding at a panel end,
+    where the two interpolants agree)."""
+    values = grid.cov_panels if values is None else values
+    x, denom = grid.rule.nodes, grid.rule.denominators
+    breaks = grid.cov_breaks
+    p = _panel_index(breaks, nodes[:, nodes.shape[1] // 2])
+    start, end = breaks[p][:, None], breaks[p + 1][:, None]
+    basis = _lagrange_basis(_local_coordinate(nodes, start, end - start), x, denom)
+    panels = values[p]  # (P, K, ...)
+    flat = panels.reshape(panels.shape[:2] + (-1,))
+    out = jnp.einsum("pnk,pkc->pnc", basis, flat)
+    return out.reshape(nodes.shape + panels.shape[2:])
+
+
 def _panel_nodes(breaks, x):
     widths = array_namespace(breaks, x).diff(breaks)
     return breaks[:-1, None] + 0.5 * widths[:, None] * (x + 1.0)
@@ -411,7 +430,7 @@ def _split(grid: _SharedGrid, jumps, t0, t1):
     frozen = jax.lax.stop_gradient(nodes)
     shift = frozen - jnp.nextafter(frozen, jnp.asarray(-jnp.inf, nodes.dtype))
     nodes = jnp.where(before_jump[:, None], nodes - shift, nodes)
-    return breaks, nodes, _interpolate(grid, nodes)
+    return breaks, nodes, _interpolate_panels(grid, nodes)
 
 
 def _panel_fractions(num_panels: int, grading: float | str) -> np.ndarray:
@@ -482,7 +501,8 @@ def _make_grid(problem: Problem, shared_jumps, *, base=None, **options):
     t0, t1, ts, dtype = problem.t0, problem.t1, problem.ts, problem.dtype
     rule = grid.rule
     breaks, nodes, cov = _split(grid, shared_jumps.astype(dtype), t0, t1)
-    mean = None if grid.mean_panels is None else _interpolate(grid, nodes, grid.mean_panels)
+    mean = None if grid.mean_panels is None else _interpolate_panels(grid, nodes,
+                                                                          grid.mean_panels)
     weights = _report_weights(breaks, ts, rule.weights, rule.integral_coefficients)
     grid = _SharedGrid(rule, grid.cov_breaks, grid.cov_panels, breaks, nodes, cov,
                        weights.reshape(ts.shape[0], -1), grid.mean_panels, mean)
@@ -604,7 +624,8 @@ def _candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state
     else:
         assert grid.mean_panels is not None and grid.mean is not None
         if moved:
-            mean_nodes = _interpolate(grid, flat_nodes, grid.mean_panels)
+            mean_nodes = _interpolate_panels(grid, nodes, grid.mean_panels).reshape(
+                -1, grid.mean_panels.shape[-1])
         else:
             mean_nodes = grid.mean.reshape(-1, grid.mean.shape[-1])
         mean_jumps = _interpolate(grid, at, grid.mean_panels)

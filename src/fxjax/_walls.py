@@ -61,6 +61,12 @@ class AbstractWall(AbstractTimeFunction):
         v = jnp.where(jnp.isfinite(d), v, 0.0)
         return d, v
 
+    @staticmethod
+    def pair_value_and_velocity(lower, upper, t, side: str):
+        """`value_and_velocity_pair` for two walls of this class when they can share work
+        (e.g. one path's frame for both clearance walls), or `None` for the generic way."""
+        return None
+
     def value_and_velocity_around(self, t: Float[ArrayLike, ""]):
         """`((d(t−), ḋ(t−)), (d(t), ḋ(t)))`: both one-sided values at `t` (a jump law needs
         both). Walls whose two sides share most of their work override it."""
@@ -77,6 +83,10 @@ def value_and_velocity_pair(lower: AbstractWall, upper: AbstractWall, t, side: s
         return w.value_and_velocity_around(t) if side == "around" else w.value_and_velocity(
             t, side)
 
+    if type(lower) is type(upper):
+        pair = type(lower).pair_value_and_velocity(lower, upper, t, side)
+        if pair is not None:
+            return pair
     if getattr(lower, "evaluate_as_pair", False) and _same_layout(lower, upper):
         pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), lower, upper)
         both = jax.vmap(one)(pair)

@@ -231,5 +231,10 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
         lower = ClearanceWall(knots, d_lower, sign=-1.0)
         upper = ClearanceWall(knots, d_upper, sign=1.0)
     assert lower is not None and upper is not None
+    if walls == "exact" and eager:
+        # The compiled construction returns the geometry twice, as distinct arrays; share
+        # one (the walls then evaluate the path's frame once for both:
+        # `RayClearanceWall.pair_value_and_velocity`).
+        upper = eqx.tree_at(lambda w: w.geometry, upper, lower.geometry)
     t_off = knots[-1] if remove_at_end else None
     return Corridor(lower, upper, t_on=t_on, t_off=t_off)

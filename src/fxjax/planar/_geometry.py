@@ -130,36 +130,70 @@ class Primitives(eqx.Module):
         `smooth` the distance continued smoothly past where the ray stops meeting it (the
         segment's line; the disc's tangent distance)."""
         dtype = origin.dtype
-        # Segments: origin + λ n = a + μ (b - a).
-        e = self.ends - self.starts
-        ap = self.starts - origin
-        denom = _cross(direction[None], e)
-        length = jnp.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1])
-        parallel = jnp.abs(denom) <= 1e3 * jnp.finfo(dtype).eps * length
-        denom_safe = jnp.where(parallel, 1.0, denom)
-        lam = _cross(ap, e) / denom_safe
-        mu = _cross(ap, direction[None]) / denom_safe
-        seg_hit = ~parallel & (lam > 0) & (mu >= 0) & (mu <= 1)
-        seg_strict = jnp.where(seg_hit, lam, jnp.inf)
-        seg_exist = jnp.where(parallel, -1.0, jnp.minimum(mu, 1.0 - mu))
-        seg_smooth = jnp.where(parallel, jnp.inf, lam)
-        # Discs: |o + λ n - c|² = r²: λ = -b ± sqrt(b² - c0), b = n·(o - c).
-        oc = origin - self.centres
-        b = oc[:, 0] * direction[0] + oc[:, 1] * direction[1]  # not a dot: fuses
-        c0 = oc[:, 0] * oc[:, 0] + oc[:, 1] * oc[:, 1] - self.radii**2
-        disc = b * b - c0
-        pos = disc > 0
-        root = jnp.where(pos, jnp.sqrt(jnp.where(pos, disc, 1.0)), 0.0)
-        near = -b - root
-        disc_strict = jnp.where(pos & (near > 0), near, jnp.inf)
-        r_safe = jnp.maximum(self.radii, jnp.finfo(dtype).tiny)
-        q = disc / r_safe**2
-        disc_smooth = -b - r_safe * _tangent_root(q)
+        seg_strict, seg_exist, seg_smooth = _segment_terms(self.starts, self.ends, origin,
+                                                           direction)
+        disc_strict, q, disc_smooth = _disc_terms(self.centres, self.radii, origin, direction)
         one = jnp.ones((1,), dtype)
         strict = jnp.concatenate([seg_strict, disc_strict, jnp.full((1,), jnp.inf, dtype)])
         exist = jnp.concatenate([seg_exist, q, one])
         smooth = jnp.concatenate([seg_smooth, disc_smooth, jnp.full((1,), jnp.inf, dtype)])
         return strict, exist, smooth
+
+    def smooth_distance(self, origin, direction, k):
+        """`ray(origin, direction)[2][k]` for a primitive index `k` (a scalar), computing
+        only that primitive (its parameters gathered): a wall evaluated on a piece needs one
+        distance, not every primitive's."""
+        dtype = origin.dtype
+        num_segments, num_discs = self.starts.shape[0], self.centres.shape[0]
+        out = jnp.asarray(jnp.inf, dtype)
+        if num_discs:
+            j = jnp.clip(k - num_segments, 0, num_discs - 1)
+            _, _, disc = _disc_terms(self.centres[j][None], self.radii[j][None], origin,
+                                     direction)
+            out = jnp.where((k >= num_segments) & (k < num_segments + num_discs), disc[0], out)
+        if num_segments:
+            j = jnp.clip(k, 0, num_segments - 1)
+            _, _, seg = _segment_terms(self.starts[j][None], self.ends[j][None], origin,
+                                       direction)
+            out = jnp.where(k < num_segments, seg[0], out)
+        return out
+
+
+def _segment_terms(starts, ends, origin, direction):
+    """`Primitives.ray`'s `(strict, exist, smooth)` for the segments `starts → ends`
+    (`(S, 2)` each): origin + λ n = a + μ (b - a)."""
+    dtype = origin.dtype
+    e = ends - starts
+    ap = starts - origin
+    denom = _cross(direction[None], e)
+    length = jnp.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1])
+    parallel = jnp.abs(denom) <= 1e3 * jnp.finfo(dtype).eps * length
+    denom_safe = jnp.where(parallel, 1.0, denom)
+    lam = _cross(ap, e) / denom_safe
+    mu = _cross(ap, direction[None]) / denom_safe
+    hit = ~parallel & (lam > 0) & (mu >= 0) & (mu <= 1)
+    strict = jnp.where(hit, lam, jnp.inf)
+    exist = jnp.where(parallel, -1.0, jnp.minimum(mu, 1.0 - mu))
+    smooth = jnp.where(parallel, jnp.inf, lam)
+    return strict, exist, smooth
+
+
+def _disc_terms(centres, radii, origin, direction):
+    """`Primitives.ray`'s `(strict, q, smooth)` for the discs (`(D, 2)`, `(D,)`):
+    |o + λ n - c|² = r²: λ = -b ± sqrt(b² - c0), b = n·(o - c)."""
+    dtype = origin.dtype
+    oc = origin - centres
+    b = oc[:, 0] * direction[0] + oc[:, 1] * direction[1]  # not a dot: fuses
+    c0 = oc[:, 0] * oc[:, 0] + oc[:, 1] * oc[:, 1] - radii**2
+    disc = b * b - c0
+    pos = disc > 0
+    root = jnp.where(pos, jnp.sqrt(jnp.where(pos, disc, 1.0)), 0.0)
+    near = -b - root
+    strict = jnp.where(pos & (near > 0), near, jnp.inf)
+    r_safe = jnp.maximum(radii, jnp.finfo(dtype).tiny)
+    q = disc / r_safe**2
+    smooth = -b - r_safe * _tangent_root(q)
+    return strict, q, smooth
 
 
 def primitives(obstacles, dtype) -> Primitives:
@@ -298,23 +332,59 @@ class RayClearanceWall(AbstractWall):
         """The primitive hit at `t` from `side` (`"left"`: just before a break)."""
         return self.pieces[jnp.searchsorted(self.breaks, t, side=side, method="compare_all")]
 
+    def _distances(self, p, normal, t, sides):
+        """`d` at `t` from each of `sides` (`(len(sides),)`) given the path's frame
+        `(p, normal)` there: the ray distance of each side's piece, that primitive only."""
+        pieces = jnp.stack([self._piece(t, side) for side in sides])
+        direction = self.sign * normal
+        return self.sign * jax.vmap(
+            lambda k: self.geometry.prims.smooth_distance(p, direction, k))(pieces)
+
     def _value(self, t, side):
         t = jnp.asarray(t, self.breaks.dtype)
-        _, _, smooth = self.geometry.ray(t, self.sign)
-        return self.sign * jnp.take(smooth, self._piece(t, side))
+        p, normal = self.geometry.frame(t)
+        return self._distances(p, normal, t, (side,))[0]
 
     def value_and_velocity_around(self, t):
-        # One ray for both sides: only the primitive taken differs.
+        # One frame for both sides: only the primitive taken differs.
         t = jnp.asarray(t, self.breaks.dtype)
 
         def both(t):
-            _, _, smooth = self.geometry.ray(t, self.sign)
-            return jnp.stack([self.sign * jnp.take(smooth, self._piece(t, side))
-                              for side in ("left", "right")])
+            p, normal = self.geometry.frame(t)
+            return self._distances(p, normal, t, ("left", "right"))
 
         d, v = jax.jvp(both, (t,), (jnp.ones_like(t),))
         v = jnp.where(jnp.isfinite(d), v, 0.0)
         return (d[0], v[0]), (d[1], v[1])
+
+    @staticmethod
+    def pair_value_and_velocity(lower, upper, t, side):
+        """Both walls of one path at `t` from one evaluation of the path's frame (the
+        expensive part: the time map, the spline and its normal), each wall then one
+        primitive's distance; `None` (the generic pair evaluation) unless the two walls
+        share their geometry (the same arrays, as `corridor_from_path` builds them)."""
+        shared = jax.tree.leaves(lower.geometry), jax.tree.leaves(upper.geometry)
+        if len(shared[0]) != len(shared[1]) or any(a is not b for a, b in zip(*shared)):
+            return None
+        t = jnp.asarray(t, lower.breaks.dtype)
+        sides = ("left", "right") if side == "around" else (side,)
+        geometry = lower.geometry
+        # The two walls without their (shared) geometry, stacked: one vmap over the pair.
+        strip = lambda w: eqx.tree_at(lambda w: w.geometry, w, None)  # noqa: E731
+        pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), strip(lower), strip(upper))
+
+        def walls(t):
+            p, normal = geometry.frame(t)
+            return jax.vmap(lambda w: eqx.tree_at(lambda w: w.geometry, w, geometry,
+                                                  is_leaf=lambda x: x is None)
+                            ._distances(p, normal, t, sides))(pair)
+
+        d, v = jax.jvp(walls, (t,), (jnp.ones_like(t),))  # (2, sides)
+        v = jnp.where(jnp.isfinite(d), v, 0.0)
+        if side == "around":
+            return (((d[0, 0], v[0, 0]), (d[0, 1], v[0, 1])),
+                    ((d[1, 0], v[1, 0]), (d[1, 1], v[1, 1])))
+        return (d[0, 0], v[0, 0]), (d[1, 0], v[1, 0])
 
     def __call__(self, t):
         if jnp.ndim(t):
