@@ -163,7 +163,8 @@ def test_many_starts_equal_a_loop_of_single_starts():
 def test_every_disc_edge_gets_its_tangent_ladder_however_the_bracket_rounds():
     # The notebook's channel: each wall's ray passes over one rock, so each wall has one
     # switch where the rock appears and one where it vanishes, each with a ladder of soft
-    # panel ends. At the bisection's bracket (2^-44 of a sample interval) the ray meets the
+    # panel ends (four for the path, shared out between the walls' `soft_breaks`).
+    # At the bisection's bracket (2^-44 of a sample interval) the ray meets the
     # disc or not by rounding, so classifying the switch there made a vanishing rock pass
     # for a crossing at some speeds (the ladder dropped: J jumped by ~1e-5 relative and its
     # gradient in U was 3x off at U = 1.3). Classified at the samples, it cannot flicker.
@@ -187,8 +188,25 @@ def test_every_disc_edge_gets_its_tangent_ladder_however_the_bracket_rounds():
     speeds = np.linspace(1.2999, 1.3001, 9)  # two of these dropped a ladder before
     out = [ladders_and_cost(jnp.asarray(u)) for u in speeds]
     for counts, _ in out:
-        np.testing.assert_array_equal(counts, [2.0, 2.0])
+        assert float(jnp.sum(counts)) == 4.0
     values = np.array([float(c) for _, c in out])
     # Smooth in U: second differences at this spacing are ~h² J'' ~ 1e-9; the dropped
     # ladder made them ~3e-5.
     assert np.max(np.abs(np.diff(values, 2))) < 1e-7
+
+
+def test_a_path_passing_a_disc_twice_raises_for_exact_walls():
+    # Tangent ladders are allotted per path, two per disc (one pass: the edge appears and
+    # vanishes on the side the disc is on). A U-turn round a disc passes it twice (and the
+    # turn sweeps the left ray over it): more grazes than slots is refused with what to do,
+    # and the interpolated walls take the path.
+    cp = jnp.array([[0.0, -1.0], [6.0, -1.0], [12.0, -1.0], [15.0, 1.0], [12.0, 3.0],
+                    [6.0, 3.0], [0.0, 3.0]])
+    path = planar.BSplinePath(cp, 1.0)
+    disc = planar.Disc([8.0, 1.0], 0.5)
+    with np.testing.assert_raises_regex(ValueError, "more than two per disc"):
+        planar.corridor_from_path(path, [disc], num_samples=128)
+    corridor = planar.corridor_from_path(path, [disc], num_samples=128, walls="interpolated")
+    # On the way out the left ray meets the disc abreast of it, at most 1.5 m away (the
+    # spline rises a little from y = -1 towards the turn).
+    assert 1.0 < float(corridor.upper(8.0)) <= 1.5

@@ -16,7 +16,7 @@ from jaxtyping import Array, Float
 
 from .._corridor import Corridor
 from .._walls import AbstractSmoothWall
-from ._geometry import ray_clearance_walls, tangent_slots
+from ._geometry import RayClearanceWall, ray_clearance_walls, tangent_slots
 from ._obstacles import AbstractObstacle, _cross
 from ._path import BSplinePath
 
@@ -154,10 +154,11 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
       `"interpolated"`: the former `ClearanceWall`s, C¹ Hermite curves through the samples
       that take each switch over one sample interval as a steep ramp.
     - `max_jumps`: switch slots per wall (static; unused slots sit at `T`, where they do
-      nothing). A path with more switches on one side raises at run time. Of these, at most
-      two per disc (where its edge appears or vanishes) get the refined panels beside a
-      tangency; a path winding round a disc so that one wall grazes it more often raises
-      (use `walls="interpolated"` for it).
+      nothing). A path with more switches on one side raises at run time. The switches
+      where a disc's edge appears or vanishes get refined panels beside the tangency, two
+      per disc for the path (both walls together: passing a disc, the ray on its side
+      grazes it twice); a path that winds round a disc or passes one twice, so that its
+      rays graze discs more often, raises (use `walls="interpolated"` for it).
 
     **Returns:** a `Corridor` that `first_excursion` and `first_excursion_batch` accept.
 
@@ -210,10 +211,11 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
             raise ValueError(f"a wall switches obstacle {int(count)} times, more than "
                              f"`max_jumps` = {max_jumps}; raise `max_jumps`")
         if walls == "exact" and int(count) <= max_jumps and int(tangencies) > slots:
-            raise ValueError(f"a wall's ray grazes a disc {int(tangencies)} times, more than "
-                             f"two per disc ({slots}): the path winds round a disc, which "
-                             f"exact walls do not support; use `walls='interpolated'` for "
-                             f"this path")
+            raise ValueError(f"the path's rays graze discs {int(tangencies)} times, more "
+                             f"than two per disc ({slots}, both walls together): the path "
+                             f"winds round a disc or passes one more than once, which exact "
+                             f"walls do not support; use `walls='interpolated'` for this "
+                             f"path")
     elif _check:
         s = eqx.error_if(s, bad[0], "the path starts inside an obstacle")
         s = eqx.error_if(s, jnp.any(bad), "the path enters or crosses an obstacle")
@@ -222,9 +224,10 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
             s = eqx.error_if(s, count > max_jumps, "a clearance wall switches obstacle more "
                              "times than `max_jumps`; raise `max_jumps`")
             s = eqx.error_if(s, (count <= max_jumps) & (tangencies > slots),
-                             "a clearance wall's ray grazes a disc more than twice per disc; "
-                             "the path winds round a disc, which exact walls do not "
-                             "support; use walls='interpolated' for this path")
+                             "the path's rays graze discs more than twice per disc (both "
+                             "walls together): the path winds round a disc or passes one "
+                             "more than once, which exact walls do not support; use "
+                             "walls='interpolated' for this path")
     speed_safe = jnp.where(speed > 0, speed, 1.0)
     knots = s / speed_safe
     if walls == "interpolated":
@@ -235,6 +238,7 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
         # The compiled construction returns the geometry twice, as distinct arrays; share
         # one (the walls then evaluate the path's frame once for both:
         # `RayClearanceWall.pair_value_and_velocity`).
+        assert isinstance(lower, RayClearanceWall)
         upper = eqx.tree_at(lambda w: w.geometry, upper, lower.geometry)
     t_off = knots[-1] if remove_at_end else None
     return Corridor(lower, upper, t_on=t_on, t_off=t_off)

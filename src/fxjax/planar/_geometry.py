@@ -403,8 +403,9 @@ class RayClearanceWall(AbstractWall):
 
 
 def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
-    """`(breaks (J,), soft_breaks (L,), pieces (J+1,), count, tangencies)` of one side:
-    `count` switches, `tangencies` of them where a disc appears or vanishes."""
+    """`(breaks (J,), pieces (J+1,), count, tau (J,), prim (J,), tangent (J,))` of one side:
+    `count` switches at `breaks`; of the `J` switch slots, `tangent` marks those where disc
+    `prim` appears (`kind` 2) or vanishes (`kind` 1, in `kind (J,)`, the last output)."""
     knots = geometry.knots
     N = knots.shape[0]
     none = geometry.prims.size
@@ -475,24 +476,18 @@ def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
     prim = jnp.where(kind == 1, a, b)
     num_segments = geometry.prims.starts.shape[0]
     tangent = used & (kind > 0) & (prim >= num_segments) & (prim < none)
-    tangencies = jnp.sum(tangent)
-    slots = tangent_slots(geometry.prims, max_jumps)
-    if slots == 0:
-        return breaks, jnp.zeros((0,), knots.dtype), pieces, count, tangencies
-    (which,) = jnp.nonzero(tangent, size=slots, fill_value=0)
-    on = jnp.arange(slots) < tangencies
-    soft = jax.vmap(functools.partial(_tangent_ladder, geometry, sign, knots))(
-        jnp.where(on, tau[which], T), prim[which], kind[which], on)
-    return breaks, soft.reshape(-1), pieces, count, tangencies
+    return breaks, pieces, count, tau, prim, tangent, kind
 
 
 def tangent_slots(prims: Primitives, max_jumps: int) -> int:
-    """Tangent-ladder slots per wall (static): two per disc (a ray meets a disc's edge
-    where the disc appears and where it vanishes), at most `max_jumps`."""
-    return min(max_jumps, 2 * prims.centres.shape[0])
+    """Tangent-ladder slots of a path, both walls together (static): two per disc (passing
+    a disc, a ray meets its edge where it appears and where it vanishes, on the side the
+    disc is on), at most `max_jumps` per wall. Even: the ladders are shared out equally
+    between the two walls' `soft_breaks` (panel ends; which wall holds one is immaterial)."""
+    return min(2 * max_jumps, 2 * prims.centres.shape[0])
 
 
-def _tangent_ladder(geometry: PathGeometry, sign, knots, tau, prim, kind, used):
+def _tangent_ladder(geometry: PathGeometry, knots, sign, tau, prim, kind, used):
     """Soft breaks beside a switch at `tau` (`(1 + TANGENT_LAYERS,)`): where a disc `prim`
     appears (`kind == 2`, after `tau`) or vanishes (`kind == 1`, before), the window edge
     `q = TANGENT_Q` and a geometric ladder beyond it; all at `T` (harmless) otherwise.
@@ -531,14 +526,31 @@ def _tangent_ladder(geometry: PathGeometry, sign, knots, tau, prim, kind, used):
 
 def ray_clearance_walls(path: BSplinePath, obstacles, num_samples: int, max_jumps: int):
     """`(lower, upper, count, tangencies)`: the two `RayClearanceWall`s, the number of
-    switches found and how many of them are disc tangencies, the larger of the two walls
-    each (for the checks that `max_jumps` and `tangent_slots` suffice)."""
+    switches found (the larger of the two walls) and how many switches of both walls are
+    disc tangencies (for the checks that `max_jumps` and `tangent_slots` suffice)."""
     geometry = path_geometry(path, obstacles, num_samples)
+    knots = geometry.knots
     # Both sides in one vmap over the ray's sign: one copy of every ray evaluation in the
     # program instead of two (compile time); the frame does not depend on the sign.
-    signs = jnp.array([-1.0, 1.0], geometry.knots.dtype)
-    breaks, soft, pieces, count, tangencies = jax.vmap(
+    signs = jnp.array([-1.0, 1.0], knots.dtype)
+    breaks, pieces, count, tau, prim, tangent, kind = jax.vmap(
         lambda sign: _locate_switches(geometry, sign, max_jumps))(signs)
+    # Tangent ladders for the disc edges of both walls together: a path passes a disc on
+    # one side, so two per disc suffice for the path (not per wall: half the soft panels,
+    # which would mostly be empty, each a panel of the batched engine's quadrature).
+    tangencies = jnp.sum(tangent)
+    slots = tangent_slots(geometry.prims, max_jumps)
+    if slots == 0:
+        soft = jnp.zeros((2, 0), knots.dtype)
+    else:
+        side = jnp.broadcast_to(signs[:, None], tau.shape).reshape(-1)
+        (which,) = jnp.nonzero(tangent.reshape(-1), size=slots, fill_value=0)
+        on = jnp.arange(slots) < tangencies
+        T = knots[-1]
+        ladders = jax.vmap(functools.partial(_tangent_ladder, geometry, knots))(
+            side[which], jnp.where(on, tau.reshape(-1)[which], T), prim.reshape(-1)[which],
+            kind.reshape(-1)[which], on)
+        soft = ladders.reshape(2, -1)
     lower = RayClearanceWall(geometry, breaks[0], soft[0], pieces[0], signs[0])
     upper = RayClearanceWall(geometry, breaks[1], soft[1], pieces[1], signs[1])
-    return lower, upper, jnp.max(count), jnp.max(tangencies)
+    return lower, upper, jnp.max(count), tangencies
