@@ -86,11 +86,17 @@ def _rule(num_nodes: int):
 
 
 def _lagrange_basis(x, nodes, denom):
-    """`ℓ_k(x)` for `x (...,)`: `(..., K)`, in product form (exact at the nodes, no 0/0)."""
+    """`ℓ_k(x)` for `x (...,)`: `(..., K)`, in product form (exact at the nodes, no 0/0):
+    `∏_{j≠k} (x - x_j)` as the product of the prefix and suffix products (`2K` products,
+    not a `(K, K)` masked product, whose reverse pass is `K` times larger)."""
     diffs = x[..., None] - nodes  # (..., K)
     k = nodes.shape[0]
-    eye = np.eye(k, dtype=bool)
-    numer = jnp.prod(jnp.where(eye, 1.0, diffs[..., None, :]), axis=-1)
+    ones = jnp.ones_like(x)
+    prefix, suffix = [ones], [ones]
+    for j in range(1, k):
+        prefix.append(prefix[-1] * diffs[..., j - 1])
+        suffix.append(suffix[-1] * diffs[..., k - j])
+    numer = jnp.stack([prefix[j] * suffix[k - 1 - j] for j in range(k)], axis=-1)
     return numer / denom
 
 

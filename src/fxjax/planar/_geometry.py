@@ -232,20 +232,25 @@ class PathGeometry(eqx.Module):
     coefficients: Float[Array, "N-1 6"]
     prims: Primitives
 
-    def spline_parameter(self, t):
+    def spline_parameter(self, t, interval=None):
+        """`u(t)`; `interval`: the sample interval `i` with `knots[i] ≤ t ≤ knots[i + 1]`
+        where the caller knows it (a bisection inside one interval), else searched."""
         k = self.knots
-        # "compare_all": no while loop per evaluation (the default scan's loops dominated
-        # the compile time of the many ray evaluations); N compares are cheap here.
-        i = jnp.searchsorted(k, t, side="right", method="compare_all")
-        i = jnp.clip(i - 1, 0, k.shape[0] - 2)
+        if interval is None:
+            # "compare_all": no while loop per evaluation (the default scan's loops
+            # dominated the compile time of the many ray evaluations); N compares are cheap.
+            i = jnp.searchsorted(k, t, side="right", method="compare_all")
+            i = jnp.clip(i - 1, 0, k.shape[0] - 2)
+        else:
+            i = interval
         h = k[i + 1] - k[i]
         h = jnp.where(h > 0, h, 1.0)
         s = jnp.clip((t - k[i]) / h, 0.0, 1.0)
         c = self.coefficients[i]
         return c[0] + s * (c[1] + s * (c[2] + s * (c[3] + s * (c[4] + s * c[5]))))
 
-    def frame(self, t):
-        u = self.spline_parameter(t)
+    def frame(self, t, interval=None):
+        u = self.spline_parameter(t, interval)
         p, dp, _ = _point_and_derivatives(self.spans, u)
         norm2 = dp[0] * dp[0] + dp[1] * dp[1]
         ok = norm2 > jnp.finfo(dp.dtype).tiny
@@ -254,8 +259,8 @@ class PathGeometry(eqx.Module):
         normal = jnp.stack([-tangent[1], tangent[0]])
         return p, normal
 
-    def ray(self, t, sign):
-        p, normal = self.frame(t)
+    def ray(self, t, sign, interval=None):
+        p, normal = self.frame(t, interval)
         return self.prims.ray(p, sign * normal)
 
     def disc_q(self, t, sign, disc):
@@ -415,8 +420,8 @@ def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
         # Ties: the first index; nothing hit: the last ('none'), not argmin's 0.
         return jnp.where(jnp.isfinite(jnp.min(strict)), jnp.argmin(strict), none)
 
-    def first_hit(g, t):
-        return first_of(g.ray(t, sign)[0])
+    def first_hit(g, t, interval):
+        return first_of(g.ray(t, sign, interval)[0])
 
     strict_at_knots = jax.vmap(lambda t: frozen.ray(t, sign)[0])(jax.lax.stop_gradient(knots))
     hits = jax.vmap(first_of)(strict_at_knots)
@@ -429,15 +434,16 @@ def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
     lo0 = jax.lax.stop_gradient(knots)[idx]
     hi0 = jax.lax.stop_gradient(knots)[idx + 1]
 
-    def bisect(lo, hi, a):
+    def bisect(lo, hi, a, interval):
+        # Inside sample interval `interval` throughout: no search for it in the loop.
         def body(_, bracket):
             lo, hi = bracket
             mid = 0.5 * (lo + hi)
-            still = first_hit(frozen, mid) == a
+            still = first_hit(frozen, mid, interval) == a
             return jnp.where(still, mid, lo), jnp.where(still, hi, mid)
         return jax.lax.fori_loop(0, BISECTION_STEPS, body, (lo, hi))
 
-    lo, hi = jax.vmap(bisect)(lo0, hi0, a)
+    lo, hi = jax.vmap(bisect)(lo0, hi0, a, idx)
 
     def refine(lo, hi, a, b, strict_lo, strict_hi):
         # Classify the switch at the samples on either side (the evaluations that found it,
