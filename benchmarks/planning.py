@@ -122,10 +122,10 @@ def main():
     many = planar.optimise_paths(starts, OBSTACLES, SYSTEM, **kw)
     t_many = alternating({"many": lambda: planar.optimise_paths(starts, OBSTACLES, SYSTEM,
                                                                 **kw).cost},
-                         repeats=1 if not QUICK else 3, min_seconds=0.0)["many"]
+                         repeats=3, min_seconds=0.0)["many"]
     lines += [f"## `optimise_paths`, {NUM_STARTS} starts × {STEPS} steps", "",
-              f"- {t_many:.2f} s after compilation (first call {c_many[0]:.1f} s wall, "
-              f"{c_many[1]:.1f} s CPU); best J over "
+              f"- {t_many:.2f} s after compilation (median of 3; first call {c_many[0]:.1f} s "
+              f"wall, {c_many[1]:.1f} s CPU); best J over "
               f"starts {float(jnp.min(many.cost[:, 0])):.3f} at step 0 -> "
               f"{float(jnp.min(many.cost)):.3f} (start {int(many.best_start)}); "
               f"dropped {int(jnp.sum(many.dropped))}, rejected steps "
