@@ -408,9 +408,9 @@ class RayClearanceWall(AbstractWall):
 
 
 def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
-    """`(breaks (J,), pieces (J+1,), count, tau (J,), prim (J,), tangent (J,))` of one side:
-    `count` switches at `breaks`; of the `J` switch slots, `tangent` marks those where disc
-    `prim` appears (`kind` 2) or vanishes (`kind` 1, in `kind (J,)`, the last output)."""
+    """`(breaks (J,), pieces (J+1,), count, tau (J,), prim (J,), tangent (J,), kind (J,))`
+    of one side: `count` switches at `breaks` (located at `tau`); `tangent` marks the slots
+    where disc `prim` appears (`kind` 2) or vanishes (`kind` 1); `kind` 0 is a crossing."""
     knots = geometry.knots
     N = knots.shape[0]
     none = geometry.prims.size
