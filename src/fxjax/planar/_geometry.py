@@ -333,17 +333,10 @@ class RayClearanceWall(AbstractWall):
 
     evaluate_as_pair: ClassVar[bool] = True
 
-    def _piece(self, t, side):
-        """The primitive hit at `t` from `side` (`"left"`: just before a break)."""
-        return self.pieces[jnp.searchsorted(self.breaks, t, side=side, method="compare_all")]
-
     def _distances(self, p, normal, t, sides):
-        """`d` at `t` from each of `sides` (`(len(sides),)`) given the path's frame
-        `(p, normal)` there: the ray distance of each side's piece, that primitive only."""
-        pieces = jnp.stack([self._piece(t, side) for side in sides])
-        direction = self.sign * normal
-        return self.sign * jax.vmap(
-            lambda k: self.geometry.prims.smooth_distance(p, direction, k))(pieces)
+        """`d` at `t` from each of `sides` given the path's frame `(p, normal)` there."""
+        return _piece_distances(self.geometry.prims, self.breaks, self.pieces, self.sign, p,
+                                normal, t, sides)
 
     def _value(self, t, side):
         t = jnp.asarray(t, self.breaks.dtype)
@@ -374,15 +367,14 @@ class RayClearanceWall(AbstractWall):
         t = jnp.asarray(t, lower.breaks.dtype)
         sides = ("left", "right") if side == "around" else (side,)
         geometry = lower.geometry
-        # The two walls without their (shared) geometry, stacked: one vmap over the pair.
-        strip = lambda w: eqx.tree_at(lambda w: w.geometry, w, None)  # noqa: E731
-        pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), strip(lower), strip(upper))
+        # The two walls' breaks, pieces and signs stacked: one vmap over the pair.
+        pair = [jnp.stack([getattr(lower, f), getattr(upper, f)])
+                for f in ("breaks", "pieces", "sign")]
 
         def walls(t):
             p, normal = geometry.frame(t)
-            return jax.vmap(lambda w: eqx.tree_at(lambda w: w.geometry, w, geometry,
-                                                  is_leaf=lambda x: x is None)
-                            ._distances(p, normal, t, sides))(pair)
+            return jax.vmap(lambda breaks, pieces, sign: _piece_distances(
+                geometry.prims, breaks, pieces, sign, p, normal, t, sides))(*pair)
 
         d, v = jax.jvp(walls, (t,), (jnp.ones_like(t),))  # (2, sides)
         v = jnp.where(jnp.isfinite(d), v, 0.0)
@@ -405,6 +397,16 @@ class RayClearanceWall(AbstractWall):
         # The soft breaks are panel ends for fixed quadrature; the wall is continuous there
         # (same piece on both sides), so their jump factor is exactly 1.
         return jnp.concatenate([self.breaks, self.soft_breaks])
+
+
+def _piece_distances(prims: Primitives, breaks, pieces, sign, p, normal, t, sides):
+    """A wall's `d` at `t` from each of `sides` (`"left"`: just before a break), given the
+    path's frame `(p, normal)` there: the ray distance of the primitive of each side's
+    piece (`pieces[j]` holds on `[breaks[j-1], breaks[j])`), that primitive only."""
+    ks = jnp.stack([pieces[jnp.searchsorted(breaks, t, side=side, method="compare_all")]
+                    for side in sides])
+    direction = sign * normal
+    return sign * jax.vmap(lambda k: prims.smooth_distance(p, direction, k))(ks)
 
 
 def _locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
