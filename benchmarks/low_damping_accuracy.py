@@ -295,29 +295,42 @@ def run_methods(case, columns=None):
 
 
 def time_methods(case, repeats=5):
-    """Seconds per solve (compiled; contenders alternated, median of `repeats`) and solver
-    steps, per method."""
+    """Seconds per solve (compiled; contenders alternated, median of `repeats`) per method, in
+    the joint engine (adaptive, rtol 1e-8, with its solver steps) and in the quadrature engine
+    at its defaults (what `first_excursion` runs for a time-invariant plant without
+    tolerances; `quadrature`: seconds and the relative difference in `P` to the joint
+    solve)."""
     import timeit
 
     system, corridor, _ = build(case)
     ts = jnp.array([case["T"]])
-    solves, steps = {}, {}
+    solves, steps, p_joint = {}, {}, {}
     for name in COLUMNS:
         solves[name] = jax.jit(lambda s, c, name=name: fxjax.first_excursion(
             s, c, 0.0, case["T"], ts=ts, method=METHOD_ARG[name], rtol=1e-8, atol=1e-12,
             max_steps=100_000))
         sol = jax.block_until_ready(solves[name](system, corridor))
         steps[name] = (int(sol.stats["num_steps"]), int(sol.stats["num_rejected_steps"]))
-    times = {name: [] for name in COLUMNS}
+        p_joint[name] = float(sol.p_hit[-1])
+        solves["quadrature " + name] = jax.jit(lambda s, c, name=name: fxjax.first_excursion(
+            s, c, 0.0, case["T"], ts=ts, method=METHOD_ARG[name], engine="quadrature"))
+        jax.block_until_ready(solves["quadrature " + name](system, corridor))
+    times = {name: [] for name in solves}
     for _ in range(repeats):
         for name, solve in solves.items():
-            times[name] += timeit.repeat(
+            number = 1 if name in COLUMNS else 20
+            times[name] += [t / number for t in timeit.repeat(
                 lambda solve=solve: jax.block_until_ready(solve(system, corridor)),
-                number=1, repeat=1)
+                number=number, repeat=1)]
     load = os.getloadavg()[0]
-    return {name: dict(seconds=float(np.median(times[name])), num_steps=steps[name][0],
-                       num_rejected_steps=steps[name][1], load_average=load)
-            for name in COLUMNS}
+    out = {}
+    for name in COLUMNS:
+        p_quad = float(solves["quadrature " + name](system, corridor).p_hit[-1])
+        out[name] = dict(seconds=float(np.median(times[name])), num_steps=steps[name][0],
+                         num_rejected_steps=steps[name][1], load_average=load,
+                         quadrature=dict(seconds=float(np.median(times["quadrature " + name])),
+                                         rel_diff_to_joint=p_quad / p_joint[name] - 1.0))
+    return out
 
 
 def in_goal(p):
@@ -376,13 +389,23 @@ def write_outputs(rows, cache, timing):
                          f"({g['p'] / h['p'] - 1:+.2%}); Hermite at dt/2 {half['p']:.5f} ± "
                          f"{half['se']:.5f} ({half['p'] / h['p'] - 1:+.2%})")
         lines.append("")
-    lines += ["Speed on the Au & Beck case b = 1.6 (compiled, rtol 1e-8, CPU shared with other "
-              "jobs, contenders alternated, median of 5):", ""]
+    lines += ["Speed on the Au & Beck case b = 1.6 (compiled, CPU shared with other jobs, "
+              "contenders alternated, median of 5): the joint engine at rtol 1e-8 (adaptive "
+              "steps), and the quadrature engine at its defaults (the default engine for a "
+              "time-invariant plant; its `P` relative to the joint solve's):", ""]
     base = timing["paper"]["seconds"]
-    lines += [f"- `{m}`: {t['seconds'] * 1e3:.1f} ms ({t['seconds'] / base:.1f}x paper), "
-              f"{t['num_steps']} steps"
-              + (f" ({t['num_rejected_steps']} rejected)" if "num_rejected_steps" in t else "")
-              for m, t in timing.items()]
+    quad = timing["paper"].get("quadrature")
+    for m, t in timing.items():
+        line = (f"- `{m}`: joint {t['seconds'] * 1e3:.1f} ms ({t['seconds'] / base:.1f}x "
+                f"paper), {t['num_steps']} steps"
+                + (f" ({t['num_rejected_steps']} rejected)" if "num_rejected_steps" in t
+                   else ""))
+        if quad is not None and "quadrature" in t:
+            q = t["quadrature"]
+            line += (f"; quadrature {q['seconds'] * 1e3:.2f} ms "
+                     f"({q['seconds'] / quad['seconds']:.1f}x paper), "
+                     f"{q['rel_diff_to_joint']:+.1e} to the joint solve")
+        lines.append(line)
     load = next(iter(timing.values())).get("load_average")
     if load is not None:
         lines.append(f"- load average (1 min) after the timing: {load:.1f} on "

@@ -809,9 +809,7 @@ def first_excursion_batch(
         # traced abstractly: run eagerly, a planar corridor costs a compile per operation.
         first = jax.tree.map(lambda x: jnp.asarray(x)[0], params)
         probe = _abstract_probe(corridor_fn, first)
-        if not isinstance(probe, Corridor):
-            raise TypeError(f"`corridor_fn` must return a fxjax.Corridor, got "
-                            f"{type(probe).__name__}")
+        _check_is_corridor(probe)
         make_problem(system, probe, t0, t1, ts, cov0, mean0)
         if drift_fn is not None:
             def check_drift(p):
@@ -855,6 +853,12 @@ def first_excursion_batch(
                         throw=throw, batch=batch, drift_fn=drift_fn, base_grid=base_grid)
 
 
+def _check_is_corridor(corridor):
+    if not isinstance(corridor, Corridor):
+        raise TypeError(f"`corridor_fn` must return a fxjax.Corridor, got "
+                        f"{type(corridor).__name__}")
+
+
 def _abstract_probe(fn, *args):
     """`fn(*args)` traced, not run: the output's leaves that are constants of the trace (not
     depending on `args`) with their values, the others as `jax.ShapeDtypeStruct`s (which the
@@ -895,14 +899,18 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
     # ---- probe one candidate: its type, and which jump times depend on the parameters ----
     # Traced apart (`_abstract_probe`), not into this program: under `grad` its operations
     # would be linearised too, and only their structure and the constant groups are used.
-    probe, groups = _abstract_probe(_corridor_and_jump_groups(corridor_fn),
-                                   jax.tree.map(lambda x: x[0], params))
-    if not isinstance(probe, Corridor):
-        raise TypeError(f"`corridor_fn` must return a fxjax.Corridor, got "
-                        f"{type(probe).__name__}")
-    traced_groups = tuple(i for i, g in enumerate(groups) if not is_concrete(g))
-    shared = [groups[i] for i in range(len(groups)) if i not in traced_groups]
-    shared_jumps = jnp.concatenate(shared).astype(dtype) if shared else None
+    # A `corridor_fn` whose every jump time moves with its parameters says so
+    # (`_jumps_follow_params`, e.g. a planar path's): no probe, no shared jump times.
+    all_traced = bool(getattr(corridor_fn, "_jumps_follow_params", False))
+    if all_traced:
+        traced_groups, shared_jumps = (), None
+    else:
+        probe, groups = _abstract_probe(_corridor_and_jump_groups(corridor_fn),
+                                       jax.tree.map(lambda x: x[0], params))
+        _check_is_corridor(probe)
+        traced_groups = tuple(i for i, g in enumerate(groups) if not is_concrete(g))
+        shared = [groups[i] for i in range(len(groups)) if i not in traced_groups]
+        shared_jumps = jnp.concatenate(shared).astype(dtype) if shared else None
 
     grid, result, stats = _make_grid(problem, shared_jumps, base=base_grid,
                                      num_panels=num_panels, nodes_per_panel=nodes_per_panel,
@@ -915,7 +923,10 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
     def one(p):
         corridor = corridor_fn(p)
         own = None
-        if traced_groups:
+        if all_traced:
+            _check_is_corridor(corridor)
+            own = corridor.jump_times()
+        elif traced_groups:
             own_groups = corridor.jump_time_groups()
             own = jnp.concatenate([own_groups[i] for i in traced_groups])
         drift = None if drift_fn is None else _candidate_drift(drift_fn, p, system)

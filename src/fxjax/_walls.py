@@ -54,12 +54,8 @@ class AbstractWall(AbstractTimeFunction):
                            ) -> tuple[Float[Array, ""], Float[Array, ""]]:
         """`(d(t), ḋ(t))` (`side="right"`) or `(d(t−), ḋ(t−))` (`side="left"`), the velocity
         by forward-mode autodiff (a jvp in `t`); the velocity of an infinite wall is 0."""
-        t = _float_array(t)
-        fn = self.__call__ if side == "right" else self.left_limit
-        d, v = jax.jvp(fn, (t,), (jnp.ones_like(t),))
-        # An infinite wall has no velocity; avoid inf - inf in its tangent.
-        v = jnp.where(jnp.isfinite(d), v, 0.0)
-        return d, v
+        return value_and_time_derivative(self.__call__ if side == "right" else self.left_limit,
+                                         _float_array(t))
 
     @staticmethod
     def pair_value_and_velocity(lower, upper, t, side: str):
@@ -71,6 +67,13 @@ class AbstractWall(AbstractTimeFunction):
         """`((d(t−), ḋ(t−)), (d(t), ḋ(t)))`: both one-sided values at `t` (a jump law needs
         both). Walls whose two sides share most of their work override it."""
         return self.value_and_velocity(t, "left"), self.value_and_velocity(t, "right")
+
+
+def value_and_time_derivative(fn, t):
+    """`(fn(t), d fn/dt)` by one jvp in `t` (any output shape); the velocity of an infinite
+    wall value is 0 (its tangent would be `inf - inf`)."""
+    d, v = jax.jvp(fn, (t,), (jnp.ones_like(t),))
+    return d, jnp.where(jnp.isfinite(d), v, 0.0)
 
 
 def value_and_velocity_pair(lower: AbstractWall, upper: AbstractWall, t, side: str = "right"):

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from .._walls import AbstractWall
+from .._walls import AbstractWall, value_and_time_derivative
 from ._obstacles import AbstractObstacle, Disc, Polygon, Polyline, _cross
 from ._path import DEGREE, BSplinePath, _basis_np
 
@@ -351,8 +351,7 @@ class RayClearanceWall(AbstractWall):
             p, normal = self.geometry.frame(t)
             return self._distances(p, normal, t, ("left", "right"))
 
-        d, v = jax.jvp(both, (t,), (jnp.ones_like(t),))
-        v = jnp.where(jnp.isfinite(d), v, 0.0)
+        d, v = value_and_time_derivative(both, t)
         return (d[0], v[0]), (d[1], v[1])
 
     @staticmethod
@@ -376,8 +375,7 @@ class RayClearanceWall(AbstractWall):
             return jax.vmap(lambda breaks, pieces, sign: _piece_distances(
                 geometry.prims, breaks, pieces, sign, p, normal, t, sides))(*pair)
 
-        d, v = jax.jvp(walls, (t,), (jnp.ones_like(t),))  # (2, sides)
-        v = jnp.where(jnp.isfinite(d), v, 0.0)
+        d, v = value_and_time_derivative(walls, t)  # (2, sides)
         if side == "around":
             return (((d[0, 0], v[0, 0]), (d[0, 1], v[0, 1])),
                     ((d[1, 0], v[1, 0]), (d[1, 1], v[1, 1])))

@@ -9,7 +9,7 @@ panels split at them converge as fast as on smooth walls, and all starts share o
 from __future__ import annotations
 
 import functools
-from typing import cast
+from typing import ClassVar, cast
 
 import equinox as eqx
 import jax
@@ -36,6 +36,9 @@ class _PathCorridor(eqx.Module):
     num_samples: int = eqx.field(static=True)
     max_jumps: int = eqx.field(static=True)
     check: bool = eqx.field(static=True, default=True)
+    # Every jump time (the walls' breaks, the arrival T) moves with the path: the batched
+    # engine needs no probe trace to find constant ones.
+    _jumps_follow_params: ClassVar[bool] = True
 
     def __call__(self, p):
         return corridor_from_path(BSplinePath(*p), self.obstacles, num_samples=self.num_samples,
