@@ -116,7 +116,10 @@ def cost_fn(engine):
         kw = dict(num_panels=64) if engine == "batch" else dict(rtol=1e-10, atol=1e-13)
         return planar.path_risk_cost(planar.BSplinePath(cp, U), BENT_BANKS, EX1.system,
                                      num_samples=64, engine=engine, **kw)
-    return jax.jit(cost), jax.jit(jax.grad(cost, argnums=(0, 1)))
+    # planar.compiler_options(): half the compile time of a planar program, same run time.
+    opts = planar.compiler_options()
+    return (jax.jit(cost, compiler_options=opts),
+            jax.jit(jax.grad(cost, argnums=(0, 1)), compiler_options=opts))
 
 
 def test_risk_cost_gradient_matches_central_difference():

@@ -96,14 +96,19 @@ def test_jump_times_on_a_curved_path_match_dense_sampling():
         np.testing.assert_allclose(found, dense, atol=float(ts[1] - ts[0]))
 
 
-@functools.cache
-def _cost(engine):
+def _cost_fn(engine):
     kw = dict(rtol=1e-11, atol=1e-14, max_steps=20_000) if engine == "joint" else {}
 
     def cost(cp, U):
         return planar.path_risk_cost(planar.BSplinePath(cp, U), OBSTACLES, EX1.system,
                                      num_samples=N, engine=engine, **kw)
-    return jax.jit(cost)
+    return cost
+
+
+@functools.cache
+def _cost(engine):
+    # planar.compiler_options(): half the compile time of a planar program, same run time.
+    return jax.jit(_cost_fn(engine), compiler_options=planar.compiler_options())
 
 
 def test_batched_engine_at_its_defaults_matches_the_joint_engine():
@@ -133,7 +138,8 @@ def test_gradient_matches_central_differences_in_points_and_speed():
     cp = STRAIGHT.at[1:-1, 1].set(jnp.array([0.1, -0.1, 0.05, -0.05]))
     U = jnp.asarray(0.5)
     cost = _cost("batch")
-    g_cp, g_u = jax.jit(jax.grad(lambda c, u: _cost("batch")(c, u), argnums=(0, 1)))(cp, U)
+    g_cp, g_u = jax.jit(jax.grad(_cost_fn("batch"), argnums=(0, 1)),
+                        compiler_options=planar.compiler_options())(cp, U)
     h = 1e-5  # truncation ~h², roundoff ~1e-16/h: ~1e-10
     for idx in [(1, 1), (2, 1), (3, 0), (4, 1)]:
         e = jnp.zeros_like(cp).at[idx].set(h)
@@ -175,7 +181,7 @@ def test_every_disc_edge_gets_its_tangent_ladder_however_the_bracket_rounds():
     cp = jnp.stack([jnp.linspace(0.0, 40.0, 8), jnp.zeros(8)], -1)
     cp = cp.at[1:-1, 1].add(jnp.array([0.3, -0.2, 0.25, -0.3, 0.1, 0.05]))
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=planar.compiler_options())
     def ladders_and_cost(U):
         path = planar.BSplinePath(cp, U)
         corridor = planar.corridor_from_path(path, obstacles, num_samples=192)

@@ -38,7 +38,7 @@ def _cost():
         path = planar.BSplinePath(CP, u)
         return planar.path_risk_cost(path, OBSTACLES, fxjax.examples.speed_dependent_plant,
                                      num_samples=N, cov0="stationary")
-    return jax.jit(jax.value_and_grad(cost))
+    return jax.jit(jax.value_and_grad(cost), compiler_options=planar.compiler_options())
 
 
 def test_cost_has_an_interior_optimum_in_speed_and_its_gradient_matches_central_differences():
