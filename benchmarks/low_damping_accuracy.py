@@ -304,17 +304,19 @@ def time_methods(case, repeats=5):
 
     system, corridor, _ = build(case)
     ts = jnp.array([case["T"]])
-    solves, steps, p_joint = {}, {}, {}
+
+    def compiled(name, **options):
+        return jax.jit(lambda s, c: fxjax.first_excursion(
+            s, c, 0.0, case["T"], ts=ts, method=METHOD_ARG[name], **options))
+
+    solves, steps, p = {}, {}, {}
     for name in COLUMNS:
-        solves[name] = jax.jit(lambda s, c, name=name: fxjax.first_excursion(
-            s, c, 0.0, case["T"], ts=ts, method=METHOD_ARG[name], rtol=1e-8, atol=1e-12,
-            max_steps=100_000))
+        solves[name] = compiled(name, rtol=1e-8, atol=1e-12, max_steps=100_000)
+        solves["quadrature " + name] = compiled(name, engine="quadrature")
         sol = jax.block_until_ready(solves[name](system, corridor))
         steps[name] = (int(sol.stats["num_steps"]), int(sol.stats["num_rejected_steps"]))
-        p_joint[name] = float(sol.p_hit[-1])
-        solves["quadrature " + name] = jax.jit(lambda s, c, name=name: fxjax.first_excursion(
-            s, c, 0.0, case["T"], ts=ts, method=METHOD_ARG[name], engine="quadrature"))
-        jax.block_until_ready(solves["quadrature " + name](system, corridor))
+        p[name] = float(sol.p_hit[-1])
+        p["quadrature " + name] = float(solves["quadrature " + name](system, corridor).p_hit[-1])
     times = {name: [] for name in solves}
     for _ in range(repeats):
         for name, solve in solves.items():
@@ -323,14 +325,11 @@ def time_methods(case, repeats=5):
                 lambda solve=solve: jax.block_until_ready(solve(system, corridor)),
                 number=number, repeat=1)]
     load = os.getloadavg()[0]
-    out = {}
-    for name in COLUMNS:
-        p_quad = float(solves["quadrature " + name](system, corridor).p_hit[-1])
-        out[name] = dict(seconds=float(np.median(times[name])), num_steps=steps[name][0],
-                         num_rejected_steps=steps[name][1], load_average=load,
-                         quadrature=dict(seconds=float(np.median(times["quadrature " + name])),
-                                         rel_diff_to_joint=p_quad / p_joint[name] - 1.0))
-    return out
+    return {name: dict(seconds=float(np.median(times[name])), num_steps=steps[name][0],
+                       num_rejected_steps=steps[name][1], load_average=load,
+                       quadrature=dict(seconds=float(np.median(times["quadrature " + name])),
+                                       rel_diff_to_joint=p["quadrature " + name] / p[name] - 1.0))
+            for name in COLUMNS}
 
 
 def in_goal(p):
