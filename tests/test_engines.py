@@ -64,14 +64,18 @@ def test_engines_report_which_ran():
     sol = solve("example1")
     # From rest: 16 panels, the first 4 halved and the first 2 of those quartered.
     assert int(sol.stats["quadrature_panels"]) == 24
-    assert int(sol.stats["quadrature_nodes"]) == 24 * 8
+    assert int(sol.stats["quadrature_nodes"]) == 24 * 15  # the 7/15-point Gauss-Kronrod pair
     # The default is the quadrature for a time-invariant plant without options of the joint
-    # solve; with one of them, or a time-varying plant, the joint solve.
+    # solve alone; with one of them, or a time-varying plant, the joint solve. Tolerances
+    # belong to both engines.
     default = fxjax.first_excursion(EX1.system, EX1.corridor, EX1.t0, EX1.t1, ts=TS)
     assert int(default.stats["quadrature_panels"]) == 24
     with_rtol = fxjax.first_excursion(EX1.system, EX1.corridor, EX1.t0, EX1.t1, ts=TS,
                                       rtol=1e-8)
-    assert "quadrature_panels" not in with_rtol.stats
+    assert "quadrature_panels" in with_rtol.stats
+    with_solver = fxjax.first_excursion(EX1.system, EX1.corridor, EX1.t0, EX1.t1, ts=TS,
+                                        solver=diffrax.Dopri5())
+    assert "quadrature_panels" not in with_solver.stats
     ex2 = fxjax.examples.example2()
     tv = fxjax.first_excursion(ex2.system, ex2.corridor, ex2.t0, ex2.t1,
                                ts=jnp.linspace(ex2.t0, ex2.t1, 5))
@@ -252,19 +256,21 @@ def van_loan_scipy(A, G, t):
 def test_closed_form_covariance_at_the_nodes_matches_scipy_expm(layout, namespace):
     # NumPy inputs: the path of a concrete plant (computed before the engine's program);
     # JAX arrays: the traced path (the scaling behind `lax.cond`, the starts in a scan).
-    from fxjax._batch import _covariance_closed_form, _panel_fractions, _rule
+    from fxjax._quadrature._covariance import covariance_closed_form
+    from fxjax._quadrature._grid import panel_fractions
+    from fxjax._quadrature._rule import gauss_kronrod
 
     num_panels, grading, cov0 = layout
     cov0 = np.zeros((4, 4)) if cov0 is None else cov0
     b = np.array([0.002, -0.001, 0.0, 0.0])
     mean0 = np.array([0.01, 0.0, 0.02, 0.0])
     system = fxjax.LinearSystem(A1, G1, EX1.system.C, drift=b)
-    fractions = _panel_fractions(num_panels, grading)
-    x = _rule(8)[0]
+    fractions = panel_fractions(num_panels, grading)
+    x = gauss_kronrod(7)[0]
     xp = namespace
-    cov, mean, _, _ = _covariance_closed_form(system, xp.asarray(0.0), xp.asarray(40.0),
-                                              fractions, x, xp.asarray(cov0),
-                                              xp.asarray(mean0))
+    cov, mean, _, _ = covariance_closed_form(system, xp.asarray(0.0), xp.asarray(40.0),
+                                             fractions, x, xp.asarray(cov0),
+                                             xp.asarray(mean0))
     assert isinstance(cov, np.ndarray) == (namespace is np)
     widths = np.diff(fractions)
     times = 40.0 * (fractions[:-1, None] + widths[:, None] * (x + 1.0) / 2.0)

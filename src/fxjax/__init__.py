@@ -35,7 +35,7 @@ from ._lowdamping import (
 )
 from ._montecarlo import MonteCarloSolution as MonteCarloSolution, monte_carlo as monte_carlo
 from ._plotting import plot_first_excursion as plot_first_excursion
-from ._solution import FirstExcursionSolution as FirstExcursionSolution
+from ._solution import RESULTS as RESULTS, FirstExcursionSolution as FirstExcursionSolution
 from ._spectral import (
     SpectralMoments as SpectralMoments,
     spectral_moments as spectral_moments,

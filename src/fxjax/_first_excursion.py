@@ -17,14 +17,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._batch import (
-    _constant_base_grid,
-    _solve_single,
-    check_quadrature_options,
-    closed_form_applies,
-)
 from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
 from ._hazard import AbstractHazard, AbstractKinkedHazard, hazard_rate, resolve_hazard
+from ._quadrature._engine import first_excursion_quadrature
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
 from ._system import LinearSystem, covariance_rhs, mean_rhs
 from ._validation import Problem, check_problem, default_tolerances, make_problem
@@ -84,20 +79,21 @@ def first_excursion(
 
     - `"joint"`: integrates `Σ' = AΣ + ΣAᵀ + GGᵀ` and `Λ' = C(t)` together in one adaptive
       diffrax vector field (the reference; any plant).
-    - `"quadrature"`: the batched engine (`first_excursion_batch`) for this one corridor:
-      `Σ` in closed form at the nodes of Gauss-Legendre panels made of a few runs of equal
-      widths (the node offsets repeat within a run, so a handful of Van Loan exponentials
-      serve every node), the hazard evaluated at every node in one vectorised call, `Λ` by
-      quadrature weights; every jump time of the corridor is a panel end. No adaptive loop,
-      and reverse mode is a plain backward pass of a straight-line program. From rest
-      (`cov0=None`) the first quarter of the horizon has halved and quartered panels (the
-      hazard rises like `exp(-c/t³)` there; see `first_excursion_batch`'s `grading`).
+    - `"quadrature"`: the engine of `first_excursion_batch` for this one corridor: `Σ` in
+      closed form at the nodes of Gauss-Kronrod panels (a few runs of equal widths, so a
+      handful of Van Loan exponentials serve every node), the hazard evaluated at every node
+      in one vectorised call, `Λ` by the Kronrod weights; every jump time of the corridor is
+      a panel end, and from rest (`cov0=None`) the first quarter of the horizon has halved
+      and quartered panels. The embedded Gauss rule gives an error estimate of `P_hit`
+      (`stats["error_estimate"]`) that must meet `atol + rtol · P_hit` at every report
+      time: on concrete inputs the engine refines the grid until it does (up to `max_steps`
+      panels); under `jit`, where the grid cannot change, `throw=True` raises and
+      `throw=False` sets `result` to `RESULTS.quadrature_tolerance_not_met`.
     - `"auto"` (default): `"quadrature"` for a time-invariant plant without drift or
-      `mean0` when no option of the joint solve (`solver`, `rtol`, `atol`,
-      `stepsize_controller`, `adjoint`, `dt0`) is given, else `"joint"`. On Example 1 the
-      two agree to ~1e-11 in `P_hit` (2e-7 relative wherever `P_hit > 1e-9`). `stats` say
-      which ran: the quadrature reports `quadrature_panels` and `quadrature_nodes` (and
-      `num_steps`, the panels).
+      `mean0` when no option of the joint solve alone (`solver`, `stepsize_controller`,
+      `adjoint`, `dt0`) is given, else `"joint"`. `stats` say which ran: the quadrature
+      reports `quadrature_panels`, `quadrature_nodes`, `error_estimate` (and `num_steps`,
+      the panels).
 
     **Arguments:**
 
@@ -116,17 +112,26 @@ def first_excursion(
       registered with `fxjax.register_hazard`, or an `AbstractHazard` instance.
     - `solver`: a diffrax solver (default `diffrax.Dopri8()`: the hazard is smooth between
       jumps, so a high order takes few steps; about 30 on Example 1 at the defaults).
-    - `rtol`, `atol`: tolerances of the default `diffrax.PIDController`; by default
-      `1e-7`, `1e-10` in float64 and `1e-5`, `1e-8` in float32 (tighter than float32's
-      resolution only costs steps).
+    - `rtol`, `atol`: the accuracy asked of `P_hit`, `atol + rtol · P_hit`, in both engines;
+      by default `1e-7`, `1e-10` in float64 and `1e-5`, `1e-8` in float32. The joint engine
+      gives them to its `diffrax.PIDController` (a local error per step on `Σ` and on the
+      cumulative hazard `Λ ≈ P_hit`, whose absolute tolerance is `atol · 1e-4`); the
+      quadrature engine holds its error estimate of `P_hit` to them at every report time.
+      Refused with a `stepsize_controller`, which carries its own.
     - `stepsize_controller`: replaces the default controller. Switch-on, removal and wall
       jump times are always given to it as `jump_ts` (wrapped in a
       `diffrax.ClipStepSizeController`).
     - `adjoint`: a diffrax adjoint (default `RecursiveCheckpointAdjoint`, reverse mode).
-    - `max_steps`, `dt0`, `throw`: as in `diffrax.diffeqsolve`.
+    - `max_steps`: the most steps of the joint solve, or panels of the quadrature engine
+      (default 4096).
+    - `dt0`: as in `diffrax.diffeqsolve` (joint engine).
+    - `throw`: on a failure (the joint solve's, or a quadrature estimate that misses on the
+      final grid), `True` raises and `False` reports it in `solution.result`.
     - `engine`: `"auto"`, `"quadrature"` or `"joint"` (above).
-    - `num_panels`, `nodes_per_panel`: of the quadrature engine (default 16 panels of 8
-      nodes, 24 panels after the dyadic start from rest: `P_hit` to ~1e-11 on Example 1).
+    - `num_panels`, `nodes_per_panel`: of the quadrature engine: the starting panels
+      (default 16, 24 after the dyadic start from rest, or more where a wall has a short
+      `time_scale`) and the Gauss order `K` of its `K`/`2K+1` Gauss-Kronrod pair (default
+      7, 1 to 16).
 
     **Returns:** a `FirstExcursionSolution` at `ts`.
 
@@ -146,8 +151,8 @@ def first_excursion(
     hazard = resolve_hazard(method)
     if engine not in ("auto", "quadrature", "joint"):
         raise ValueError(f"`engine` must be 'auto', 'quadrature' or 'joint', got {engine!r}")
-    joint_options = {"solver": solver, "rtol": rtol, "atol": atol,
-                     "stepsize_controller": stepsize_controller, "adjoint": adjoint, "dt0": dt0}
+    joint_options = {"solver": solver, "stepsize_controller": stepsize_controller,
+                     "adjoint": adjoint, "dt0": dt0}
     given = sorted(k for k, v in joint_options.items() if v is not None)
     if engine == "auto":
         quadrature_fits = system.time_invariant and not problem.has_mean and not given
@@ -155,24 +160,18 @@ def first_excursion(
     if engine == "quadrature":
         if given:
             raise ValueError(f"{given} are options of the joint solve, not of "
-                             "`engine='quadrature'` (use `num_panels`, `nodes_per_panel`)")
-        closed_form = closed_form_applies(system)
-        num_panels, nodes_per_panel, grading = check_quadrature_options(
-            num_panels, nodes_per_panel, None, time_invariant=closed_form,
-            from_rest=cov0 is None)
-        covariance = "closed_form" if closed_form else "ode"
-        cov_rtol, cov_atol = default_tolerances(problem.dtype, kind="covariance")
-        base_grid = _constant_base_grid(problem, covariance=covariance, num_panels=num_panels,
-                                        nodes_per_panel=nodes_per_panel, grading=grading,
-                                        shared_mean=problem.has_mean)
-        return _solve_single(problem, hazard, num_panels=num_panels,
-                             nodes_per_panel=nodes_per_panel, grading=grading,
-                             covariance=covariance, solver=diffrax.Tsit5(), rtol=cov_rtol,
-                             atol=cov_atol, max_steps=max_steps, throw=throw,
-                             base_grid=base_grid)
+                             "`engine='quadrature'` (use `num_panels`, `nodes_per_panel`, "
+                             "`rtol`, `atol`, `max_steps`)")
+        return first_excursion_quadrature(problem, hazard, num_panels=num_panels,
+                                          nodes_per_panel=nodes_per_panel, rtol=rtol,
+                                          atol=atol, max_steps=max_steps, throw=throw,
+                                          from_rest=cov0 is None)
     if num_panels is not None or nodes_per_panel is not None:
         raise ValueError("`num_panels` and `nodes_per_panel` are options of "
                          "`engine='quadrature'`, not of the joint solve")
+    if stepsize_controller is not None and (rtol is not None or atol is not None):
+        raise ValueError("`rtol`/`atol` would be ignored: the given `stepsize_controller` "
+                         "carries its own tolerances")
     rtol, atol = default_tolerances(problem.dtype, rtol, atol)
     solver = diffrax.Dopri8() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint

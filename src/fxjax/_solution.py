@@ -4,10 +4,19 @@ from __future__ import annotations
 
 from typing import Any
 
+import diffrax
 import equinox as eqx
 import jax.numpy as jnp
-from diffrax import RESULTS
 from jaxtyping import Array, Float
+
+
+class RESULTS(diffrax.RESULTS):
+    """The result codes of every engine: diffrax's (`RESULTS.successful`,
+    `RESULTS.max_steps_reached`, ...) and the quadrature engine's own."""
+
+    quadrature_tolerance_not_met = (
+        "the quadrature engine's error estimate of P_hit exceeds `atol + rtol * P_hit`: raise "
+        "`num_panels` or `max_steps`, loosen `rtol`/`atol`, or use `engine='joint'`")
 
 
 class FirstExcursionSolution(eqx.Module):
@@ -26,8 +35,11 @@ class FirstExcursionSolution(eqx.Module):
     - `cov`: `(times, q, q)` the state covariance `Σ(t)`.
     - `mean_y`: `(times,)` the output mean `m_y(t) = C m(t)` (beyond the paper: a `drift` or
       `mean0`; zeros for the zero-mean plant).
-    - `stats`: solver statistics (`num_steps`, ...), as diffrax reports them.
-    - `result`: the diffrax `RESULTS` code.
+    - `stats`: solver statistics: the joint engine's as diffrax reports them (`num_steps`,
+      ...); the quadrature engine's `quadrature_panels`, `quadrature_nodes` and
+      `error_estimate`, the estimated error of `p_hit` at each report time.
+    - `result`: a `fxjax.RESULTS` code (`RESULTS.successful`, a diffrax failure, or
+      `RESULTS.quadrature_tolerance_not_met`); compare with `fxjax.RESULTS`.
     """
 
     ts: Float[Array, " times"]
@@ -89,4 +101,8 @@ def make_solution(C, ts, log_reliability, cov, stats, result, mean_y=None
     return FirstExcursionSolution(ts=jnp.broadcast_to(ts, shape),
                                   log_reliability=log_reliability,
                                   cov_y=jnp.broadcast_to(cov_y, shape), cov=cov, stats=stats,
-                                  result=result, mean_y=jnp.broadcast_to(mean_y, shape))
+                                  result=_promote(result), mean_y=jnp.broadcast_to(mean_y, shape))
+
+
+def _promote(result) -> RESULTS:
+    return result if isinstance(result, RESULTS) else RESULTS.promote(result)

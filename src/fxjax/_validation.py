@@ -99,10 +99,13 @@ def default_tolerances(dtype, rtol=None, atol=None, *, kind: str = "joint"):
       steps).
     - `kind="covariance"` (the batched engine's shared Σ, interpolated at every node):
       1e-10, 1e-14 in float64, 1e-6, 1e-9 in float32.
+    - `kind="p_hit"` (the quadrature engine's target for its estimate of the error of
+      `P_hit`: `atol + rtol · P_hit`): the joint engine's defaults.
     """
     single = jnp.finfo(dtype).bits <= 32
     defaults = {"joint": ((1e-7, 1e-10), (1e-5, 1e-8)),
-                "covariance": ((1e-10, 1e-14), (1e-6, 1e-9))}[kind]
+                "covariance": ((1e-10, 1e-14), (1e-6, 1e-9))}[
+                    "joint" if kind == "p_hit" else kind]
     default_rtol, default_atol = defaults[1] if single else defaults[0]
     return (default_rtol if rtol is None else rtol, default_atol if atol is None else atol)
 

@@ -57,6 +57,12 @@ class AbstractWall(AbstractTimeFunction):
         return value_and_time_derivative(self.__call__ if side == "right" else self.left_limit,
                                          _float_array(t))
 
+    def time_scale(self) -> float | None:
+        """A concrete time over which the wall changes appreciably (e.g. a sinusoid's
+        `period / 2π`), or `None` when unknown or traced. The quadrature engine's starting
+        grid resolves it; its error estimate then decides whether more panels are needed."""
+        return None
+
     @staticmethod
     def pair_value_and_velocity(lower, upper, t, side: str):
         """`value_and_velocity_pair` for two walls of this class when they can share work
@@ -154,6 +160,14 @@ class SinusoidWall(AbstractSmoothWall):
 
     def __call__(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         return self.offset + self.amplitude * jnp.sin(2 * jnp.pi * t / self.period + self.phase)
+
+    def time_scale(self) -> float | None:
+        if any(isinstance(x, (Tracer, jax.ShapeDtypeStruct))
+               for x in (self.period, self.amplitude)):
+            return None
+        if float(self.amplitude) == 0.0:
+            return None
+        return abs(float(self.period)) / (2 * np.pi)
 
 
 class InterpolatedWall(AbstractSmoothWall):
@@ -254,6 +268,10 @@ class PiecewiseWall(AbstractWall):
 
     breaks: Float[Array, " b"]
     pieces: tuple[AbstractWall, ...]
+
+    def time_scale(self) -> float | None:
+        scales = [s for s in (piece.time_scale() for piece in self.pieces) if s is not None]
+        return min(scales) if scales else None
 
     def __init__(self, breaks: Float[ArrayLike, " b"],
                  pieces: Sequence[AbstractWall | float | Callable]):
