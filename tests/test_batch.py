@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import fxjax
-from fxjax._hazard import PaperHazard, resolve_hazard
+from fxjax._hazards import PaperHazard, resolve_hazard
 
 EX1 = fxjax.examples.example1()
 EX2 = fxjax.examples.example2()

@@ -20,14 +20,9 @@ import scipy.integrate
 import scipy.linalg
 
 import fxjax
-from fxjax._hazard import HazardInputs, hazard_rate
-from fxjax._lowdamping import (
-    DepletionHazard,
-    EnvelopeHazard,
-    LookbackHazard,
-    VanmarckeHazard,
-    _opportunity_lags,
-)
+from fxjax import DepletionHazard, EnvelopeHazard, LookbackHazard, VanmarckeHazard
+from fxjax._hazards import HazardInputs, hazard_rate
+from fxjax._hazards._lookback import _opportunity_lags
 from fxjax._spectral import sdof_bandwidth, spectral_moments, stationary_covariance
 
 METHODS = ("vanmarcke", "envelope", "lookback", "depletion", "auto")
@@ -206,7 +201,7 @@ def test_asymmetric_walls_far_wall_gives_one_sided_factor():
 
 def _hazard_fn(method, system):
     """`f(cov, lower, upper, t)`: the hazard `method` of `system` at `Σ(t) = cov`."""
-    hz = fxjax._hazard.resolve_hazard(method)
+    hz = fxjax._hazards.resolve_hazard(method)
     state = _init(hz, system)
     return lambda cov, lower, upper, t: _rate(hz, state, system, *(
         jnp.asarray(x, float) for x in (lower, upper, t)), cov)
@@ -483,7 +478,7 @@ def _rate_value_and_grad(hazard, state, system, level, cov, t):
 def test_hazard_gradients_finite_at_singular_start_and_along_build_up(method):
     # Gradients with respect to the plant through `init` are tested on the solves below.
     system = sdof(0.03)
-    hz = fxjax._hazard.resolve_hazard(method)
+    hz = fxjax._hazards.resolve_hazard(method)
     state = _init(hz, system)
     for t in [0.0, 1e-3, 1.0, 5.0, 30.0]:  # t = 0: Σ = 0, the singular start
         cov = jnp.asarray(from_rest_cov(system, t))

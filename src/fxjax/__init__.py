@@ -12,26 +12,24 @@ from ._batch import first_excursion_batch as first_excursion_batch
 from ._corridor import Corridor as Corridor, WallState as WallState
 from ._cost import risk_cost as risk_cost
 from ._first_excursion import first_excursion as first_excursion
-from ._hazard import (
+from ._hazards import (
     AbstractHazard as AbstractHazard,
     AbstractKinkedHazard as AbstractKinkedHazard,
     AbstractWallFluxHazard as AbstractWallFluxHazard,
+    AutoHazard as AutoHazard,
+    DepletionHazard as DepletionHazard,
+    EnvelopeHazard as EnvelopeHazard,
     HazardInputs as HazardInputs,
+    LookbackHazard as LookbackHazard,
     PaperHazard as PaperHazard,
     RiceHazard as RiceHazard,
+    VanmarckeHazard as VanmarckeHazard,
     available_methods as available_methods,
     register_hazard as register_hazard,
 )
 from ._importance import (
     ImportanceSamplingSolution as ImportanceSamplingSolution,
     importance_sampling as importance_sampling,
-)
-from ._lowdamping import (
-    AutoHazard as AutoHazard,
-    DepletionHazard as DepletionHazard,
-    EnvelopeHazard as EnvelopeHazard,
-    LookbackHazard as LookbackHazard,
-    VanmarckeHazard as VanmarckeHazard,
 )
 from ._montecarlo import MonteCarloSolution as MonteCarloSolution, monte_carlo as monte_carlo
 from ._plotting import plot_first_excursion as plot_first_excursion

@@ -4,7 +4,7 @@
 nodes of composite Gauss-Legendre panels on `[t0, t1]`: in closed form for a time-invariant
 plant (Van Loan's block exponential, chained panel by panel), otherwise by one diffrax solve of
 the Riccati equation alone. The hazard of every candidate is then evaluated at those nodes with
-`fxjax._hazard.hazard_rate` (the same function the joint solve integrates, so every registered
+`fxjax._hazards.hazard_rate` (the same function the joint solve integrates, so every registered
 `method` works unchanged) and `Λ = ∫ C dt` is accumulated by quadrature:
 
 - panel integrals are Gauss-Legendre sums, `Λ` at panel ends their cumulative sum;
@@ -38,7 +38,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
 from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
-from ._hazard import AbstractHazard, hazard_rate, resolve_hazard
+from ._hazards import AbstractHazard, hazard_rate, resolve_hazard
 from ._linalg import array_namespace
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
 from ._system import (

@@ -24,7 +24,7 @@ from ._batch import (
     closed_form_applies,
 )
 from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
-from ._hazard import AbstractHazard, AbstractKinkedHazard, hazard_rate, resolve_hazard
+from ._hazards import AbstractHazard, AbstractKinkedHazard, hazard_rate, resolve_hazard
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
 from ._system import LinearSystem, covariance_rhs, mean_rhs
 from ._validation import Problem, check_problem, default_tolerances, make_problem

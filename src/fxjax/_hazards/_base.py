@@ -1,4 +1,4 @@
-"""Hazards `C(t)` of `P_a' = -C P_a` (paper, Eq. 1), as pluggable `eqx.Module`s.
+"""The hazard interface: `C(t)` of `P_a' = -C P_a` (paper, Eq. 1) as a pluggable `eqx.Module`.
 
 A hazard is a pure function of the output moments at `t` (from `Σ(t)`, `A(t)`, `C`) and the
 walls at `t`. The joint solve (`first_excursion`) and the shared-covariance batched solve
@@ -13,12 +13,8 @@ With `u` the speed of the particle *out through* a wall relative to the wall:
 - lower wall: `u = ḋ_L - ẏ ~ N(μ₀ + w, Σ_c)` with `μ₀ = -h_L`, `w = ḋ_L`;
 - upper wall: `u = ẏ - ḋ_U ~ N(μ₀ + w, Σ_c)` with `μ₀ = h_U`, `w = -ḋ_U`;
 
-and the hazard is `Σ_walls N(d : 0, Σ_y) / n · flux(μ₀, w, Σ_c)`.
-
-- `"paper"` (`PaperHazard`): `flux = E[(u₀)⁺] + w P(u₀ > 0)` with `u₀ ~ N(μ₀, Σ_c)`: Eq. (1)
-  exactly (`C3`, `C4` are the first part, `C1`, `C2` the second: first order in `w`).
-- `"rice"` (`RiceHazard`): `flux = E[(u₀ + w)⁺]`, the exact Rice flux through a moving wall;
-  equal to `"paper"` for fixed walls, never negative.
+and the hazard is `Σ_walls N(d : 0, Σ_y) / n · flux(μ₀, w, Σ_c)` (`AbstractWallFluxHazard`;
+`"paper"` and `"rice"` in `_paper.py`).
 """
 
 from __future__ import annotations
@@ -31,15 +27,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PyTree
 
-from ._corridor import Corridor, WallState, fluctuation_walls
-from ._gaussian import (
-    expected_positive_part,
-    expected_positive_part_and_cdf,
-    log_prob_inside,
-    max_exponent,
-    variance_floor,
-)
-from ._system import LinearSystem, output_moments
+from .._corridor import Corridor, WallState, fluctuation_walls
+from .._gaussian import log_prob_inside, max_exponent, variance_floor
+from .._system import LinearSystem, output_moments
 
 
 class HazardInputs(eqx.Module):
@@ -169,31 +159,8 @@ class AbstractWallFluxHazard(AbstractHazard):
         return lower + upper
 
 
-class PaperHazard(AbstractWallFluxHazard):
-    """Eq. (1) as published: `C = C1 + C2 + C3 + C4`. First order in the wall velocity, so
-    for a wall receding faster than the diffusion `C1 + C3` (or `C2 + C4`) can turn
-    negative; use `RiceHazard` if that matters."""
 
-    def flux(self, mu0: Float[Array, ""], w: Float[Array, ""],
-             cov_c: Float[Array, ""]) -> Float[Array, ""]:
-        # C3/C4: Σ_c N(h : 0, Σ_c) ∓ h E(h : 0, Σ_c) = E[u₀⁺]; C1/C2: ḋ-terms = w P(u₀ > 0).
-        positive, prob = expected_positive_part_and_cdf(mu0, cov_c)
-        return positive + w * prob
-
-
-class RiceHazard(AbstractWallFluxHazard):
-    """The exact Rice flux through a moving wall, `E[(u₀ + w)⁺]`: the same truncated-Gaussian
-    model as `PaperHazard`, without linearising in the wall velocity. Never negative."""
-
-    def flux(self, mu0: Float[Array, ""], w: Float[Array, ""],
-             cov_c: Float[Array, ""]) -> Float[Array, ""]:
-        return expected_positive_part(mu0 + w, cov_c)
-
-
-_HAZARDS: dict[str, Callable[[], AbstractHazard]] = {
-    "paper": PaperHazard,
-    "rice": RiceHazard,
-}
+_HAZARDS: dict[str, Callable[[], AbstractHazard]] = {}
 
 
 def register_hazard(name: str, factory: Callable[[], AbstractHazard]) -> None:
