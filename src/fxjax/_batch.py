@@ -642,13 +642,13 @@ def _candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state
     # `ṁ_y = C (A m + b)` (C G = 0) ----
     flat_cov = cov.reshape((-1,) + cov.shape[-2:])
     if mean_nodes is None:
-        rate = jax.vmap(lambda t, S: hazard_rate(hazard, state, system, corridor, t, S, dtype,
-                                                 t0=t0))(flat_nodes, flat_cov)
+        rate = jax.vmap(lambda t, S: hazard_rate(hazard, state, system, corridor, t, S,
+                                                 dtype=dtype, t0=t0))(flat_nodes, flat_cov)
     else:
         def node_rate(t, S, m):
             b = system.drift_at(t) if drift is None else system.drift_at(t) + drift(t)
             dm = mean_rhs(system.A(t), b, m)
-            return hazard_rate(hazard, state, system, corridor, t, S, dtype,
+            return hazard_rate(hazard, state, system, corridor, t, S, dtype=dtype,
                                mean_y=C @ m, mean_y_rate=C @ dm, t0=t0)
         rate = jax.vmap(node_rate)(flat_nodes, flat_cov, mean_nodes)
     rate = rate.astype(dtype)

@@ -21,11 +21,13 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable
+from typing import Literal
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PyTree
+from jax.typing import DTypeLike
+from jaxtyping import Array, ArrayLike, Float, PyTree
 
 from .._corridor import Corridor, WallState, fluctuation_walls
 from .._gaussian import log_prob_inside, max_exponent, variance_floor
@@ -194,12 +196,24 @@ def resolve_hazard(method) -> AbstractHazard:
     raise TypeError(f"`method` must be a name or an AbstractHazard, got {method!r}")
 
 
-def hazard_rate(hazard: AbstractHazard, state, system: LinearSystem, corridor: Corridor, t,
-                cov, dtype=None, side: str = "right", mean_y=None, mean_y_rate=None,
-                t0=None):
+def hazard_rate(
+    hazard: AbstractHazard,
+    state: PyTree,
+    system: LinearSystem,
+    corridor: Corridor,
+    t: Float[ArrayLike, ""],
+    cov: Float[Array, "q q"],
+    *,
+    dtype: DTypeLike | None = None,
+    side: Literal["right", "left"] = "right",
+    mean_y: Float[ArrayLike, ""] | None = None,
+    mean_y_rate: Float[ArrayLike, ""] | None = None,
+    t0: Float[ArrayLike, ""] | None = None,
+) -> Float[Array, ""]:
     """`C(t)` for the corridor given `Σ(t)` and the hazard's `state = hazard.init(system)`
-    (`side="left"`: with the walls just before `t`). The one place every engine evaluates
-    the hazard; where no wall exists (before `t_on`, after removal) it is 0.
+    (`side="left"`: with the walls just before `t`; `dtype`: the walls cast to it). The one
+    place every engine evaluates the hazard; where no wall exists (before `t_on`, after
+    removal) it is 0.
 
     With a known output mean `m_y(t)` and its rate `ṁ_y(t)` (a drift or an initial mean),
     the hazard is that of the zero-mean fluctuation against the walls `d - m_y` moving at

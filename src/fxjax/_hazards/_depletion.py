@@ -16,6 +16,7 @@ from .._corridor import WallState
 from .._linalg import expm
 from .._spectral import SpectralMoments, stationary_covariance
 from .._system import LinearSystem
+from .._validation import check_int
 from ._base import AbstractKinkedHazard, HazardInputs
 from ._common import TimeVaryingPlant, backward_transition
 from ._lookback import LookbackConstants, LookbackHazard
@@ -102,6 +103,54 @@ def _inside_cells(edges, r):
     return jnp.clip((r - edges[:-1]) / (edges[1:] - edges[:-1]), 0.0, 1.0)
 
 
+def _backward_chain(own_at, opp_at, kernels):
+    """`(table, lag_o, lag_s)`: the envelope chain in its backward (function) form.
+
+    With `G_j = diag(keep at sample j)` (the opposite wall's at odd `j`, wall `w`'s at even
+    `j`) the survivors' law now is `π G_m K G_{m-1} … K G_1`, so `c_m = ⟨π, V⟩/⟨π, U⟩` with
+    `V_L = G_L K V_{L-1}`, `V_0 = K(1 - keep_own)` (a crossing now) and `U` the same from
+    `U_0 = 1`. These depend on the plant and the walls only, not on `t` or `Σ(t)`: no
+    `t`-dependent operand enters the recursion, so for a time-invariant plant and fixed walls
+    it is invariant across the solve (XLA's loop-invariant code motion takes it out of the
+    solver's loop), and what each evaluation adds is one gather and a few vectors.
+
+    - `table` `(m, n, 12)`: for a window of `L` full steps and a fraction `f` of sample
+      `J = L + 1` (its kill and its move each weighted by `f`, the forward chain's linear
+      ramps), `((1 - f) + f G_J) ∘ ((1 - f) V_L + f K V_L)` is a quadratic in `f` with the
+      coefficients `(V_L, G_J V_L + K V_L, G_J K V_L)`; beyond the window nothing more.
+    - `lag_o`, `lag_s`: what `"lookback"` conditions on, in the chain: sample 1 (opposite
+      wall) inside, or sample 2 (wall `w`) inside and moved on.
+    """
+    m = len(kernels)
+
+    def keep4(j):  # sample j's kill (odd j: the opposite wall), for V and U: (n, 4)
+        kp = opp_at[j] if j % 2 == 1 else own_at[j]
+        return jnp.concatenate([kp, kp], axis=1)
+
+    # (n, 2): P(a_0 beyond wall w's level | a_1 = cell)
+    exit_now = kernels[0] @ (1.0 - own_at[0])
+    ones = jnp.ones_like(exit_now)
+    VU0 = jnp.concatenate([exit_now, ones], axis=1)  # (n, 4): V, U per wall
+
+    # Unrolled (a static Python loop: no loop in the compiled vector field that would
+    # keep the invariant products inside the solver's loop).
+    moved, kept, VU = [], [], VU0
+    for j in range(1, m + 1):  # from sample j - 1 to sample j
+        move = VU if j == 1 else kernels[j - 1] @ VU  # none between sample 1 and its kill
+        VU = keep4(j) * move  # odd j: the opposite wall
+        moved.append(move)
+        kept.append(VU)
+    prevs = [VU0] + kept[:-1]
+    table = jnp.stack([jnp.concatenate(
+        [p, keep4(j + 1) * p + mv, kp], axis=1)
+        for j, (p, mv, kp) in enumerate(zip(prevs, moved, kept, strict=True))])
+    Kexit = kernels[1 % m] @ exit_now
+    k1, k2 = opp_at[1 % (m + 1)], own_at[2 % (m + 1)]
+    lag_o = jnp.concatenate([VU0, k1 * exit_now, k1], axis=1)
+    lag_s = jnp.concatenate([VU0, k2 * exit_now + Kexit, 1.0 + k2, k2 * Kexit, k2], axis=1)
+    return table, lag_o, lag_s
+
+
 class _ChainConstants(eqx.Module):
     """Plant constants of `DepletionHazard` (time-invariant plant): the look-back's, the
     coherence `ρ` over one step `τ_o` and the envelope scale `σ²` of the stationary plant,
@@ -163,8 +212,7 @@ class DepletionHazard(AbstractKinkedHazard):
 
     def __check_init__(self):
         for name in ("num_samples", "num_cells"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"`{name}` must be at least 1")
+            check_int(name, getattr(self, name))
         if not self.span > 0:
             raise ValueError(f"`span` must be positive, got {self.span}")
 
@@ -190,30 +238,48 @@ class DepletionHazard(AbstractKinkedHazard):
 
     def __call__(self, inputs: HazardInputs, walls: WallState, state) -> Float[Array, ""]:
         dtype = inputs.cov_y.dtype
-        if isinstance(state, _ChainConstants):
-            h_l, h_u, moments = self.lookback.wall_terms(inputs, walls, state.lookback)
-            rho, scale, K, tau = state.rho, state.scale, state.kernel, state.lookback.tau[0]
-            past = None
-        else:
-            h_l, h_u, moments = self.lookback.wall_terms(inputs, walls, state)
-            A, G = inputs.A, state.G(inputs.t)
-            tau = jnp.pi / moments.centroid_frequency  # frozen: half a period
-            rho, scale = _coherence(A, G, inputs.C, moments, tau, self.num_samples)
-            K = _rician_kernel(rho, _cell_edges(self.num_cells, self.span, dtype))
-            past = self._past_chain(inputs, state, moments, tau, rho)
+        h_l, h_u, moments, rho, scale, K, tau, past = self._constants(inputs, walls, state)
         edges = _cell_edges(self.num_cells, self.span, dtype)
         ok = moments.valid & jnp.isfinite(rho) & (scale > 0)
         scale = jnp.where(ok, scale, 1.0)
         rho = jnp.where(ok, rho, 0.0)
-        m = self.num_samples
+        age, starts = self._window(inputs, moments, tau, rho, scale, past is not None)
+        own_at, opp_at, kernels = self._kills(walls, edges, scale, K, past)
+        table, lag_o, lag_s = _backward_chain(own_at, opp_at, kernels)
+        factor = self._factor(table, lag_o, lag_s, age, starts, edges)
+        factor = jnp.where(ok, factor, 1.0)
+        return h_l * factor[0] + h_u * factor[1]
 
-        # ---- the window: samples k = 1…m at t - kτ; `active[k-1]`: sample k after t0 ----
+    def _constants(self, inputs: HazardInputs, walls: WallState, state):
+        """`(h_L, h_U, moments, ρ, σ², K, τ, past)`: the look-back's wall terms and the
+        (frozen) spectral moments, the chain's coherence `ρ`, envelope scale `σ²`, one-step
+        kernel `K` and step `τ`; `past = (P, K_j)` of a time-varying plant (`_past_chain`;
+        then `K` is None), None for a time-invariant one (the constants from `init`)."""
+        if isinstance(state, _ChainConstants):
+            h_l, h_u, moments = self.lookback.wall_terms(inputs, walls, state.lookback)
+            return (h_l, h_u, moments, state.rho, state.scale, state.kernel,
+                    state.lookback.tau[0], None)
+        h_l, h_u, moments = self.lookback.wall_terms(inputs, walls, state)
+        tau = jnp.pi / moments.centroid_frequency  # frozen: half a period
+        rho, scale = _coherence(inputs.A, state.G(inputs.t), inputs.C, moments, tau,
+                                self.num_samples)
+        past = self._past_chain(inputs, state, moments, tau, rho)
+        return h_l, h_u, moments, rho, scale, None, tau, past
+
+    def _window(self, inputs: HazardInputs, moments: SpectralMoments, tau, rho, scale,
+                time_varying: bool):
+        """`(age, starts)`: the window's age `(t - t0)/τ` in steps (samples `k = 1…m` at
+        `t - kτ`, sample `k` active after `t0`; `inf` without `t0`) and the chain's start
+        variances `(3,)`, in `σ²`, of `c_m`, `c_o` and `c_s` (unit for a time-varying plant,
+        whose cells are in units of the true envelope variance)."""
+        dtype = inputs.cov_y.dtype
+        m = self.num_samples
         if inputs.t0 is None:
             age = jnp.asarray(jnp.inf, dtype)
         else:
             age = (inputs.t - inputs.t0) / tau  # in steps
-        k = jnp.arange(1, m + 1, dtype=dtype)
-        active = jnp.clip(age - k + 1.0, 0.0, 1.0)
+        if time_varying:
+            return age, jnp.ones((3,), dtype)
         # Envelope variance (in σ²) at the window's start, from now by the chain's recursion
         # s(t - jτ) = 1 - (1 - s(t)) ρ^{-2j} (exact for the Markov signal), clipped at 0.
         ell = moments.quadrature
@@ -226,6 +292,21 @@ class DepletionHazard(AbstractKinkedHazard):
         def s_chain(j):  # the chain's own (unkilled) variance at sample j
             return 1.0 - (1.0 - s_start) * jnp.exp(2.0 * log_rho * jnp.maximum(back - j, 0.0))
 
+        return age, jnp.stack([s_start, s_chain(1), s_chain(2)])
+
+    def _kills(self, walls: WallState, edges, scale, K, past):
+        """`(own_at, opp_at, kernels)`: per sample `j = 0…m` the kept fractions `(n, 2)` of
+        the cells at wall `w`'s level and at the opposite wall's (columns: lower, upper
+        wall), and the `m` kernels of the moves from sample `j + 1` to `j`.
+
+        Time-invariant plant: cells in units of the stationary envelope scale, one kernel.
+        Time-varying plant: cells at sample `j` in units of the true envelope variance
+        there, `P_j` (from the true past covariance), so sample `j` kills at `|d| / √P_j`
+        and the move from sample `j + 1` to `j` has the coherence `ρ √(P_{j+1}/P_j)` (the
+        same Markov signal, changed variables: a growing variance is partly new, so the
+        normalised envelope remembers less)."""
+        dtype = edges.dtype
+        m = self.num_samples
         big = jnp.asarray(2.0 * self.span, dtype)
         tiny = jnp.finfo(dtype).tiny
 
@@ -243,74 +324,27 @@ class DepletionHazard(AbstractKinkedHazard):
             return (jax.vmap(lambda r: _inside_cells(edges, r))(own).T,
                     jax.vmap(lambda r: _inside_cells(edges, r))(opp).T)
 
-        # Time-invariant plant: cells in units of the stationary envelope scale, one kernel,
-        # the chain's own variance from the start law. Time-varying plant: cells at sample j
-        # in units of the true envelope variance there, `P_j` (from the true past
-        # covariance), so every start law is the unit Rayleigh, sample j kills at
-        # `|d| / √P_j`, and the move from sample j + 1 to j has the coherence
-        # `ρ √(P_{j+1}/P_j)` (the same Markov signal, changed variables: a growing variance
-        # is partly new, so the normalised envelope remembers less).
         if past is None:
             keep_own, keep_opp = keeps_for(scale)
-            own_at = [keep_own] * (m + 1)
-            opp_at = [keep_opp] * (m + 1)
-            kernels = [K] * m
-        else:
-            P, K_steps = past
-            own_all, opp_all = jax.vmap(keeps_for)(P)  # (m + 1, n, 2)
-            own_at = [own_all[j] for j in range(m + 1)]
-            opp_at = [opp_all[j] for j in range(m + 1)]
-            keep_own, keep_opp = own_at[0], opp_at[0]
-            kernels = [K_steps[j] for j in range(m)]
+            return [keep_own] * (m + 1), [keep_opp] * (m + 1), [K] * m
+        P, K_steps = past
+        own_all, opp_all = jax.vmap(keeps_for)(P)  # (m + 1, n, 2)
+        return ([own_all[j] for j in range(m + 1)], [opp_all[j] for j in range(m + 1)],
+                [K_steps[j] for j in range(m)])
 
-        def keep4(j):  # sample j's kill (odd j: the opposite wall), for V and U: (n, 4)
-            kp = opp_at[j] if j % 2 == 1 else own_at[j]
-            return jnp.concatenate([kp, kp], axis=1)
-
-        # ---- the chain in its backward (function) form. With `G_j = diag(keep at sample
-        # j)` (the opposite wall's at odd j, wall w's at even j) the survivors' law now is
-        # `π G_m K G_{m-1} … K G_1`, so `c_m = ⟨π, V⟩/⟨π, U⟩` with `V_L = G_L K V_{L-1}`,
-        # `V_0 = K(1 - keep_own)` (a crossing now) and `U` the same from `U_0 = 1`. These
-        # depend on the plant and the walls only, not on `t` or `Σ(t)`: no `t`-dependent
-        # operand enters the recursion, so for a time-invariant plant and fixed walls it is
-        # invariant across the solve (XLA's loop-invariant code motion takes it out of the
-        # solver's loop), and what each evaluation adds is one gather and a few vectors. ----
-        # (n, 2): P(a_0 beyond wall w's level | a_1 = cell)
-        exit_now = kernels[0] @ (1.0 - keep_own)
-        ones = jnp.ones_like(exit_now)
-        VU0 = jnp.concatenate([exit_now, ones], axis=1)  # (n, 4): V, U per wall
-
-        # Unrolled (a static Python loop: no loop in the compiled vector field that would
-        # keep the invariant products inside the solver's loop).
-        moved, kept, VU = [], [], VU0
-        for j in range(1, m + 1):  # from sample j - 1 to sample j
-            move = VU if j == 1 else kernels[j - 1] @ VU  # none between sample 1 and its kill
-            VU = keep4(j) * move  # odd j: the opposite wall
-            moved.append(move)
-            kept.append(VU)
-        # Window of `age` steps: samples 1…L fully active, sample J = L + 1 a fraction f,
-        # its kill and its move each weighted by f (the forward chain's linear ramps):
-        # `((1 - f) + f G_J) ∘ ((1 - f) V_L + f K V_L)`, a quadratic in f with the
-        # coefficients `(V_L, G_J V_L + K V_L, G_J K V_L)` (also invariant); beyond the
-        # window nothing more.
-        prevs = [VU0] + kept[:-1]
-        table = jnp.stack([jnp.concatenate(
-            [p, keep4(j + 1) * p + mv, kp], axis=1)
-            for j, (p, mv, kp) in enumerate(zip(prevs, moved, kept, strict=True))])
-        # What "lookback" conditions on, in the chain: sample 1 (opposite wall) inside, or
-        # sample 2 (wall w) inside and moved on (each weighted by its active fraction).
-        Kexit = kernels[1 % m] @ exit_now
-        k1, k2 = opp_at[1 % (m + 1)], own_at[2 % (m + 1)]
-        lag_o = jnp.concatenate([VU0, k1 * exit_now, k1], axis=1)
-        lag_s = jnp.concatenate([VU0, k2 * exit_now + Kexit, 1.0 + k2, k2 * Kexit, k2], axis=1)
-
-        # ---- what depends on t: the window's length and the chain's start laws ----
+    def _factor(self, table, lag_o, lag_s, age, starts, edges):
+        """The factor `c_m / c_1` per wall `(2,)`, weighted by sample 1's active fraction and
+        clipped to `[0, 1]`: what depends on `t`, the window's length and the chain's start
+        laws, applied to the invariant tables of `_backward_chain`."""
+        dtype = edges.dtype
+        m = self.num_samples
+        tiny = jnp.finfo(dtype).tiny
         age_c = jnp.clip(jnp.where(jnp.isfinite(age), age, float(m)), 0.0, float(m))
         L = jnp.minimum(jnp.floor(age_c).astype(jnp.int32), m - 1)
         f = age_c - L.astype(dtype)
+        # `active[k-1]`: the fraction of sample k after t0 (index 1 clamps to 0 when m = 1).
+        active = jnp.clip(age - jnp.arange(1, m + 1, dtype=dtype) + 1.0, 0.0, 1.0)
         a1, a2 = active[0], active[1]
-        starts = (jnp.stack([s_start, s_chain(1), s_chain(2)]) if past is None
-                  else jnp.ones((3,), dtype))  # time-varying: unit (true-variance cells)
         pis = _rayleigh_cells(edges[None, :], starts[:, None])  # (3, n)
 
         def given(num, w):  # Σ_k w_k ⟨π, V_k⟩ / Σ_k w_k ⟨π, U_k⟩ per wall
@@ -329,10 +363,7 @@ class DepletionHazard(AbstractKinkedHazard):
         c_1 = jnp.minimum(c_o, c_s)
         pos = c_1 > tiny
         ratio = jnp.where(pos, c_m / jnp.where(pos, c_1, 1.0), 1.0)
-        factor = jnp.clip(a1 * ratio + (1.0 - a1), 0.0, 1.0)
-        factor = jnp.where(ok, factor, 1.0)
-        return h_l * factor[0] + h_u * factor[1]
-
+        return jnp.clip(a1 * ratio + (1.0 - a1), 0.0, 1.0)
 
     def _past_chain(self, inputs: HazardInputs, state: TimeVaryingPlant, moments, tau,
                     rho):

@@ -13,6 +13,7 @@ from .._corridor import WallState
 from .._gaussian import variance_floor
 from .._spectral import SpectralMoments, spectral_moments
 from .._system import LinearSystem, van_loan
+from .._validation import check_int
 from ._base import AbstractHazard, HazardInputs
 from ._common import (
     TimeVaryingPlant,
@@ -80,8 +81,7 @@ class EnvelopeHazard(AbstractHazard):
         if not self.lag > 0:
             raise ValueError(f"`lag` must be positive, got {self.lag}")
         for name in ("num_velocity_nodes", "num_position_nodes", "num_steps"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"`{name}` must be at least 1")
+            check_int(name, getattr(self, name))
 
     def init(self, system: LinearSystem) -> _LookBack | TimeVaryingPlant:
         if not system.time_invariant:

@@ -17,6 +17,7 @@ from .._gaussian import variance_floor
 from .._linalg import expm
 from .._spectral import SpectralMoments, spectral_moments, stationary_covariance
 from .._system import LinearSystem, van_loan
+from .._validation import check_int
 from ._base import AbstractHazard, HazardInputs
 from ._common import (
     TimeVaryingPlant,
@@ -125,8 +126,7 @@ class LookbackHazard(AbstractHazard):
 
     def __check_init__(self):
         for name in ("num_velocity_nodes", "num_position_nodes", "num_steps"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"`{name}` must be at least 1")
+            check_int(name, getattr(self, name))
 
     def init(self, system: LinearSystem):
         if not system.time_invariant:
