@@ -146,3 +146,29 @@ def test_piecewise_wall_needs_one_more_piece_than_breaks():
         fxjax.PiecewiseWall([1.0, 2.0], [0.5, 0.4])
     with pytest.raises(ValueError, match="strictly increasing"):
         fxjax.PiecewiseWall([2.0, 1.0], [0.5, 0.4, 0.3])
+
+
+def test_option_helpers_name_the_option_and_what_to_pass():
+    # One helper per kind of option, used by every engine: the message names the option and
+    # lists the choices or the bound.
+    from fxjax._validation import check_choice, check_int, check_key
+
+    assert check_choice("crossing", "grid", ("hermite", "grid")) == "grid"
+    with pytest.raises(ValueError, match=r"`crossing` must be one of 'hermite', 'grid'; got 'x'"):
+        check_choice("crossing", "x", ("hermite", "grid"))
+    with pytest.raises(ValueError, match="`engine` must be one of"):
+        check_choice("engine", None, ("auto", "joint"))
+    assert check_int("num_paths", np.int64(3)) == 3
+    assert check_int("num_trajectories", 0, minimum=0) == 0
+    with pytest.raises(ValueError, match="`num_paths` must be at least 1, got 0"):
+        check_int("num_paths", 0)
+    for bad in (True, 2.0, "2"):
+        with pytest.raises(TypeError, match="`chunk_size` must be an int"):
+            check_int("chunk_size", bad)
+    key = jax.random.key(0)
+    assert check_key(key) is key
+    assert check_key(jax.random.PRNGKey(0)).shape == (2,)
+    with pytest.raises(ValueError, match="single PRNG key"):
+        check_key(jax.random.split(key, 2))
+    with pytest.raises(TypeError, match=r"jax\.random\.key\(0\)"):
+        check_key(0)

@@ -38,10 +38,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import ndtri
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int, PRNGKeyArray
 
-from ._montecarlo import _check_key, _positive_int, simulation_grid
-from ._validation import make_problem
+from ._corridor import Corridor
+from ._montecarlo import simulation_grid
+from ._system import LinearSystem
+from ._validation import check_int, check_key, make_problem
 
 __all__ = ["ImportanceSamplingSolution", "importance_sampling"]
 
@@ -222,17 +224,17 @@ def _combine(a, b):
 
 
 def importance_sampling(
-    system,
-    corridor,
-    t0,
-    t1,
+    system: LinearSystem,
+    corridor: Corridor,
+    t0: float | Float[ArrayLike, ""],
+    t1: float | Float[ArrayLike, ""],
     *,
     num_paths: int,
-    key,
-    ts=None,
-    dt=None,
-    cov0=None,
-    mean0=None,
+    key: PRNGKeyArray,
+    ts: Float[ArrayLike, " times"] | None = None,
+    dt: float | None = None,
+    cov0: Float[ArrayLike, "q q"] | None = None,
+    mean0: Float[ArrayLike, " q"] | None = None,
     chunk_size: int = 1024,
     rtol: float | None = None,
     atol: float | None = None,
@@ -258,6 +260,10 @@ def importance_sampling(
 
     **Returns:** an `ImportanceSamplingSolution`.
 
+    **Raises:** as `monte_carlo` for the problem, traced times and `dt`; `TypeError` for a
+    non-integer `num_paths` or `chunk_size`, or a `key` that is not a PRNG key; `ValueError`
+    for a size below 1.
+
     Excursions are detected at grid points only (the estimated event is that of
     `monte_carlo(..., crossing="grid")`): halve `dt` to see the discretisation bias. A
     validator, like `monte_carlo`: not differentiable, times must be concrete.
@@ -268,9 +274,9 @@ def importance_sampling(
         raise TypeError("`corridor` must be a fxjax.Corridor, got None")
     problem = make_problem(system, corridor, t0, t1, ts, cov0, mean0)
     dtype, t0, t1, ts = problem.dtype, problem.t0, problem.t1, problem.ts
-    num_paths = _positive_int(num_paths, "num_paths")
-    chunk_size = _positive_int(chunk_size, "chunk_size")
-    key = _check_key(key)
+    num_paths = check_int("num_paths", num_paths)
+    chunk_size = check_int("chunk_size", chunk_size)
+    key = check_key(key)
     # monte_carlo's grid and exact transitions (padded identity steps: no noise, no walls).
     grid_np, ts_index, num_steps, g, init_factor = simulation_grid(problem, dt, rtol, atol)
 

@@ -44,7 +44,14 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 from ._corridor import Corridor, fluctuation_walls
 from ._linalg import psd_factor
 from ._system import LinearSystem, covariance_rhs, mean_rhs, van_loan
-from ._validation import Problem, check_problem, make_problem
+from ._validation import (
+    Problem,
+    check_choice,
+    check_int,
+    check_key,
+    check_problem,
+    make_problem,
+)
 
 __all__ = ["MonteCarloSolution", "monte_carlo"]
 
@@ -371,26 +378,6 @@ def _run_chunk(g: _Grid, C: Float[Array, " q"], init_factor: Float[Array, "q q"]
     return _simulate_chunk(g, C, init_factor, key, ids, num_paths, hermite, num_record)
 
 
-def _check_key(key):
-    if isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        if key.shape != ():
-            raise ValueError(f"`key` must be a single PRNG key, got shape {key.shape}")
-        return key
-    arr = jnp.asarray(key) if isinstance(key, (jax.Array, np.ndarray)) else None
-    if arr is None or arr.dtype != jnp.uint32 or arr.shape != (2,):
-        raise TypeError("`key` must be a JAX PRNG key, e.g. `jax.random.key(0)`, got "
-                        f"{key!r}")
-    return arr
-
-
-def _positive_int(x, name, minimum=1):
-    if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
-        raise TypeError(f"`{name}` must be an int, got {x!r}")
-    if x < minimum:
-        raise ValueError(f"`{name}` must be >= {minimum}, got {x}")
-    return int(x)
-
-
 _STEP_BLOCK = 32  # grids are padded to a multiple of this many steps
 
 
@@ -500,15 +487,14 @@ def monte_carlo(
         raise TypeError("`corridor` must be a fxjax.Corridor, got None")
     problem = make_problem(system, corridor, t0, t1, ts, cov0, mean0)
     dtype, t0, t1, ts = problem.dtype, problem.t0, problem.t1, problem.ts
-    num_paths = _positive_int(num_paths, "num_paths")
-    chunk_size = _positive_int(chunk_size, "chunk_size")
-    num_trajectories = _positive_int(num_trajectories, "num_trajectories", minimum=0)
+    num_paths = check_int("num_paths", num_paths)
+    chunk_size = check_int("chunk_size", chunk_size)
+    num_trajectories = check_int("num_trajectories", num_trajectories, minimum=0)
     if num_trajectories > num_paths:
         raise ValueError(f"`num_trajectories` = {num_trajectories} exceeds `num_paths` = "
                          f"{num_paths}")
-    if crossing not in ("hermite", "grid"):
-        raise ValueError(f"`crossing` must be 'hermite' or 'grid', got {crossing!r}")
-    key = _check_key(key)
+    crossing = check_choice("crossing", crossing, ("hermite", "grid"))
+    key = check_key(key)
     grid_np, ts_index, num_steps, g, init_factor = simulation_grid(problem, dt, rtol, atol)
     hermite = jnp.asarray(crossing == "hermite")
     C = system.C.astype(dtype)

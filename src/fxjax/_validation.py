@@ -8,12 +8,15 @@ and the dtype-aware default tolerances.
   before any the solver itself would raise on the same bad values.
 
 `require` is the one helper behind both tiers; the joint solve, the batched solve, Monte
-Carlo and `risk_cost` all use it, so every message is written once.
+Carlo and `risk_cost` all use it, so every message is written once. Options are checked by
+one helper per kind: `check_choice` (string options), `check_int` (integer options) and
+`check_key` (PRNG keys).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -63,6 +66,42 @@ def require_all(x, checks):
     oks = jnp.stack([ok for ok, _ in traced])
     first_failure = jnp.argmin(oks.astype(jnp.int32))
     return eqx.branched_error_if(x, ~jnp.all(oks), first_failure, [m for _, m in traced])
+
+
+def check_choice(name: str, value: object, choices: Sequence[str]) -> str:
+    """`value` if it is one of the string options `choices`, else a `ValueError` that lists
+    them (the one check of every string option: `engine`, `covariance`, `crossing`, ...)."""
+    if not isinstance(value, str) or value not in choices:
+        options = ", ".join(repr(c) for c in choices)
+        raise ValueError(f"`{name}` must be one of {options}; got {value!r}")
+    return value
+
+
+def check_int(name: str, value: object, *, minimum: int = 1) -> int:
+    """`value` as an `int` if it is an integer (Python or numpy, not a bool) of at least
+    `minimum`: else a `TypeError` (not an integer) or a `ValueError` (too small) that says
+    what to pass (the one check of every integer option: `num_paths`, `chunk_size`, ...)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"`{name}` must be an int (at least {minimum}), got {value!r}")
+    if value < minimum:
+        raise ValueError(f"`{name}` must be at least {minimum}, got {value}")
+    return int(value)
+
+
+def check_key(key: object, name: str = "key") -> Array:
+    """`key` if it is one JAX PRNG key: a typed key (`jax.random.key(0)`, shape `()`) or a
+    legacy `uint32` key of shape `(2,)` (`jax.random.PRNGKey(0)`); else a `TypeError`
+    (`ValueError` for a batch of typed keys) that says how to make one."""
+    if isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if key.shape != ():
+            raise ValueError(f"`{name}` must be a single PRNG key, got shape {key.shape}; "
+                             f"pass one key, e.g. `jax.random.key(0)`")
+        return key
+    arr = jnp.asarray(key) if isinstance(key, (jax.Array, np.ndarray)) else None
+    if arr is None or arr.dtype != jnp.uint32 or arr.shape != (2,):
+        raise TypeError(f"`{name}` must be a JAX PRNG key, e.g. `jax.random.key(0)`, got "
+                        f"{key!r}")
+    return arr
 
 
 def working_dtype(system: LinearSystem, cov0=None):
