@@ -7,12 +7,15 @@ obstacle boundary at distances `λ_U` and `λ_L`: the walls are `d_U = λ_U` and
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Literal
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.core import Tracer
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from .._corridor import Corridor
 from .._walls import AbstractSmoothWall
@@ -130,9 +133,11 @@ def _corridor_parts(path: BSplinePath, obstacles: tuple, num_samples: int, walls
 _corridor_parts_compiled = eqx.filter_jit(_corridor_parts)
 
 
-def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, t_on=None,
-                       remove_at_end: bool = True, walls: str = "exact",
-                       max_jumps: int = 8, _check: bool = True) -> Corridor:
+def corridor_from_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle], *,
+                       num_samples: int = 512, t_on: float | Float[ArrayLike, ""] | None = None,
+                       remove_at_end: bool = True,
+                       walls: Literal["exact", "interpolated"] = "exact",
+                       max_jumps: int = 8) -> Corridor:
     """The corridor of lateral clearances along `path` among `obstacles`.
 
     **Arguments:**
@@ -162,9 +167,24 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
 
     **Returns:** a `Corridor` that `first_excursion` and `first_excursion_batch` accept.
 
-    A path starting inside an obstacle, or entering or crossing one, raises (`ValueError` for
-    concrete inputs, else a runtime error).
+    **Raises:** `TypeError` for a `path` that is not a `BSplinePath` or an obstacle that is
+    not an `AbstractObstacle`; `ValueError` for `num_samples < 4`, an unknown `walls`,
+    `max_jumps < 1`, and (concrete inputs) a path that starts inside an obstacle, enters or
+    crosses one, has a speed `U ≤ 0`, switches obstacle more than `max_jumps` times on one
+    side or grazes discs more than twice per disc (`walls="exact"`); under `jit` the same
+    path conditions raise at run time (`eqx.error_if`).
     """
+    return path_corridor(path, obstacles, num_samples=num_samples, t_on=t_on,
+                         remove_at_end=remove_at_end, walls=walls, max_jumps=max_jumps,
+                         check=True)
+
+
+def path_corridor(path: BSplinePath, obstacles: Sequence[AbstractObstacle], *,
+                  num_samples: int, t_on: float | Float[ArrayLike, ""] | None,
+                  remove_at_end: bool, walls: Literal["exact", "interpolated"],
+                  max_jumps: int, check: bool) -> Corridor:
+    """`corridor_from_path`; `check=False` skips the run-time checks of a traced path (the
+    optimiser, which checks its iterates itself). Concrete inputs are always checked."""
     if not isinstance(path, BSplinePath):
         raise TypeError(f"`path` must be a fxjax.planar.BSplinePath, got {type(path).__name__}")
     obstacles = tuple(obstacles)
@@ -190,7 +210,7 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
             lambda x: jnp.asarray(x) if isinstance(x, (int, float, np.ndarray, np.generic))
             else x, (path, obstacles))
     points, s, d_lower, d_upper, bad, lower, upper, count, tangencies = build(
-        path, obstacles, num_samples, walls, max_jumps)
+        path, tuple(obstacles), num_samples, walls, max_jumps)
     speed = path.speed
     concrete = not any(isinstance(x, Tracer) for x in (bad, speed, count))
     slots = 0
@@ -216,7 +236,7 @@ def corridor_from_path(path: BSplinePath, obstacles, *, num_samples: int = 512, 
                              f"winds round a disc or passes one more than once, which exact "
                              f"walls do not support; use `walls='interpolated'` for this "
                              f"path")
-    elif _check:
+    elif check:
         s = eqx.error_if(s, bad[0], "the path starts inside an obstacle")
         s = eqx.error_if(s, jnp.any(bad), "the path enters or crosses an obstacle")
         s = eqx.error_if(s, ~(speed > 0), "the speed U must be positive")

@@ -23,7 +23,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from .._system import AbstractTimeFunction, LinearSystem
 from ._geometry import PathGeometry, path_geometry
@@ -75,8 +75,9 @@ def check_current(current, dtype) -> Float[Array, " 2"]:
     return current
 
 
-def current_drift(path: BSplinePath, current, system: LinearSystem, *,
-                  num_samples: int = 256, current_input=None) -> CurrentDrift:
+def current_drift(path: BSplinePath, current: Float[ArrayLike, " 2"], system: LinearSystem, *,
+                  num_samples: int = 256,
+                  current_input: Float[ArrayLike, " q"] | None = None) -> CurrentDrift:
     """The drift of a uniform current `current = (c_x, c_y)` on a vehicle following `path`
     with the plant `system`: `b(t) = (c · n(t)) e` (see the module docstring for the model).
 
@@ -89,6 +90,10 @@ def current_drift(path: BSplinePath, current, system: LinearSystem, *,
 
     **Returns:** a `CurrentDrift`, differentiable in the control points, `U` and `current`.
     Use it as `fxjax.LinearSystem(A, G, C, drift=current_drift(...))` with `first_excursion`.
+
+    **Raises:** `TypeError` for a `path` that is not a `BSplinePath` or a `system` that is
+    not a `LinearSystem`; `ValueError` for a `current` not of shape `(2,)` or a
+    `current_input` not of shape `(q,)`.
     """
     if not isinstance(path, BSplinePath):
         raise TypeError(f"`path` must be a fxjax.planar.BSplinePath, got {type(path).__name__}")

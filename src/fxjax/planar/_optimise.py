@@ -9,23 +9,34 @@ panels split at them converge as fast as on smooth walls, and all starts share o
 from __future__ import annotations
 
 import functools
-from typing import ClassVar, cast
+from collections.abc import Callable, Sequence
+from typing import ClassVar, Literal, cast
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from .._batch import first_excursion_batch
 from .._first_excursion import first_excursion
+from .._hazards import AbstractHazard
 from .._spectral import stationary_covariance
 from .._system import LinearSystem
+from .._validation import check_choice
 from ._compile import compiler_options
-from ._corridor_from_path import corridor_from_path, path_is_clear
+from ._corridor_from_path import corridor_from_path, path_corridor, path_is_clear
 from ._current import CurrentDrift, check_current, current_direction, with_current
 from ._geometry import path_geometry
+from ._obstacles import AbstractObstacle
 from ._path import BSplinePath
+
+# A plant, or a function `U -> LinearSystem` of the speed; the start's covariance: `None`
+# (from rest), a `(q, q)` array or `"stationary"`; a uniform current `(c_x, c_y)`.
+Plant = LinearSystem | Callable[[Array], LinearSystem]
+InitialCovariance = Float[ArrayLike, "q q"] | Literal["stationary"] | None
+Current = Float[ArrayLike, " 2"] | None
 
 
 class _PathCorridor(eqx.Module):
@@ -41,8 +52,9 @@ class _PathCorridor(eqx.Module):
     _jumps_follow_params: ClassVar[bool] = True
 
     def __call__(self, p):
-        return corridor_from_path(BSplinePath(*p), self.obstacles, num_samples=self.num_samples,
-                                  max_jumps=self.max_jumps, _check=self.check)
+        return path_corridor(BSplinePath(*p), self.obstacles, num_samples=self.num_samples,
+                             t_on=None, remove_at_end=True, walls="exact",
+                             max_jumps=self.max_jumps, check=self.check)
 
 
 def _plant(system, speed):
@@ -92,6 +104,7 @@ def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0,
         return _PathCurrent(check_current(current, cps.dtype),
                             current_direction(plant, current_input), num_samples)
 
+    check_choice("engine", engine, ("batch", "joint"))
     if engine == "joint":
         def one(cp, u, t):
             plant = _plant(system, u)
@@ -103,8 +116,6 @@ def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0,
                                   cov0=start, method=method, **solve_kwargs)
             return sol.log_reliability[-1]
         return jax.vmap(one)(cps, speeds, T), T
-    if engine != "batch":
-        raise ValueError(f"`engine` must be 'batch' or 'joint', got {engine!r}")
     kw = dict(method=method, num_panels=num_panels, nodes_per_panel=nodes_per_panel,
               **solve_kwargs)
     if isinstance(system, LinearSystem):
@@ -127,10 +138,13 @@ def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0,
     return jax.vmap(one)(cps, speeds, T), T
 
 
-def path_risk_cost(path: BSplinePath, obstacles, system, *, num_samples: int = 256,
-                   cov0=None, method="paper", log: bool = True, engine: str = "batch",
-                   num_panels: int = 16, nodes_per_panel: int = 8, max_jumps: int = 8,
-                   current=None, current_input=None, **solve_kwargs):
+def path_risk_cost(path: BSplinePath, obstacles: Sequence[AbstractObstacle], system: Plant, *,
+                   num_samples: int = 256, cov0: InitialCovariance = None,
+                   method: str | AbstractHazard = "paper", log: bool = True,
+                   engine: Literal["batch", "joint"] = "batch", num_panels: int = 16,
+                   nodes_per_panel: int = 8, max_jumps: int = 8, current: Current = None,
+                   current_input: Float[ArrayLike, " q"] | None = None,
+                   **solve_kwargs) -> Float[Array, ""]:
     """`J` (or `log J`) of following `path` among `obstacles` with the plant `system`:
     the corridor of lateral clearances (`corridor_from_path`, exact walls with located jumps),
     switched on at the start and removed at arrival `T = L / U`, solved on `[0, T]`.
@@ -157,6 +171,15 @@ def path_risk_cost(path: BSplinePath, obstacles, system, *, num_samples: int = 2
       those of the fluctuation, `d - m_y`. Differentiable in the current too.
     - `current_input`: `(q,)` `e`, the plant's input direction of a cross-track velocity
       (default `Cᵀ / (C Cᵀ)`: `dy/dt += c_n` for Example 1's plant).
+    - `method`: a hazard name (`fxjax.available_methods()`) or an `AbstractHazard`.
+    - `log`: return `log J` (default) or `J`.
+
+    **Returns:** `log J` (or `J`), a scalar.
+
+    **Raises:** as `corridor_from_path` for the path and obstacles; `ValueError` for an
+    unknown `engine`, `cov0="stationary"` with a time-varying plant, a `current`
+    not of shape `(2,)` or a `current_input` not of shape `(q,)`; and what the engine raises
+    for its options (`first_excursion_batch`, `first_excursion`).
     """
     log_rel, T = _batch_log_reliability(
         path.control_points[None], jnp.asarray(path.speed)[None], obstacles, system,
@@ -197,13 +220,16 @@ def _adam(learning_rate):
     return optax.adam(learning_rate)
 
 
-def optimise_paths(paths: BSplinePath, obstacles, system, *, steps: int = 60,
-                   learning_rate: float = 0.05,
+def optimise_paths(paths: BSplinePath, obstacles: Sequence[AbstractObstacle], system: Plant, *,
+                   steps: int = 60, learning_rate: float = 0.05,
                    optimiser: optax.GradientTransformation | None = None,
-                   fix_ends: bool = True, optimise_speed: bool = False, speed_bounds=None,
-                   num_samples: int = 256, cov0=None, method="paper", engine: str = "batch",
-                   num_panels: int = 16, nodes_per_panel: int = 8, max_jumps: int = 8,
-                   current=None, current_input=None, **solve_kwargs) -> PathOptimisation:
+                   fix_ends: bool = True, optimise_speed: bool = False,
+                   speed_bounds: tuple[float, float] | None = None, num_samples: int = 256,
+                   cov0: InitialCovariance = None, method: str | AbstractHazard = "paper",
+                   engine: Literal["batch", "joint"] = "batch", num_panels: int = 16,
+                   nodes_per_panel: int = 8, max_jumps: int = 8, current: Current = None,
+                   current_input: Float[ArrayLike, " q"] | None = None,
+                   **solve_kwargs) -> PathOptimisation:
     """Descend `log J` from many starts at once: one compiled step updates every start (the
     value and gradient of all of them from one batched solve), all steps in one `lax.scan`.
 
@@ -224,6 +250,9 @@ def optimise_paths(paths: BSplinePath, obstacles, system, *, steps: int = 60,
     The gradient of the sum of the starts' `log J` is each start's own gradient (the starts are
     independent). A start that enters or crosses an obstacle is dropped (`dropped`, cost
     `inf`); a step that would enter one is refused (`rejected`). Returns a `PathOptimisation`.
+
+    **Raises:** `ValueError` for control points not of shape `(B, n, 2)`, a negative `steps`,
+    or when every start enters or crosses an obstacle; otherwise as `path_risk_cost`.
     """
     cps0 = jnp.asarray(paths.control_points)
     if cps0.ndim != 3:
@@ -332,13 +361,16 @@ def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, current, 
     return costs_, hits, durations, iter_cps, iter_speeds, rejected
 
 
-def optimise_path(path: BSplinePath, obstacles, system, *, steps: int = 60,
-                  learning_rate: float = 0.05,
+def optimise_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle], system: Plant, *,
+                  steps: int = 60, learning_rate: float = 0.05,
                   optimiser: optax.GradientTransformation | None = None,
-                  fix_ends: bool = True, optimise_speed: bool = False, speed_bounds=None,
-                  num_samples: int = 256, cov0=None, method="paper", engine: str = "batch",
-                  num_panels: int = 16, nodes_per_panel: int = 8, max_jumps: int = 8,
-                  current=None, current_input=None, **solve_kwargs) -> PathOptimisation:
+                  fix_ends: bool = True, optimise_speed: bool = False,
+                  speed_bounds: tuple[float, float] | None = None, num_samples: int = 256,
+                  cov0: InitialCovariance = None, method: str | AbstractHazard = "paper",
+                  engine: Literal["batch", "joint"] = "batch", num_panels: int = 16,
+                  nodes_per_panel: int = 8, max_jumps: int = 8, current: Current = None,
+                  current_input: Float[ArrayLike, " q"] | None = None,
+                  **solve_kwargs) -> PathOptimisation:
     """Descend `log J` from one start (`optimise_paths` with one start): the control points
     (ends fixed with `fix_ends`) and, with `optimise_speed=True`, the speed `U` (only useful
     for a plant that depends on `U`: pass `system` as a callable `U -> LinearSystem`).
@@ -346,6 +378,10 @@ def optimise_path(path: BSplinePath, obstacles, system, *, steps: int = 60,
     Arguments as in `optimise_paths`. Returns a `PathOptimisation` without the batch axis:
     `path` the best iterate, `cost`, `p_hit`, `duration` of shape `(steps + 1,)`, `best_step`
     an int.
+
+    **Raises:** `ValueError` for control points not of shape `(n, 2)` or an initial path that
+    enters or crosses an obstacle (with `corridor_from_path`'s message); otherwise as
+    `optimise_paths`.
     """
     cp = jnp.asarray(path.control_points)
     if cp.ndim != 2:
@@ -370,16 +406,20 @@ def optimise_path(path: BSplinePath, obstacles, system, *, steps: int = 60,
                             res.rejected[0])
 
 
-def diverse_starts(start, goal, obstacles, *, num_starts: int, num_control: int = 9,
-                   spread: float = 1.0, speed=1.0, key=None, num_samples: int = 256,
+def diverse_starts(start: Float[ArrayLike, " 2"], goal: Float[ArrayLike, " 2"],
+                   obstacles: Sequence[AbstractObstacle], *, num_starts: int,
+                   num_control: int = 9, spread: float = 1.0, speed: float = 1.0,
+                   key: PRNGKeyArray | None = None, num_samples: int = 256,
                    max_tries: int = 20) -> BSplinePath:
     """`num_starts` clear paths from `start` to `goal`: straight-line control points with random
     lateral offsets (normal, std `spread`, tapered to 0 at the ends), kept if
     `path_is_clear`. Returns a `BSplinePath` with control points `(num_starts, n, 2)`.
 
-    Draws `num_starts` candidates at a time, up to `max_tries` times; raises if it cannot find
-    enough clear ones (lower `spread`)."""
-    key = jax.random.PRNGKey(0) if key is None else key
+    Draws `num_starts` candidates at a time, up to `max_tries` times.
+
+    **Raises:** `ValueError` if it cannot find `num_starts` clear ones (lower `spread` or
+    raise `max_tries`)."""
+    rng: Array = jax.random.PRNGKey(0) if key is None else key
     start = jnp.asarray(start, jnp.result_type(float))
     goal = jnp.asarray(goal, start.dtype)
     s = jnp.linspace(0.0, 1.0, num_control, dtype=start.dtype)
@@ -393,7 +433,7 @@ def diverse_starts(start, goal, obstacles, *, num_starts: int, num_control: int 
     found = []
     count = 0
     for _ in range(max_tries):
-        key, sub = jax.random.split(key)
+        rng, sub = jax.random.split(rng)
         z = spread * jax.random.normal(sub, (num_starts, num_control), start.dtype)
         cps = base[None] + (z * taper)[..., None] * normal
         ok = np.asarray(check(cps))
