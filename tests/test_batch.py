@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 
 import fxjax
-from fxjax._hazards import PaperHazard, resolve_hazard
 
 EX1 = fxjax.examples.example1()
 EX2 = fxjax.examples.example2()
@@ -120,15 +119,7 @@ def test_closed_form_and_ode_covariance_agree():
     np.testing.assert_allclose(a.log_reliability, b.log_reliability, rtol=0, atol=1e-9)
 
 
-def test_auto_is_the_depletion_hazard():
-    # So the method tests below need not solve "auto" again (a compile of its own).
-    auto = resolve_hazard("auto")
-    assert isinstance(auto, fxjax.AutoHazard)
-    assert auto.depletion == fxjax.DepletionHazard()
-
-
-@pytest.mark.parametrize(
-    "method", sorted((set(fxjax.available_methods()) | {"paper", "rice"}) - {"auto"}))
+@pytest.mark.parametrize("method", sorted(set(fxjax.available_methods()) | {"paper", "rice"}))
 def test_every_registered_method_matches_joint_solve(method):
     # Moving walls (Example 1), so "paper" and "rice" differ; any hazard registered with
     # `register_hazard` goes through the same `hazard_rate` in both solves. The smooth hazards
@@ -148,7 +139,7 @@ class ScaledHazard(fxjax.AbstractHazard):
         return jnp.abs(jnp.trace(system.A(0.0)))
 
     def __call__(self, inputs, walls, state):
-        return state * PaperHazard()(inputs, walls, None)
+        return state * fxjax.PaperHazard()(inputs, walls, None)
 
 
 def test_user_hazard_with_init_state_matches_joint_solve():

@@ -165,7 +165,7 @@ def test_mean0_is_checked_at_the_front_door_of_every_engine():
     # Traced: the same message from inside jit.
     solve = jax.jit(lambda m: fxjax.first_excursion(system, corridor, 0.0, 1.0, mean0=m,
                                                     **kw).p_hit)
-    with pytest.raises(Exception, match="mean0"):
+    with pytest.raises(eqx.EquinoxRuntimeError, match="mean0"):
         solve(jnp.array([0.0, jnp.nan]))
 
 
