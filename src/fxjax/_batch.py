@@ -25,7 +25,7 @@ from __future__ import annotations
 import collections
 import functools
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import diffrax
 import equinox as eqx
@@ -716,8 +716,8 @@ def first_excursion_batch(
     method: str | AbstractHazard = "paper",
     num_panels: int = DEFAULT_NUM_PANELS,
     nodes_per_panel: int = DEFAULT_NODES_PER_PANEL,
-    grading: float | str | None = None,
-    covariance: str = "auto",
+    grading: float | Literal["dyadic"] | None = None,
+    covariance: Literal["auto", "closed_form", "ode"] = "auto",
     solver: diffrax.AbstractSolver | None = None,
     rtol: float | None = None,
     atol: float | None = None,

@@ -9,7 +9,7 @@ the mean `m' = A m + b` to the same vector field: the output is Gaussian with me
 
 from __future__ import annotations
 
-from typing import cast
+from typing import Literal, cast
 
 import diffrax
 import equinox as eqx
@@ -73,7 +73,7 @@ def first_excursion(
     max_steps: int = 4096,
     dt0: float | Float[Array, ""] | None = None,
     throw: bool = True,
-    engine: str = "auto",
+    engine: Literal["auto", "quadrature", "joint"] = "auto",
     num_panels: int | None = None,
     nodes_per_panel: int | None = None,
 ) -> FirstExcursionSolution:

@@ -32,6 +32,7 @@ zero-mean path, so the zero-mean simulation runs against the walls `d - m_y` (mo
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import diffrax
 import equinox as eqx
@@ -437,7 +438,7 @@ def monte_carlo(
     mean0: Float[ArrayLike, " q"] | None = None,
     chunk_size: int = 8192,
     num_trajectories: int = 0,
-    crossing: str = "hermite",
+    crossing: Literal["hermite", "grid"] = "hermite",
     progress: bool = False,
     rtol: float | None = None,
     atol: float | None = None,
