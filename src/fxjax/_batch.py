@@ -2,7 +2,7 @@
 
 `Σ(t)` does not depend on the walls (paper, end of Section 2.2), so it is computed once, at the
 nodes of the quadrature engine's Gauss-Kronrod panels (`fxjax._quadrature`), and the hazard of
-every candidate is evaluated there with `fxjax._hazard.hazard_rate` (the same function the joint
+every candidate is evaluated there with `fxjax._hazards.hazard_rate` (the same function the joint
 solve integrates, so every registered `method` works unchanged). This module is the batch's
 front end: the candidates' parameters, the probe of one candidate (its type, and which jump
 times are shared), chunks and devices. Jump times that do not depend on the candidate's
@@ -13,7 +13,7 @@ split that candidate's panels (`fxjax._quadrature._grid.split_at_jumps`).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import diffrax
 import equinox as eqx
@@ -25,7 +25,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import ArrayLike, Float, PyTree
 
 from ._corridor import Corridor
-from ._hazard import AbstractHazard, resolve_hazard
+from ._hazards import AbstractHazard, resolve_hazard
 from ._quadrature._candidate import MeanOptions, candidate
 from ._quadrature._covariance import closed_form_applies
 from ._quadrature._engine import (
@@ -78,8 +78,8 @@ def first_excursion_batch(
     method: str | AbstractHazard = "paper",
     num_panels: int | None = None,
     nodes_per_panel: int | None = None,
-    grading: float | str | None = None,
-    covariance: str = "auto",
+    grading: float | Literal["dyadic"] | None = None,
+    covariance: Literal["auto", "closed_form", "ode"] = "auto",
     solver: diffrax.AbstractSolver | None = None,
     rtol: float | None = None,
     atol: float | None = None,

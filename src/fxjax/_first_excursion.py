@@ -9,7 +9,7 @@ the mean `m' = A m + b` to the same vector field: the output is Gaussian with me
 
 from __future__ import annotations
 
-from typing import cast
+from typing import Literal, cast
 
 import diffrax
 import equinox as eqx
@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
-from ._hazard import AbstractHazard, AbstractKinkedHazard, hazard_rate, resolve_hazard
+from ._hazards import AbstractHazard, AbstractKinkedHazard, hazard_rate, resolve_hazard
 from ._quadrature._engine import first_excursion_quadrature
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
 from ._system import LinearSystem, covariance_rhs, mean_rhs
@@ -68,7 +68,7 @@ def first_excursion(
     max_steps: int = 4096,
     dt0: float | Float[Array, ""] | None = None,
     throw: bool = True,
-    engine: str = "auto",
+    engine: Literal["auto", "quadrature", "joint"] = "auto",
     num_panels: int | None = None,
     nodes_per_panel: int | None = None,
 ) -> FirstExcursionSolution:

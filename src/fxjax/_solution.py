@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 
-class RESULTS(diffrax.RESULTS):
+class RESULTS(diffrax.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
     """The result codes of every engine: diffrax's (`RESULTS.successful`,
     `RESULTS.max_steps_reached`, ...) and the quadrature engine's own."""
 
