@@ -74,7 +74,7 @@ def single_solve(res, quick):
     ref = jax.jit(lambda p: joint(p, **TIGHT))(p0)
     variants = {"jit": jax.jit(joint), "joint": jax.jit(lambda p: joint(p, engine="joint"))}
     if not quick:
-        variants["fast"] = jax.jit(lambda p: joint(p, rtol=1e-5, atol=1e-8))
+        variants["fast"] = jax.jit(lambda p: joint(p, engine="joint", rtol=1e-5, atol=1e-8))
         variants["tsit5"] = jax.jit(lambda p: joint(p, solver=diffrax.Tsit5(), rtol=1e-8,
                                                     atol=1e-12))
     compile_s = compile_time(lambda: variants["jit"](p0))
@@ -99,7 +99,8 @@ def single_solve(res, quick):
     }
     if not quick:
         res["single"].update({
-            "fast_latency_s": t["fast"], "fast_steps": steps(rtol=1e-5, atol=1e-8),
+            "fast_latency_s": t["fast"],
+            "fast_steps": steps(engine="joint", rtol=1e-5, atol=1e-8),
             "fast_error": max_err(variants["fast"](p0), ref),
             "tsit5_latency_s": t["tsit5"],
             "tsit5_steps": steps(solver=diffrax.Tsit5(), rtol=1e-8, atol=1e-12),
@@ -327,8 +328,8 @@ def markdown(res):
         "",
         "| configuration | latency | steps | error |",
         "|---|---|---|---|",
-        "| defaults (quadrature engine from rest: 24 dyadic-start panels × 8 Gauss-Legendre "
-        f"nodes), jitted | "
+        "| defaults (quadrature engine from rest: dyadic-start panels of the 7-point Gauss "
+        f"rule with its 15-point Kronrod extension), jitted | "
         f"{fmt_s(s['latency_s'])} | {s['steps']} panels | {s['error']:.1e} |",
         f"| `engine=\"joint\"` (Dopri8, rtol 1e-7), jitted | {fmt_s(s['joint_latency_s'])} | "
         f"{s['joint_steps']} | {s['joint_error']:.1e} |",

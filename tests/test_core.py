@@ -312,7 +312,7 @@ def test_vmap_over_plants_equals_loop():
 def log_cost_ex1(cov0, params, method="paper"):
     """log J of Example 1's plant from `cov0` (zero: the singular start) for walls `params`."""
     sol = solve_ex1(make_ex1_corridor(params), ts=jnp.array([40.0]), cov0=cov0, method=method,
-                    rtol=1e-10, atol=1e-13)
+                    engine="joint", rtol=1e-10, atol=1e-13)
     return fxjax.risk_cost(sol, log=True)
 
 

@@ -12,6 +12,7 @@ split that candidate's panels (`fxjax._quadrature._grid.split_at_jumps`).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
@@ -31,8 +32,11 @@ from ._quadrature._covariance import closed_form_applies
 from ._quadrature._engine import (
     check_max_panels,
     check_quadrature_options,
+    corridor_time_scale,
     initial_num_panels,
     p_hit_error,
+    panel_limit,
+    panels_for_tolerance,
     quadrature_stats,
     refine,
     vouch,
@@ -196,7 +200,8 @@ def first_excursion_batch(
     num_panels, nodes_per_panel, grading = check_quadrature_options(
         num_panels, nodes_per_panel, grading,
         time_invariant=closed_form_ok and covariance != "ode", from_rest=cov0 is None)
-    max_panels = check_max_panels(max_steps)
+    max_steps = check_max_panels(max_steps)
+    max_panels = panel_limit(max_steps, grading)
     if covariance not in ("auto", "closed_form", "ode"):
         raise ValueError(f"`covariance` must be 'auto', 'closed_form' or 'ode', got "
                          f"{covariance!r}")
@@ -225,8 +230,10 @@ def first_excursion_batch(
     cov_rtol, cov_atol = default_tolerances(problem.dtype, kind="covariance")
     rtol, atol = default_tolerances(problem.dtype, rtol, atol, kind="p_hit")
     if num_panels is None:
-        num_panels = initial_num_panels(problem, () if probe is None else (probe,),
-                                        max_panels=max_panels)
+        scale = None if probe is None else _batch_time_scale(corridor_fn, params, first)
+        num_panels = initial_num_panels(problem, scale, max_panels=max_panels)
+        num_panels = panels_for_tolerance(num_panels, rtol, atol, problem.dtype,
+                                          nodes_per_panel, max_panels=max_panels)
     num_panels = min(num_panels, max_panels)
     shared_mean = problem.has_mean and drift_fn is None
 
@@ -237,7 +244,7 @@ def first_excursion_batch(
         return _solve_batch(problem, corridor_fn, params, hazard, num_panels=panels,
                             nodes_per_panel=nodes_per_panel, grading=grading,
                             covariance=covariance, solver=solver, cov_rtol=cov_rtol,
-                            cov_atol=cov_atol, rtol=rtol, atol=atol, max_panels=max_panels,
+                            cov_atol=cov_atol, rtol=rtol, atol=atol, max_steps=max_steps,
                             enforce=enforce, chunk_size=int(chunk_size), mesh=mesh,
                             throw=throw, batch=batch, drift_fn=drift_fn, base_grid=base)
 
@@ -245,6 +252,21 @@ def first_excursion_batch(
         return solve(num_panels, True)[0]
     return refine(solve, num_panels, max_panels=max_panels, nodes_per_panel=nodes_per_panel,
                   throw=throw)
+
+
+def _batch_time_scale(corridor_fn, params, first):
+    """The shortest wall `time_scale` over the (concrete) candidates, or `None` when the
+    walls have none: traced once abstractly (a constant of `corridor_fn`, e.g. a fixed
+    period, comes back as its value), else one small compiled pass over the candidates."""
+    scale = _abstract_probe(lambda p: corridor_time_scale(corridor_fn(p)), first)
+    if scale is None or is_concrete(scale):
+        return scale
+    return jnp.min(_time_scales(corridor_fn)(params))
+
+
+@functools.lru_cache(maxsize=32)
+def _time_scales(corridor_fn):
+    return jax.jit(jax.vmap(lambda p: corridor_time_scale(corridor_fn(p))))
 
 
 def _check_is_corridor(corridor):
@@ -288,7 +310,7 @@ def _candidate_drift(drift_fn, p, system: LinearSystem):
 @eqx.filter_jit
 def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
                  nodes_per_panel, grading, covariance, solver, cov_rtol, cov_atol, rtol, atol,
-                 max_panels, enforce, chunk_size, mesh, throw, batch, drift_fn=None,
+                 max_steps, enforce, chunk_size, mesh, throw, batch, drift_fn=None,
                  base_grid=None):
     problem = check_problem(problem)
     system, ts, dtype = problem.system, problem.ts, problem.dtype
@@ -357,8 +379,8 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
     log_rel, mean_y, lambda_error = jax.tree.map(
         lambda x: x.reshape((padded,) + x.shape[2:])[:batch], outs)
     estimate, excess = p_hit_error(log_rel, lambda_error, rtol, atol)
-    log_rel, result = vouch(log_rel, result, excess, num_panels=num_panels,
-                            max_panels=max_panels, enforce=enforce, throw=throw)
+    log_rel, result = vouch(log_rel, result, excess, num_panels=grid.nodes.shape[0],
+                            max_steps=max_steps, enforce=enforce, throw=throw)
     stats = dict(stats, **quadrature_stats(grid), error_estimate=estimate)
     solution = make_solution(system.C, ts, log_rel, interpolate(grid, ts), stats, result,
                              mean_y=mean_y)

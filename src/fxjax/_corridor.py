@@ -9,10 +9,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float
 
 from ._gaussian import log_prob_inside
+from ._linalg import is_concrete
 from ._walls import AbstractWall, ConstantWall, _float_array, as_wall, value_and_velocity_pair
 
 
@@ -111,25 +111,25 @@ class Corridor(eqx.Module):
             if shape != ():
                 raise ValueError(f"the {name} wall must return a scalar `d(t)`, but it "
                                  f"returns shape {shape}")
-            if isinstance(wall, ConstantWall) and not isinstance(wall.value, Tracer):
+            if isinstance(wall, ConstantWall) and is_concrete(wall.value):
                 if np.isnan(np.asarray(wall.value)):
                     raise ValueError(f"the {name} wall is NaN")
         lo, up = self.lower, self.upper
         if (isinstance(lo, ConstantWall) and isinstance(up, ConstantWall)
-                and not isinstance(lo.value, Tracer)
-                and not isinstance(up.value, Tracer)):
+                and is_concrete(lo.value)
+                and is_concrete(up.value)):
             if np.any(np.asarray(lo.value) >= np.asarray(up.value)):
                 raise ValueError(f"the corridor needs d_L < d_U, got d_L = {lo.value}, "
                                  f"d_U = {up.value}")
         for name in ("t_on", "t_off_lower", "t_off_upper"):
             x = getattr(self, name)
-            if x is not None and not isinstance(x, Tracer):
+            if x is not None and is_concrete(x):
                 if not np.isfinite(np.asarray(x)):
                     raise ValueError(f"`{name}` must be finite (use None for 'never'/'start')")
-        if self.t_on is not None and not isinstance(self.t_on, Tracer):
+        if self.t_on is not None and is_concrete(self.t_on):
             for name in ("t_off_lower", "t_off_upper"):
                 x = getattr(self, name)
-                if x is not None and not isinstance(x, Tracer):
+                if x is not None and is_concrete(x):
                     if np.asarray(x) < np.asarray(self.t_on):
                         raise ValueError(f"`{name}` = {x} is before `t_on` = {self.t_on}")
 

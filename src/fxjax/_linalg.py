@@ -16,7 +16,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.core import Tracer
 from jaxtyping import Array, Float
+
+
+def is_concrete(*xs) -> bool:
+    """No tracer and no abstract value (`jax.ShapeDtypeStruct`, from a traced probe): the one
+    test of whether a value can be read on the host (checks, grids, static choices)."""
+    return not any(isinstance(x, (Tracer, jax.ShapeDtypeStruct)) for x in xs)
 
 
 def array_namespace(*xs) -> Any:

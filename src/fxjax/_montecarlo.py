@@ -39,11 +39,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from ._corridor import Corridor, fluctuation_walls
-from ._linalg import psd_factor
+from ._linalg import is_concrete, psd_factor
 from ._system import LinearSystem, covariance_rhs, mean_rhs, van_loan
 from ._validation import (
     Problem,
@@ -102,7 +101,7 @@ class MonteCarloSolution(eqx.Module):
 
 
 def _concrete_float(x, name):
-    if isinstance(x, Tracer):
+    if not is_concrete(x):
         raise TypeError(f"`monte_carlo` builds its time grid from `{name}`, which must be "
                         "concrete: call it outside `jit`/`vmap` over times")
     return np.asarray(x, dtype=np.float64)

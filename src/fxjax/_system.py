@@ -9,10 +9,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float
 
-from ._linalg import MAX_SQUARINGS, array_namespace, expm, scaled_expm_fractions
+from ._linalg import MAX_SQUARINGS, array_namespace, expm, is_concrete, scaled_expm_fractions
 
 
 class AbstractTimeFunction(eqx.Module):
@@ -83,10 +82,6 @@ def is_time_invariant(fn) -> bool:
     return isinstance(fn, Constant)
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, Tracer)
-
-
 class LinearSystem(eqx.Module):
     """The plant `dx = (A(t) x + b(t)) dt + G(t) dw`, `y = C x` with `C G = 0` (paper,
     Section 2.1, with a known drift `b`).
@@ -153,11 +148,11 @@ class LinearSystem(eqx.Module):
         # Eager checks for constant, concrete matrices; everything else is checked
         # inside the solve with `eqx.error_if`.
         for name, fn in (("A", self.A), ("G", self.G), ("drift", self.drift)):
-            if isinstance(fn, Constant) and _is_concrete(fn.value):
+            if isinstance(fn, Constant) and is_concrete(fn.value):
                 if not np.all(np.isfinite(np.asarray(fn.value))):
                     raise ValueError(f"`{name}` contains NaN or inf")
-        if (is_time_invariant(self.G) and _is_concrete(self.G.value)
-                and _is_concrete(self.C)):
+        if (is_time_invariant(self.G) and is_concrete(self.G.value)
+                and is_concrete(self.C)):
             cg = np.asarray(self.C) @ np.asarray(self.G.value)
             scale = np.linalg.norm(np.asarray(self.C)) * np.linalg.norm(np.asarray(self.G.value))
             if np.any(np.abs(cg) > cg_tolerance(self.C.dtype) * max(scale, 1e-300)):
@@ -286,8 +281,8 @@ def system_values_checked(system: LinearSystem) -> bool:
     `G`, `C` (and drift), checked for NaN/inf and `C G = 0` when it was built. The engines
     then skip `system_value_checks` inside jit."""
     fns = [system.A, system.G] + ([] if system.drift is None else [system.drift])
-    return (all(isinstance(fn, Constant) and _is_concrete(fn.value) for fn in fns)
-            and _is_concrete(system.C))
+    return (all(isinstance(fn, Constant) and is_concrete(fn.value) for fn in fns)
+            and is_concrete(system.C))
 
 
 def system_value_checks(system: LinearSystem, ts: Float[Array, " samples"]) -> list:

@@ -22,20 +22,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.core import Tracer
 from jaxtyping import Array, Float
 
 from ._corridor import Corridor
-from ._linalg import is_positive_semidefinite
+from ._linalg import is_concrete, is_positive_semidefinite
 from ._system import LinearSystem, system_value_checks, system_values_checked
 
 # Times sampled (with the report times) to check time-varying plants and walls inside jit.
 NUM_CHECK_SAMPLES = 17
-
-
-def is_concrete(*xs) -> bool:
-    """No tracer and no abstract value (`jax.ShapeDtypeStruct`, from a traced probe)."""
-    return not any(isinstance(x, (Tracer, jax.ShapeDtypeStruct)) for x in xs)
 
 
 def require(x, ok, message: str, *, error: type[Exception] = ValueError):
@@ -123,9 +117,9 @@ def _as_array(x, dtype):
     it is: inside a trace `jnp.asarray` would stage it, and a constant (e.g. report times
     closed over by a jitted function) would then look traced to the checks and to
     `_constant_base_grid`."""
-    if isinstance(x, jax.Array) and not isinstance(x, Tracer) and x.dtype == dtype:
+    if isinstance(x, jax.Array) and is_concrete(x) and x.dtype == dtype:
         return x
-    if isinstance(x, (jax.Array, Tracer)):
+    if isinstance(x, jax.Array) or not is_concrete(x):
         return jnp.asarray(x, dtype)
     return np.asarray(x, dtype)
 

@@ -13,9 +13,9 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float
 
+from ._linalg import is_concrete
 from ._system import AbstractTimeFunction
 
 
@@ -57,10 +57,12 @@ class AbstractWall(AbstractTimeFunction):
         return value_and_time_derivative(self.__call__ if side == "right" else self.left_limit,
                                          _float_array(t))
 
-    def time_scale(self) -> float | None:
-        """A concrete time over which the wall changes appreciably (e.g. a sinusoid's
-        `period / 2π`), or `None` when unknown or traced. The quadrature engine's starting
-        grid resolves it; its error estimate then decides whether more panels are needed."""
+    def time_scale(self) -> Float[Array, ""] | None:
+        """A time over which the wall changes appreciably (a sinusoid's `period / 2π`, an
+        interpolated wall's shortest knot spacing), or `None` when the class knows none. An
+        array, so it can be traced (the batch takes the smallest over its candidates). The
+        quadrature engine's starting grid resolves it; its error estimate then decides
+        whether more panels are needed."""
         return None
 
     @staticmethod
@@ -161,13 +163,8 @@ class SinusoidWall(AbstractSmoothWall):
     def __call__(self, t: Float[ArrayLike, ""]) -> Float[Array, ""]:
         return self.offset + self.amplitude * jnp.sin(2 * jnp.pi * t / self.period + self.phase)
 
-    def time_scale(self) -> float | None:
-        if any(isinstance(x, (Tracer, jax.ShapeDtypeStruct))
-               for x in (self.period, self.amplitude)):
-            return None
-        if float(self.amplitude) == 0.0:
-            return None
-        return abs(float(self.period)) / (2 * np.pi)
+    def time_scale(self) -> Float[Array, ""] | None:
+        return jnp.abs(self.period) / (2 * np.pi)
 
 
 class InterpolatedWall(AbstractSmoothWall):
@@ -195,6 +192,9 @@ class InterpolatedWall(AbstractSmoothWall):
         self.knots = _float_array(knots)
         self.values = _float_array(values)
 
+    def time_scale(self) -> Float[Array, ""] | None:
+        return jnp.min(jnp.diff(self.knots))
+
     def __check_init__(self):
         if self.knots.ndim != 1 or self.values.shape != self.knots.shape:
             raise ValueError(
@@ -203,7 +203,7 @@ class InterpolatedWall(AbstractSmoothWall):
             )
         if self.knots.shape[0] < 2:
             raise ValueError("an interpolated wall needs at least two knots")
-        if not isinstance(self.knots, Tracer) and bool(
+        if is_concrete(self.knots) and bool(
             jnp.any(jnp.diff(self.knots) <= 0)
         ):
             raise ValueError("`knots` must be strictly increasing")
@@ -269,9 +269,9 @@ class PiecewiseWall(AbstractWall):
     breaks: Float[Array, " b"]
     pieces: tuple[AbstractWall, ...]
 
-    def time_scale(self) -> float | None:
+    def time_scale(self) -> Float[Array, ""] | None:
         scales = [s for s in (piece.time_scale() for piece in self.pieces) if s is not None]
-        return min(scales) if scales else None
+        return jnp.min(jnp.stack(scales)) if scales else None
 
     def __init__(self, breaks: Float[ArrayLike, " b"],
                  pieces: Sequence[AbstractWall | float | Callable]):
@@ -284,7 +284,7 @@ class PiecewiseWall(AbstractWall):
         if len(self.pieces) != self.breaks.shape[0] + 1:
             raise ValueError(f"a PiecewiseWall with {self.breaks.shape[0]} breaks needs "
                              f"{self.breaks.shape[0] + 1} pieces, got {len(self.pieces)}")
-        if not isinstance(self.breaks, Tracer):
+        if is_concrete(self.breaks):
             b = np.asarray(self.breaks)
             if not np.all(np.isfinite(b)):
                 raise ValueError("`breaks` must be finite")

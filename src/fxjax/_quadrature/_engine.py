@@ -42,9 +42,12 @@ from ._rule import MAX_GAUSS_NODES
 # 15-point Kronrod extension; more panels when the error estimate asks for them.
 DEFAULT_NUM_PANELS = 16
 DEFAULT_NODES_PER_PANEL = 7
-# Panels per time scale of a wall that says it has one (`time_scale`, e.g. a sinusoid's
-# `period / 2π`): the starting grid has a panel at most every two time scales.
+# Panels per time scale of a wall that has one (`AbstractWall.time_scale`, e.g. a sinusoid's
+# `period / 2π`): the starting grid has a panel at most every two time scales; and at most
+# every eight natural periods `2π / |λ|` of the plant's fastest mode (`λ` the eigenvalues of
+# `A`), where `Σ`'s transients from `cov0` or from rest live.
 _TIME_SCALES_PER_PANEL = 2.0
+_PLANT_PERIODS_PER_PANEL = 8.0
 
 
 def quadrature_stats(grid: SharedGrid) -> dict:
@@ -88,28 +91,61 @@ def check_max_panels(max_steps) -> int:
     return int(max_steps)
 
 
-def initial_num_panels(problem: Problem, corridors=(), *, max_panels: int) -> int:
-    """The starting grid from the problem: `DEFAULT_NUM_PANELS`, or more where a wall says
-    it has a time scale (`AbstractWall.time_scale`) short against the horizon (a panel at
-    most every two time scales), as a power-of-two multiple of the default (compiled
-    programs are shared between problems that need the same grid)."""
-    span = _concrete_float(problem.t1 - problem.t0) if is_concrete(problem.t0, problem.t1) \
-        else None
+def panel_limit(max_steps: int, grading) -> int:
+    """The most panels `P` to ask of `panel_fractions` so that the grid (the dyadic start
+    splits the first quarter: `P + ⌈P/4⌉ + 2⌈P/8⌉` panels) has at most `max_steps`."""
+    if grading != "dyadic":
+        return max_steps
+    total = lambda p: p + -(-p // 4) + 2 * -(-p // 8)  # noqa: E731
+    p = max(1, (2 * max_steps) // 3)
+    while p > 1 and total(p) > max_steps:
+        p -= 1
+    while total(p + 1) <= max_steps:
+        p += 1
+    return p
+
+
+def corridor_time_scale(corridor):
+    """The shortest `time_scale` of a corridor's walls (an array, possibly traced), or `None`
+    when no wall has one."""
+    scales = [s for s in (corridor.lower.time_scale(), corridor.upper.time_scale())
+              if s is not None]
+    return None if not scales else jnp.min(jnp.stack([jnp.asarray(s) for s in scales]))
+
+
+def initial_num_panels(problem: Problem, wall_time_scale=None, *, max_panels: int) -> int:
+    """The starting grid from the problem: `DEFAULT_NUM_PANELS`, or more where the horizon
+    is long against the walls' time scale (`wall_time_scale`, concrete, or `None`: a panel
+    at most every two) or the plant's fastest natural period (a panel at most every eight),
+    as a power-of-two multiple of the default (so compiled programs are shared between
+    problems that need similar grids), at most `max_panels`."""
+    if not is_concrete(problem.t0, problem.t1):
+        return min(DEFAULT_NUM_PANELS, max_panels)
+    span = float(np.asarray(problem.t1 - problem.t0))
     panels = DEFAULT_NUM_PANELS
-    if span is not None and span > 0:
-        for corridor in corridors:
-            for wall in (corridor.lower, corridor.upper):
-                scale = wall.time_scale()
-                if scale is not None and scale > 0:
-                    panels = max(panels, math.ceil(span / (_TIME_SCALES_PER_PANEL * scale)))
-    return min(_power_of_two_multiple(panels), max(max_panels, 1))
+    if wall_time_scale is not None and is_concrete(wall_time_scale):
+        scale = float(np.asarray(wall_time_scale))
+        if np.isfinite(scale) and scale > 0:
+            panels = max(panels, math.ceil(span / (_TIME_SCALES_PER_PANEL * scale)))
+    A = problem.system.A(problem.t0)
+    if closed_form_applies(problem.system) and is_concrete(A):
+        rate = float(np.max(np.abs(np.linalg.eigvals(np.asarray(A, np.float64)))))
+        if np.isfinite(rate) and rate > 0:
+            period = 2 * np.pi / rate
+            panels = max(panels, math.ceil(span / (_PLANT_PERIODS_PER_PANEL * period)))
+    return max(1, min(_power_of_two_multiple(panels), max_panels))
 
 
-def _concrete_float(x):
-    try:
-        return float(np.asarray(x))
-    except (TypeError, jax.errors.ConcretizationTypeError):  # pragma: no cover
-        return None
+def panels_for_tolerance(num_panels: int, rtol, atol, dtype, nodes_per_panel: int, *,
+                         max_panels: int) -> int:
+    """More starting panels for tolerances tighter than the defaults: the Gauss rule's error
+    falls like `h^{2K}`, so `(default / asked)^{1/2K}` times the panels."""
+    rtol0, atol0 = default_tolerances(dtype, kind="p_hit")
+    ratio = max(rtol0 / rtol, atol0 / atol)
+    if ratio <= 1.0:
+        return num_panels
+    wanted = math.ceil(num_panels * ratio ** (1.0 / (2 * nodes_per_panel)))
+    return max(1, min(_power_of_two_multiple(wanted), max_panels))
 
 
 def _power_of_two_multiple(n: int) -> int:
@@ -131,22 +167,22 @@ def p_hit_error(log_rel, lambda_error, rtol, atol):
     return estimate, jnp.max(jnp.where(jnp.isnan(ratio), jnp.inf, ratio))
 
 
-def vouch(log_rel, result, excess, *, num_panels, max_panels, enforce, throw):
+def vouch(log_rel, result, excess, *, num_panels, max_steps, enforce, throw):
     """The contract for a miss inside the compiled program. `enforce` (the grid cannot be
     refined: traced inputs, or the last refinement) with `throw`: an `eqx.error_if` that says
     what to change; otherwise `result` becomes `RESULTS.quadrature_tolerance_not_met` where
     the estimate misses."""
     within = excess <= 1.0
     if enforce and throw:
-        log_rel = eqx.error_if(log_rel, ~within, miss_message(num_panels, max_panels))
+        log_rel = eqx.error_if(log_rel, ~within, miss_message(num_panels, max_steps))
     result = RESULTS.where(within, RESULTS.promote(result),
                            RESULTS.quadrature_tolerance_not_met)
     return log_rel, result
 
 
-def miss_message(num_panels, max_panels) -> str:
+def miss_message(num_panels, max_steps) -> str:
     return (f"the quadrature engine's error estimate of P_hit exceeds `atol + rtol * P_hit` "
-            f"with {num_panels} panels (`max_steps={max_panels}` panels at most). Pass "
+            f"with {num_panels} panels (`max_steps={max_steps}` panels at most). Pass "
             f"concrete inputs (outside `jit`, the engine refines by itself), raise "
             f"`num_panels` or `max_steps`, loosen `rtol`/`atol`, or use `engine='joint'`; "
             f"`throw=False` returns the answer with `solution.result` set instead")
@@ -172,7 +208,7 @@ def refine(solve, num_panels: int, *, max_panels: int, nodes_per_panel: int, thr
 
 @eqx.filter_jit
 def solve_single(problem: Problem, hazard, *, num_panels, nodes_per_panel, grading,
-                 covariance, solver, cov_rtol, cov_atol, rtol, atol, max_panels, enforce,
+                 covariance, solver, cov_rtol, cov_atol, rtol, atol, max_steps, enforce,
                  throw, base_grid=None):
     """The quadrature engine for one corridor (`first_excursion(engine="quadrature")`): the
     shared grid and `candidate`, every jump time of the corridor a panel end. Returns the
@@ -197,8 +233,8 @@ def solve_single(problem: Problem, hazard, *, num_panels, nodes_per_panel, gradi
         corridor, own_jumps=None, problem=problem, hazard=hazard, state=state, grid=grid,
         samples=check_samples(problem))
     estimate, excess = p_hit_error(log_rel, lambda_error, rtol, atol)
-    log_rel, result = vouch(log_rel, result, excess, num_panels=num_panels,
-                            max_panels=max_panels, enforce=enforce, throw=throw)
+    log_rel, result = vouch(log_rel, result, excess, num_panels=grid.nodes.shape[0],
+                            max_steps=max_steps, enforce=enforce, throw=throw)
     stats = dict(stats, **quadrature_stats(grid), error_estimate=estimate)
     stats.setdefault("num_steps", stats["quadrature_panels"])
     solution = make_solution(system.C, ts, log_rel, interpolate(grid, ts), stats, result,
@@ -215,14 +251,18 @@ def first_excursion_quadrature(problem: Problem, hazard, *, num_panels, nodes_pe
     num_panels, nodes_per_panel, grading = check_quadrature_options(
         num_panels, nodes_per_panel, None, time_invariant=closed_form,
         from_rest=from_rest)
-    max_panels = check_max_panels(max_steps)
+    max_steps = check_max_panels(max_steps)
+    max_panels = panel_limit(max_steps, grading)
     covariance = "closed_form" if closed_form else "ode"
     cov_rtol, cov_atol = default_tolerances(problem.dtype, kind="covariance")
     rtol, atol = default_tolerances(problem.dtype, rtol, atol, kind="p_hit")
     corridor = problem.corridor
     assert corridor is not None
     if num_panels is None:
-        num_panels = initial_num_panels(problem, (corridor,), max_panels=max_panels)
+        scale = corridor_time_scale(corridor)
+        num_panels = initial_num_panels(problem, scale, max_panels=max_panels)
+        num_panels = panels_for_tolerance(num_panels, rtol, atol, problem.dtype,
+                                          nodes_per_panel, max_panels=max_panels)
     num_panels = min(num_panels, max_panels)
     concrete = is_concrete(*jax.tree.leaves(problem))
 
@@ -234,7 +274,7 @@ def first_excursion_quadrature(problem: Problem, hazard, *, num_panels, nodes_pe
                             nodes_per_panel=nodes_per_panel, grading=grading,
                             covariance=covariance, solver=_covariance_solver(),
                             cov_rtol=cov_rtol, cov_atol=cov_atol, rtol=rtol, atol=atol,
-                            max_panels=max_panels, enforce=enforce, throw=throw,
+                            max_steps=max_steps, enforce=enforce, throw=throw,
                             base_grid=base)
 
     if not concrete:

@@ -11,10 +11,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.core import Tracer
 from jaxtyping import Array, Float
 
-from .._linalg import array_namespace
+from .._linalg import array_namespace, is_concrete
 from .._validation import Problem
 from ._covariance import covariance_closed_form, covariance_ode
 from ._rule import (
@@ -196,7 +195,7 @@ def constant_base_grid(problem: Problem, *, covariance, num_panels, nodes_per_pa
     if covariance != "closed_form":
         return None
     rest = problem.replace(corridor=None)
-    if any(isinstance(x, Tracer) for x in jax.tree.leaves(rest)):
+    if not is_concrete(*jax.tree.leaves(rest)):
         return None
     dtype = problem.dtype
     options = (num_panels, nodes_per_panel, grading, shared_mean)

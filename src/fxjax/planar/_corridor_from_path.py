@@ -14,10 +14,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float
 
 from .._corridor import Corridor
+from .._linalg import is_concrete
 from .._walls import AbstractSmoothWall
 from ._geometry import RayClearanceWall, ray_clearance_walls, tangent_slots
 from ._obstacles import AbstractObstacle, _cross
@@ -202,7 +202,7 @@ def path_corridor(path: BSplinePath, obstacles: Sequence[AbstractObstacle], *,
     # an XLA compile per operation; inside a trace it is inlined as it stands.
     # (Numbers become arrays first: `filter_jit` would hold a Python float, e.g. `U = 1.0`, as
     # static and compile again for every other value.)
-    eager = not any(isinstance(x, Tracer) for x in jax.tree.leaves((path, obstacles)))
+    eager = is_concrete(*jax.tree.leaves((path, obstacles)))
     build = _corridor_parts
     if eager:
         build = _corridor_parts_compiled
@@ -212,7 +212,7 @@ def path_corridor(path: BSplinePath, obstacles: Sequence[AbstractObstacle], *,
     points, s, d_lower, d_upper, bad, lower, upper, count, tangencies = build(
         path, tuple(obstacles), num_samples, walls, max_jumps)
     speed = path.speed
-    concrete = not any(isinstance(x, Tracer) for x in (bad, speed, count))
+    concrete = is_concrete(bad, speed, count)
     slots = 0
     if walls == "exact":
         assert lower is not None and upper is not None

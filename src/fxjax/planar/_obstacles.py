@@ -11,9 +11,9 @@ import abc
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from .._linalg import is_concrete
 from .._walls import _float_array
 
 
@@ -67,7 +67,7 @@ def _check_vertices(vertices, closed: bool, what: str):
     if vertices.ndim != 2 or vertices.shape[1] != 2 or vertices.shape[0] < minimum:
         raise ValueError(f"a {what} needs vertices of shape (m, 2), m >= {minimum}, got "
                          f"{vertices.shape}")
-    if isinstance(vertices, Tracer):
+    if not is_concrete(vertices):
         return
     v = np.asarray(vertices, dtype=np.float64)
     if not np.all(np.isfinite(v)):
@@ -189,7 +189,7 @@ class Disc(AbstractObstacle):
     def __check_init__(self):
         if self.centre.shape != (2,) or self.radius.ndim != 0:
             raise ValueError("a disc needs a centre of shape (2,) and a scalar radius")
-        if not isinstance(self.radius, Tracer) and not float(self.radius) > 0:
+        if is_concrete(self.radius) and not float(self.radius) > 0:
             raise ValueError(f"a disc needs a positive radius, got {float(self.radius)}")
 
     def ray_distance(self, origins: Float[Array, "N 2"],

@@ -8,9 +8,9 @@ import functools
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jax.core import Tracer
 from jaxtyping import Array, Float
 
+from .._linalg import is_concrete
 from .._walls import _float_array
 
 DEGREE = 3
@@ -107,9 +107,9 @@ class BSplinePath(eqx.Module):
                                               and self.speed.shape[0] != cp.shape[0]):
             raise ValueError(f"`speed` must be a scalar (or (B,) for a batch of paths), got "
                              f"shape {self.speed.shape}")
-        if not isinstance(self.speed, Tracer) and not np.all(np.asarray(self.speed) > 0):
+        if is_concrete(self.speed) and not np.all(np.asarray(self.speed) > 0):
             raise ValueError(f"the speed U must be positive, got U = {np.asarray(self.speed)}")
-        if not isinstance(cp, Tracer) and not np.all(np.isfinite(np.asarray(cp))):
+        if is_concrete(cp) and not np.all(np.isfinite(np.asarray(cp))):
             raise ValueError("`control_points` contain NaN or inf")
 
     def sample(self, num_samples: int = 512):
