@@ -1,7 +1,8 @@
 """The documentation site builds with `mkdocs build --strict`: every page in the nav exists,
 every link and anchor resolves, every `::: fxjax.name` API entry and `[name][fxjax.name]`
 cross-reference points at a real object, and the notebooks render without being executed.
-Skipped where the `docs` extra is not installed; CI installs it (`.ci/run`)."""
+A warning fails the build (and the test). Skipped where the `docs` extra is not installed; CI
+installs it (`.ci/run`)."""
 
 import os
 import pathlib
@@ -39,17 +40,49 @@ def test_api_reference_lists_every_public_name():
     assert not missing, f"docs/api.md has no `::: name` entry for {missing}"
 
 
-def test_site_builds_strictly(tmp_path):
+def _build(config, site_dir):
+    """`mkdocs build --strict` (not `--quiet`, which in mkdocs 1.6 hides the warnings that
+    `--strict` counts and lets the build exit 0). Returns the exit code and the log."""
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}
     result = subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict", "--quiet",
-         "--config-file", str(ROOT / "mkdocs.yml"), "--site-dir", str(tmp_path / "site")],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600,
+        [sys.executable, "-m", "mkdocs", "build", "--strict",
+         "--config-file", str(config), "--site-dir", str(site_dir)],
+        cwd=config.parent, env=env, capture_output=True, text=True, timeout=240,
     )
-    assert result.returncode == 0, result.stdout + result.stderr
+    return result.returncode, result.stdout + result.stderr
+
+
+def _warnings(log):
+    return [line for line in log.splitlines() if "WARNING" in line or "ERROR" in line]
+
+
+def test_site_builds_strictly(tmp_path):
+    returncode, log = _build(ROOT / "mkdocs.yml", tmp_path / "site")
+    assert returncode == 0 and not _warnings(log), "\n".join(_warnings(log)) or log
     site = tmp_path / "site"
     assert (site / "api" / "index.html").exists()
     api = (site / "api" / "index.html").read_text()
     assert 'id="fxjax.first_excursion"' in api and 'id="fxjax.planar.optimise_path"' in api
     for notebook in ("paper_examples", "path_optimisation"):
         assert (site / "notebooks" / notebook / "index.html").exists()
+
+
+def test_strict_build_fails_on_a_broken_anchor(tmp_path):
+    """The check above can fail: a two-page site under mkdocs.yml's own `strict` and
+    `validation` settings, one page linking to an anchor the other lacks, does not build."""
+    import yaml
+
+    settings = yaml.safe_load((ROOT / "mkdocs.yml").read_text())
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    (docs / "index.md").write_text("# Home\n\nSee [there](other.md#no-such-heading).\n")
+    (docs / "other.md").write_text("# Other\n\n## A heading\n")
+    config = tmp_path / "mkdocs.yml"
+    config.write_text(yaml.safe_dump({
+        "site_name": "broken", "docs_dir": "docs", "strict": settings["strict"],
+        "validation": settings["validation"], "markdown_extensions": ["toc"],
+        "nav": ["index.md", "other.md"],
+    }))
+    returncode, log = _build(config, tmp_path / "site")
+    assert returncode != 0
+    assert any("no-such-heading" in line for line in _warnings(log)), log
