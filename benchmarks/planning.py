@@ -1,4 +1,4 @@
-"""Planar path planning at batch speed (issue 10): the notebook's channel (Example 1's plant,
+"""Planar path planning at batch speed: the notebook's channel (Example 1's plant,
 `U = 1`, banks at ±2, two rocks and a ledge), float64.
 
 Measures, after compilation (medians of alternated runs, `benchmarks/_timing.py`):
@@ -45,9 +45,7 @@ def main():
     lines = [f"# Planning benchmark ({'quick' if QUICK else 'full'})", "",
              "Notebook channel (banks ±2, two rocks, a ledge; Example 1 plant, U = 1, 8 control "
              f"points, {NUM_SAMPLES} samples, float64); written by `PYTHONPATH=src python "
-             "benchmarks/planning.py`. Targets (issue 10): value and gradient ≤ 5 ms and ≤ 3× "
-             "forward, compile ≤ 10 s, `optimise_path` ≤ 1 s, `optimise_paths` 64 × 60 ≤ 5 s "
-             "with best J ≤ 40.090.", ""]
+             "benchmarks/planning.py`.", ""]
     info = machine()
     load = os.getloadavg()
     lines += [f"Machine: {info['cpu']}, {info['cores']} cores, jax {info['jax']}; load average "
