@@ -100,3 +100,4 @@ nav:
   - Accuracy: accuracy.md
   - "Note: batched LAPACK deadlock": xla_cpu_lapack_deadlock.md
   - API reference: api.md
+  - Changelog: changelog.md
