@@ -6,6 +6,7 @@ installs it (`.ci/run`)."""
 
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -38,6 +39,23 @@ def test_api_reference_lists_every_public_name():
     api = (ROOT / "docs" / "api.md").read_text()
     missing = [name for name in _public_names() if f"::: {name}\n" not in api]
     assert not missing, f"docs/api.md has no `::: name` entry for {missing}"
+
+
+def test_readme_is_short_and_its_test_command_is_ci_s():
+    """README.md: at most 150 lines; each feature row at most three lines of ~110 characters
+    of text (links' targets not counted); the set-up's test command is the one `.ci/run` runs
+    after installing the same extras."""
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 150
+    features = readme[readme.index("## Features"):].split("\n## ")[0]
+    table = [line for line in features.splitlines() if line.startswith("| ")][1:]
+    assert len(table) >= 8
+    long = [row[:40] for row in table if len(re.sub(r"\]\([^)]*\)", "]", row)) > 330]
+    assert not long, f"feature rows longer than three lines: {long}"
+    ci = (ROOT / ".ci" / "run").read_text()
+    command = "python -m pytest -n 2 -q"
+    assert f'pip install -e ".[test,docs]" && {command}\n' in readme
+    assert f"\n{command}\n" in ci and 'pip install --quiet -e ".[test,docs]"' in ci
 
 
 def _build(config, site_dir):
