@@ -3,6 +3,8 @@ site_description: First-excursion probabilities of stochastic linear systems (Gr
 repo_name: fxjax
 docs_dir: docs
 strict: true  # broken links, references and missing pages fail the build (`mkdocs build --strict`)
+exclude_docs: |
+  execute_notebooks.py
 
 theme:
   name: material
@@ -52,7 +54,9 @@ validation:
 plugins:
   - search
   - mkdocs-jupyter:
-      execute: false          # executed by tests/test_notebook_*.py; rendered as committed
+      # docs/notebooks/ holds the executed copies of notebooks/*.ipynb, with their figures,
+      # written by `python docs/execute_notebooks.py`; rendered as committed.
+      execute: false
       include: ["notebooks/*.ipynb"]
       include_source: true
   - mkdocstrings:

@@ -43,8 +43,9 @@ def test_api_reference_lists_every_public_name():
 
 def test_readme_is_short_and_its_test_command_is_ci_s():
     """README.md: at most 150 lines; each feature row at most three lines of ~110 characters
-    of text (links' targets not counted); the set-up's test command is the one `.ci/run` runs
-    after installing the same extras."""
+    of text (links' targets not counted); every file it links to (pages, figures, notebooks)
+    exists; the set-up's test command is the one `.ci/run` runs after installing the same
+    extras."""
     readme = (ROOT / "README.md").read_text()
     assert len(readme.splitlines()) <= 150
     features = readme[readme.index("## Features"):].split("\n## ")[0]
@@ -52,6 +53,9 @@ def test_readme_is_short_and_its_test_command_is_ci_s():
     assert len(table) >= 8
     long = [row[:40] for row in table if len(re.sub(r"\]\([^)]*\)", "]", row)) > 330]
     assert not long, f"feature rows longer than three lines: {long}"
+    targets = re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", readme)
+    missing = [t for t in targets if "://" not in t and not (ROOT / t).exists()]
+    assert not missing, f"README links to missing files: {missing}"
     ci = (ROOT / ".ci" / "run").read_text()
     command = "python -m pytest -n 2 -q"
     assert f'pip install -e ".[test,docs]" && {command}\n' in readme

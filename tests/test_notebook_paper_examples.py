@@ -19,10 +19,11 @@ def test_notebook_is_committed_without_outputs():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(360)  # a cell's own timeout (300 s) fires first
 def test_notebook_runs_at_quick_size(monkeypatch):
     monkeypatch.setenv("FXJAX_QUICK", "1")
     nb = nbformat.read(NOTEBOOK, as_version=4)
-    client = NotebookClient(nb, timeout=600, kernel_name="python3",
+    client = NotebookClient(nb, timeout=300, kernel_name="python3",
                             resources={"metadata": {"path": str(NOTEBOOK.parent)}})
     client.execute(env={**os.environ, "FXJAX_QUICK": "1"})
     outputs = [out for cell in nb.cells if cell.cell_type == "code" for out in cell.outputs]
