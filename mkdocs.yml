@@ -88,6 +88,7 @@ nav:
       - Hazards and their derivations: hazards.md
       - Switch-on, removal and jumps: switching.md
       - Low damping: low_damping.md
+      - The default engine and its error control: quadrature.md
       - Log space, float32 and float64: numerics.md
       - A known drift (nonzero mean): drift.md
       - Rare events and importance sampling: rare_events.md

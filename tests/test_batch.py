@@ -122,12 +122,14 @@ def test_closed_form_and_ode_covariance_agree():
 @pytest.mark.parametrize("method", sorted(set(fxjax.available_methods()) | {"paper", "rice"}))
 def test_every_registered_method_matches_joint_solve(method):
     # Moving walls (Example 1), so "paper" and "rice" differ; any hazard registered with
-    # `register_hazard` goes through the same `hazard_rate` in both solves. The smooth hazards
-    # ("paper", "rice") meet the 1e-8 contract at 32 panels; hazards with a `min` in their
-    # clumping factor (e.g. "vanmarcke") are only piecewise smooth in t, so Gauss-Legendre
-    # converges algebraically there (measured 1.4e-8 at 64 panels): 1e-6 for those.
-    sol = batch("example1", num_panels=32, method=method)
-    tol = 1e-8 if method in ("paper", "rice") else 1e-6
+    # `register_hazard` goes through the same `hazard_rate` in both solves. Hazards with a
+    # `min` in their clumping factor (e.g. "vanmarcke") are only piecewise smooth in t, so
+    # the quadrature converges algebraically there: 1e-6 for those.
+    smooth = method in ("paper", "rice")
+    tol = 1e-8 if smooth else 1e-6
+    # The accuracy asked of the batch to match `tol` (its error estimate is held to it).
+    sol = batch("example1", num_panels=32, method=method,
+                **({} if smooth else dict(rtol=1e-5, atol=tol / 2)))
     np.testing.assert_allclose(sol.p_hit[1], joint("example1", 1, method=method).p_hit,
                                rtol=0, atol=tol)
 

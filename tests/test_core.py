@@ -368,7 +368,7 @@ def test_new_values_of_the_same_shapes_reuse_the_compiled_solve():
 
     first = run(0.01, 40.0, 1.0, 1e-4)
     assert run(0.02, 39.0, 2.0, 2e-4) == first
-    assert run(0.03, 38.0, 0.5, 0.0) == first
+    assert run(0.03, 38.0, 0.5, 3e-4) == first
     # The count does see a new compilation: a different number of report times.
     assert run(0.03, 38.0, 0.5, 0.0, num_ts=7) == first + 1
 

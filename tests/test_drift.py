@@ -163,8 +163,8 @@ def test_mean0_is_checked_at_the_front_door_of_every_engine():
         with pytest.raises(ValueError, match="mean0"):
             run(system, corridor, 0.0, 1.0, mean0=jnp.array([0.0, jnp.nan]), **kw, **extra)
     # Traced: the same message from inside jit.
-    solve = jax.jit(lambda m: fxjax.first_excursion(system, corridor, 0.0, 1.0, mean0=m,
-                                                    **kw).p_hit)
+    solve = eqx.filter_jit(lambda m: fxjax.first_excursion(system, corridor, 0.0, 1.0,
+                                                           mean0=m, **kw).p_hit)
     with pytest.raises(eqx.EquinoxRuntimeError, match="mean0"):
         solve(jnp.array([0.0, jnp.nan]))
 

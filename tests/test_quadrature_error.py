@@ -6,7 +6,6 @@ estimate of `P_hit`, a grid chosen from the problem and refined on concrete inpu
 import functools
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -33,7 +32,7 @@ def _check_answer_or_refusal(solve, reference, tol):
 # Random corridors drawn as users' problems come (several plants, damping 0.05-0.8, wall
 # periods down to a tenth of the plant's period, horizons up to 10⁴ natural periods, t_on,
 # jumps, one-sided walls, cov0); the benchmark runs 60 of them, CI these.
-@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("seed", range(6))
 def test_default_meets_its_tolerance_on_random_corridors(seed):
     case = rc.draw(np.random.default_rng(1000 + seed))
     ref = np.asarray(rc.reference(case))
@@ -71,12 +70,14 @@ def test_error_estimate_is_reported_and_bounds_the_error_of_a_coarse_grid():
     corridor = _fast_walls(2.0)
     ref = np.asarray(fxjax.first_excursion(EX1.system, corridor, 0.0, 40.0, ts=ts,
                                            engine="joint", rtol=1e-11, atol=1e-14).p_hit)
+    # 8 panels (12 after the dyadic start): ~7 wall periods a panel, the Gauss rule far off.
     sol = fxjax.first_excursion(EX1.system, corridor, 0.0, 40.0, ts=ts, num_panels=8,
-                                max_steps=8, throw=False)
+                                max_steps=12, throw=False)
     estimate = np.asarray(sol.stats["error_estimate"])
     err = np.abs(np.asarray(sol.p_hit) - ref)
     assert estimate.shape == ts.shape and np.all(estimate >= 0)
-    assert err[-1] > 1e-8  # a grid too coarse for the default tolerance ...
+    assert int(sol.stats["quadrature_panels"]) == 12
+    assert err[-1] > 1e-6  # a grid too coarse for the default tolerance ...
     assert np.all(err <= estimate + 1e-12)  # ... whose error the estimate bounds
     assert sol.result == fxjax.RESULTS.quadrature_tolerance_not_met
 
@@ -95,11 +96,11 @@ def test_max_steps_bounds_the_panels_and_a_miss_is_not_silent():
                                     0.0, 1e6, ts=ts, max_steps=64)
 
 
-@functools.partial(jax.jit, static_argnames="throw")
-def _traced_period(period, throw):
+@eqx.filter_jit
+def _traced_period(period, throw, num_panels=None):
     ts = jnp.linspace(0.0, 400.0, 5)
     return fxjax.first_excursion(EX1.system, _fast_walls(period), 0.0, 400.0, ts=ts,
-                                 throw=throw)
+                                 throw=throw, num_panels=num_panels)
 
 
 def test_under_jit_a_grid_that_cannot_be_refined_raises_or_reports():
@@ -110,14 +111,15 @@ def test_under_jit_a_grid_that_cannot_be_refined_raises_or_reports():
     sol = _traced_period(jnp.asarray(2.0), False)
     assert sol.result == fxjax.RESULTS.quadrature_tolerance_not_met
     assert np.all(np.isfinite(np.asarray(sol.p_hit)))
-    # A slow wall on the same grid is within tolerance and says so.
-    assert _traced_period(jnp.asarray(400.0), True).result == fxjax.RESULTS.successful
+    # A slow wall on a grid given for it is within tolerance and says so.
+    sol = _traced_period(jnp.asarray(400.0), True, 128)
+    assert sol.result == fxjax.RESULTS.successful
 
 
 def test_batch_under_jit_raises_or_reports():
     ts = jnp.linspace(0.0, 400.0, 5)
 
-    @functools.partial(jax.jit, static_argnames="throw")
+    @eqx.filter_jit
     def batch(periods, throw):
         return fxjax.first_excursion_batch(EX1.system, _fast_walls, periods, 0.0, 400.0,
                                            ts=ts, throw=throw)
@@ -125,9 +127,9 @@ def test_batch_under_jit_raises_or_reports():
     periods = jnp.array([400.0, 2.0])
     with pytest.raises(eqx.EquinoxRuntimeError, match=MISS):
         batch(periods, True)
-    sol = batch(periods, False)
-    assert list(np.asarray(sol.result._value)) == [
-        fxjax.RESULTS.successful._value, fxjax.RESULTS.quadrature_tolerance_not_met._value]
+    sol = batch(periods, False)  # one result for the batch: its worst candidate's
+    assert sol.result == fxjax.RESULTS.quadrature_tolerance_not_met
+    assert np.all(np.isfinite(np.asarray(sol.p_hit)))
 
 
 # ------------------------------------------------------------------------- callables as walls

@@ -39,6 +39,7 @@ from ._quadrature._engine import (
     panels_for_tolerance,
     quadrature_stats,
     refine,
+    shared_panel_ends,
     vouch,
 )
 from ._quadrature._grid import constant_base_grid, interpolate, make_grid
@@ -333,7 +334,8 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
         shared = [groups[i] for i in range(len(groups)) if i not in traced_groups]
         shared_jumps = jnp.concatenate(shared).astype(dtype) if shared else None
 
-    grid, result, stats = make_grid(problem, shared_jumps, base=base_grid,
+    shared_ends = shared_panel_ends(hazard, state, problem.t0, shared_jumps, dtype)
+    grid, result, stats = make_grid(problem, shared_ends, base=base_grid,
                                     num_panels=num_panels, nodes_per_panel=nodes_per_panel,
                                     grading=grading, covariance=covariance, solver=solver,
                                     rtol=cov_rtol, atol=cov_atol, max_steps=_ODE_MAX_STEPS,

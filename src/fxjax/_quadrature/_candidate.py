@@ -52,6 +52,20 @@ class MeanOptions(eqx.Module):
     throw: bool = eqx.field(static=True)
 
 
+# Hazard evaluations vectorised at once; a finer grid is evaluated in chunks of this many
+# nodes (`lax.map`), so that memory stays bounded for hazards with large intermediates (the
+# low-damping hazards' windows and chains) while the default grids stay one vectorised call.
+NODE_CHUNK = 2048
+
+
+def map_nodes(fn, *xs):
+    """`jax.vmap(fn)(*xs)` over the leading (node) axis, in chunks of `NODE_CHUNK` nodes
+    beyond that many."""
+    if xs[0].shape[0] <= NODE_CHUNK:
+        return jax.vmap(fn)(*xs)
+    return jax.lax.map(lambda args: fn(*args), xs, batch_size=NODE_CHUNK)
+
+
 def cumulative_error(breaks, ts, rate, rule):
     """The error estimate of `Λ` at the report times, `(times,)`: per panel
     `|∫_Kronrod − ∫_Gauss| = (h/2) |Σ_k (w_k − g_k) C(t_k)|` (`rate (P, N)`, the hazard at the
@@ -113,15 +127,15 @@ def candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state,
     # `ṁ_y = C (A m + b)` (C G = 0) ----
     flat_cov = cov.reshape((-1,) + cov.shape[-2:])
     if mean_nodes is None:
-        rate = jax.vmap(lambda t, S: hazard_rate(hazard, state, system, corridor, t, S, dtype=dtype,
-                                                 t0=t0))(flat_nodes, flat_cov)
+        rate = map_nodes(lambda t, S: hazard_rate(hazard, state, system, corridor, t, S,
+                                                  dtype=dtype, t0=t0), flat_nodes, flat_cov)
     else:
         def node_rate(t, S, m):
             b = system.drift_at(t) if drift is None else system.drift_at(t) + drift(t)
             dm = mean_rhs(system.A(t), b, m)
             return hazard_rate(hazard, state, system, corridor, t, S, dtype=dtype,
                                mean_y=C @ m, mean_y_rate=C @ dm, t0=t0)
-        rate = jax.vmap(node_rate)(flat_nodes, flat_cov, mean_nodes)
+        rate = map_nodes(node_rate, flat_nodes, flat_cov, mean_nodes)
     rate = rate.astype(dtype)
 
     # ---- Λ at the report times: Gauss-Legendre on whole panels, the integrated interpolant

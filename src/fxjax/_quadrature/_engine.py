@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._hazards import AbstractKinkedHazard
 from .._solution import RESULTS, make_solution
 from .._validation import (
     Problem,
@@ -141,8 +142,8 @@ def panels_for_tolerance(num_panels: int, rtol, atol, dtype, nodes_per_panel: in
     """More starting panels for tolerances tighter than the defaults: the Gauss rule's error
     falls like `h^{2K}`, so `(default / asked)^{1/2K}` times the panels."""
     rtol0, atol0 = default_tolerances(dtype, kind="p_hit")
-    ratio = max(rtol0 / rtol, atol0 / atol)
-    if ratio <= 1.0:
+    ratio = min(rtol0 / rtol if rtol > 0 else np.inf, atol0 / atol if atol > 0 else np.inf)
+    if ratio <= 1.0 or not np.isfinite(ratio):
         return num_panels
     wanted = math.ceil(num_panels * ratio ** (1.0 / (2 * nodes_per_panel)))
     return max(1, min(_power_of_two_multiple(wanted), max_panels))
@@ -153,6 +154,16 @@ def _power_of_two_multiple(n: int) -> int:
     if n <= DEFAULT_NUM_PANELS:
         return int(n)
     return DEFAULT_NUM_PANELS * 2 ** math.ceil(math.log2(n / DEFAULT_NUM_PANELS))
+
+
+def shared_panel_ends(hazard, state, t0, jumps, dtype):
+    """The times every candidate's panels end at, `(J,)` or `None`: the corridor's shared jump
+    times and the hazard's kinks (`AbstractKinkedHazard.kinks`, e.g. the edges of a memory
+    window sliding in from `t0`), so no panel straddles a jump of the hazard or of its
+    derivative and the Gauss-Kronrod pair keeps its order."""
+    kinks = hazard.kinks(state, t0) if isinstance(hazard, AbstractKinkedHazard) else None
+    parts = [x.astype(dtype) for x in (jumps, kinks) if x is not None and x.shape[0]]
+    return jnp.concatenate(parts) if parts else None
 
 
 def p_hit_error(log_rel, lambda_error, rtol, atol):
@@ -222,8 +233,8 @@ def solve_single(problem: Problem, hazard, *, num_panels, nodes_per_panel, gradi
     problem = check_problem(problem.replace(corridor=None)).replace(corridor=corridor)
     system, ts, dtype = problem.system, problem.ts, problem.dtype
     state = hazard.init(system)
-    jumps = corridor.jump_times().astype(dtype)
-    grid, result, stats = make_grid(problem, jumps if jumps.shape[0] else None,
+    ends = shared_panel_ends(hazard, state, problem.t0, corridor.jump_times(), dtype)
+    grid, result, stats = make_grid(problem, ends,
                                     base=base_grid, num_panels=num_panels,
                                     nodes_per_panel=nodes_per_panel,
                                     grading=grading, covariance=covariance, solver=solver,

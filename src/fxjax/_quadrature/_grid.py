@@ -240,7 +240,8 @@ def _grid_key(rest: Problem, options):
 
 def report_weights(breaks, ts, w, coef):
     """`(times, P, K)` quadrature weights with `Λ(ts_i) = Σ_pk W[i, p, k] C(t_pk)`: full
-    Gauss-Legendre weights on the panels before `ts_i`, `∫_{-1}^{u} ℓ_k` on its own panel."""
+    Kronrod weights on the panels before `ts_i`, `∫_{-1}^{u} ℓ_k` on its own panel (exactly
+    zero at the panel's start, so `Λ(t0) = 0` to the bit)."""
     xp = array_namespace(breaks, ts, w, coef)
     widths = xp.diff(breaks)
     num_panels = widths.shape[0]
@@ -250,5 +251,6 @@ def report_weights(breaks, ts, w, coef):
     panel = xp.arange(num_panels)
     full = xp.where((panel[None, :] < idx[:, None])[..., None], (half[:, None] * w)[None], 0.0)
     partial = half[idx][:, None] * basis_integral(u_ts, coef)  # (times, K)
+    partial = xp.where((u_ts <= -1.0)[:, None], 0.0, partial)
     own = (panel[None, :] == idx[:, None])[..., None]
     return full + xp.where(own, partial[:, None, :], 0.0)
