@@ -35,6 +35,12 @@ from ._lowdamping import (
 )
 from ._montecarlo import MonteCarloSolution as MonteCarloSolution, monte_carlo as monte_carlo
 from ._plotting import plot_first_excursion as plot_first_excursion
+from ._region import (
+    AbstractRegion as AbstractRegion,
+    ConvexPolygon as ConvexPolygon,
+    PiecewiseRegion as PiecewiseRegion,
+)
+from ._region_hazard import RegionHazard as RegionHazard
 from ._solution import FirstExcursionSolution as FirstExcursionSolution
 from ._spectral import (
     SpectralMoments as SpectralMoments,

@@ -25,6 +25,8 @@ from ._batch import (
 )
 from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
 from ._hazard import AbstractHazard, AbstractKinkedHazard, hazard_rate, resolve_hazard
+from ._region import AbstractRegion
+from ._region_engine import region_first_excursion
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
 from ._system import LinearSystem, covariance_rhs, mean_rhs
 from ._validation import Problem, check_problem, default_tolerances, make_problem
@@ -142,6 +144,12 @@ def first_excursion(
     end on them and gradients include their motion (checked against central differences).
     Works in the dtype of the system's arrays; float64 is recommended on CPU.
     """
+    if isinstance(corridor, AbstractRegion):  # a two-channel output and a polygon
+        return region_first_excursion(
+            system, corridor, t0, t1, ts=ts, cov0=cov0, mean0=mean0, method=method,
+            solver=solver, rtol=rtol, atol=atol, stepsize_controller=stepsize_controller,
+            adjoint=adjoint, max_steps=max_steps, dt0=dt0, throw=throw, engine=engine,
+            num_panels=num_panels, nodes_per_panel=nodes_per_panel)
     problem = make_problem(system, corridor, t0, t1, ts, cov0, mean0)
     hazard = resolve_hazard(method)
     if engine not in ("auto", "quadrature", "joint"):

@@ -95,8 +95,9 @@ class LinearSystem(eqx.Module):
 
     - `A`: `(q, q)` array, or a callable `t -> (q, q)`.
     - `G`: `(q, m)` array, or a callable `t -> (q, m)`; `w` is a unit Wiener process.
-    - `C`: `(q,)` output row. The method requires `C G(t) = 0` for all `t` (no direct
-      feed-through of noise to the output); `first_excursion` checks it.
+    - `C`: `(q,)` output row, or `(2, q)` for a two-channel output `y ∈ R²` (tracked
+      against a region, `fxjax.ConvexPolygon`). The method requires `C G(t) = 0` for all `t`
+      (no direct feed-through of noise to the output), checked per row.
     - `drift`: `None` (the paper's zero-mean plant), a `(q,)` array or a callable
       `t -> (q,)`: a deterministic input (a current, a cross-wind, a feed-forward command).
       The state mean then follows `m' = A m + b`, the output mean is `m_y = C m`, and the
@@ -112,14 +113,14 @@ class LinearSystem(eqx.Module):
 
     A: Callable
     G: Callable
-    C: Float[Array, " q"]
+    C: Float[Array, " q"] | Float[Array, "2 q"]
     drift: Callable | None
 
     def __init__(
         self,
         A: Float[ArrayLike, "q q"] | Callable[[Float[Array, ""]], Float[Array, "q q"]],
         G: Float[ArrayLike, "q m"] | Callable[[Float[Array, ""]], Float[Array, "q m"]],
-        C: Float[ArrayLike, " q"] | Float[ArrayLike, "1 q"],
+        C: Float[ArrayLike, " q"] | Float[ArrayLike, "1 q"] | Float[ArrayLike, "2 q"],
         *,
         drift: Float[ArrayLike, " q"] | Callable[[Float[Array, ""]], Float[Array, " q"]]
         | None = None,
@@ -135,9 +136,10 @@ class LinearSystem(eqx.Module):
         self.C = C
 
     def __check_init__(self):
-        if self.C.ndim != 1:
-            raise ValueError(f"`C` must be a (q,) row, got shape {self.C.shape}")
-        q = self.C.shape[0]
+        if not (self.C.ndim == 1 or (self.C.ndim == 2 and self.C.shape[0] == 2)):
+            raise ValueError(f"`C` must be a (q,) row or a (2, q) two-channel output, got "
+                             f"shape {self.C.shape}")
+        q = self.C.shape[-1]
         a_shape = jax.eval_shape(self.A, 0.0).shape
         g_shape = jax.eval_shape(self.G, 0.0).shape
         if a_shape != (q, q):
@@ -158,9 +160,10 @@ class LinearSystem(eqx.Module):
                     raise ValueError(f"`{name}` contains NaN or inf")
         if (is_time_invariant(self.G) and _is_concrete(self.G.value)
                 and _is_concrete(self.C)):
-            cg = np.asarray(self.C) @ np.asarray(self.G.value)
-            scale = np.linalg.norm(np.asarray(self.C)) * np.linalg.norm(np.asarray(self.G.value))
-            if np.any(np.abs(cg) > cg_tolerance(self.C.dtype) * max(scale, 1e-300)):
+            cg = np.asarray(self.C) @ np.asarray(self.G.value)  # (m,) or per row (2, m)
+            scale = (np.linalg.norm(np.asarray(self.C), axis=-1, keepdims=True)
+                     * np.linalg.norm(np.asarray(self.G.value)))
+            if np.any(np.abs(cg) > cg_tolerance(self.C.dtype) * np.maximum(scale, 1e-300)):
                 raise ValueError(
                     "the method needs `C @ G = 0` (noise must not act on the output directly), "
                     f"got C @ G = {cg}"
@@ -168,7 +171,12 @@ class LinearSystem(eqx.Module):
 
     @property
     def num_states(self) -> int:
-        return self.C.shape[0]
+        return self.C.shape[-1]
+
+    @property
+    def num_outputs(self) -> int:
+        """1 for a scalar output `C (q,)`, 2 for a two-channel output `C (2, q)`."""
+        return 1 if self.C.ndim == 1 else self.C.shape[0]
 
     @property
     def time_invariant(self) -> bool:
@@ -305,9 +313,10 @@ def system_value_checks(system: LinearSystem, ts: Float[Array, " samples"]) -> l
     if system.drift is not None:
         b = jax.vmap(system.drift)(ts)
         checks.append((jnp.all(jnp.isfinite(b)), "`drift` (b(t)) contains NaN or inf"))
-    cg = jnp.einsum("q,tqm->tm", system.C, G)
-    scale = jnp.linalg.norm(system.C) * jnp.linalg.norm(G, axis=(1, 2))
-    bad = jnp.any(jnp.abs(cg) > cg_tolerance(cg.dtype) * scale[:, None])
+    C = jnp.atleast_2d(system.C)  # one row per output channel, each checked on its own
+    cg = jnp.einsum("rq,tqm->trm", C, G)
+    scale = jnp.linalg.norm(C, axis=-1)[None, :] * jnp.linalg.norm(G, axis=(1, 2))[:, None]
+    bad = jnp.any(jnp.abs(cg) > cg_tolerance(cg.dtype) * scale[:, :, None])
     checks.append((~bad, "the method needs `C @ G(t) = 0` at every time (noise must not act "
                          "on the output directly); it fails at some sampled time"))
     return checks

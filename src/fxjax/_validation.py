@@ -153,6 +153,9 @@ def check_types(system, corridor=None):
         raise TypeError(f"`system` must be a fxjax.LinearSystem, got {type(system).__name__}")
     if corridor is not None and not isinstance(corridor, Corridor):
         raise TypeError(f"`corridor` must be a fxjax.Corridor, got {type(corridor).__name__}")
+    if corridor is not None and system.C.ndim != 1:  # a corridor bounds a scalar output
+        raise ValueError("`C` of shape (2, q) is a two-channel output: track it against a region "
+                         "(fxjax.ConvexPolygon, fxjax.PiecewiseRegion), not a corridor")
 
 
 def make_problem(system, corridor, t0, t1, ts, cov0, mean0=None) -> Problem:

@@ -1,0 +1,296 @@
+"""The hazard of a two-channel output `y ∈ R²` leaving a convex polygon `F(t)`, and
+`P(y ∈ F)` for `y ~ N(0, S)` (the derivation is in `docs/regions.md`).
+
+The survivors are `N(0, S)` truncated to `F` (the paper's Remark 2, in two channels), so
+`P_a' = −h P_a` with
+
+    h = Σ_edges ∫_edge f_y(y) E[(n·ẏ − v_n(y))⁺ | y] ds / P(y ∈ F),
+
+`n` the edge's outward normal and `v_n` its normal speed (linear along the edge: it moves
+with its vertices). `(y, ẏ)` are jointly Gaussian (`ẏ = C A x` because `C G = 0`):
+`S = C Σ Cᵀ`, `R = Cov(ẏ, y) = C A Σ Cᵀ`, `V = Var(ẏ) = C A Σ Aᵀ Cᵀ`, so
+`n·ẏ | y ~ N(nᵀ R S⁻¹ y, nᵀ (V − R S⁻¹ Rᵀ) n)` and `E[(Z − v)⁺]` is
+`s φ(m/s) + m Φ(m/s)`, `m = μ − v` (`fxjax._gaussian.expected_positive_part`).
+
+Everything is computed in whitened coordinates `z = L⁻¹ y`, `S = L Lᵀ` (a 2×2 Cholesky
+factor written out), where the polygon stays convex and `yᵀ S⁻¹ y = |z|²`. On an edge
+`z = z_a + λ (z_b − z_a)`, with `d` the signed distance of the origin from the edge's line
+(positive inside) and `u` the coordinate along it from the foot of the perpendicular,
+`|z|² = d² + u²`. Both the flux and the probability are then integrals in `u` of a Gaussian
+`e^{−u²/2}` times a smooth function: each edge's is taken by Gauss-Legendre on
+`[u_a, u_b] ∩ [−U, U]` (`U = 9`: beyond it `e^{−u²/2} < 3·10⁻¹⁸`), split into equal panels,
+and the part of `P` beyond `U` in closed form.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._gaussian import expected_positive_part, max_exponent, variance_floor
+from ._region import intersect_polygons
+
+# Half-width, in whitened units along an edge, beyond which the Gaussian is dropped.
+EDGE_CUTOFF = 9.0
+_LOG_2PI = float(np.log(2 * np.pi))
+
+
+class RegionHazard(eqx.Module):
+    """The flux hazard of a two-channel output leaving a moving convex polygon: the exact
+    Rice/Belyaev flux (`method="rice"`) under the truncated-Gaussian assumption.
+
+    **Arguments:**
+
+    - `num_panels`, `nodes_per_panel`: Gauss-Legendre panels along each edge's Gaussian
+      window (default 2 of 20: relative error below 3e-13 in each edge's flux and
+      probability, for any edge: measured against adaptive quadrature on windows of full
+      width, the worst case).
+    """
+
+    num_panels: int = eqx.field(static=True, default=2)
+    nodes_per_panel: int = eqx.field(static=True, default=20)
+
+    def __check_init__(self):
+        if not (isinstance(self.num_panels, int) and self.num_panels >= 1):
+            raise ValueError(f"`num_panels` must be a positive int, got {self.num_panels!r}")
+        if not (isinstance(self.nodes_per_panel, int) and 1 <= self.nodes_per_panel <= 64):
+            raise ValueError("`nodes_per_panel` must be an int in [1, 64], got "
+                             f"{self.nodes_per_panel!r}")
+
+    def rule(self, dtype):
+        """`(x, w)`: the composite rule on `[0, 1]`, `(num_panels · nodes_per_panel,)`."""
+        x, w = np.polynomial.legendre.leggauss(self.nodes_per_panel)
+        p = self.num_panels
+        x = ((x[None, :] + 1) / 2 + np.arange(p)[:, None]) / p
+        w = np.broadcast_to(w / (2 * p), (p, self.nodes_per_panel))
+        return jnp.asarray(x.ravel(), dtype), jnp.asarray(w.ravel(), dtype)
+
+
+def resolve_region_hazard(method) -> RegionHazard:
+    """`"rice"` or a `RegionHazard`; anything else is refused (the `"paper"` hazard and the
+    low-damping corrections are for a scalar output)."""
+    if isinstance(method, RegionHazard):
+        return method
+    if method == "rice":
+        return RegionHazard()
+    raise ValueError(f"a region's hazard is the flux `method='rice'` (or a RegionHazard), got "
+                     f"{method!r}; the other methods are for a scalar output and a corridor")
+
+
+class _Whitened(eqx.Module):
+    """`S = L Lᵀ` (2×2, by hand: no LAPACK) and whether `S` is (numerically) singular."""
+
+    l11: Array
+    l21: Array
+    l22: Array
+    degenerate: Array
+
+    @classmethod
+    def of(cls, S):
+        dtype = S.dtype
+        floor = variance_floor(dtype)
+        s11 = S[0, 0]
+        s12 = 0.5 * (S[0, 1] + S[1, 0])
+        s22 = S[1, 1]
+        ok1 = s11 > floor
+        l11 = jnp.sqrt(jnp.where(ok1, s11, 1.0))
+        l21 = jnp.where(ok1, s12 / l11, 0.0)
+        r = s22 - l21 * l21
+        ok2 = ok1 & (r > floor) & (r > 1e3 * float(np.finfo(dtype).eps) * s22)
+        l22 = jnp.sqrt(jnp.where(ok2, r, 1.0))
+        return cls(l11, l21, jnp.where(ok2, l22, 1.0), ~ok2)
+
+    def solve(self, y):
+        """`L⁻¹ y` for `y (..., 2)`."""
+        z0 = y[..., 0] / self.l11
+        z1 = (y[..., 1] - self.l21 * z0) / self.l22
+        return jnp.stack([z0, z1], axis=-1)
+
+    def solve_transpose(self, y):
+        """`L⁻ᵀ y` for `y (..., 2)`."""
+        x1 = y[..., 1] / self.l22
+        x0 = (y[..., 0] - self.l21 * x1) / self.l11
+        return jnp.stack([x0, x1], axis=-1)
+
+    @property
+    def log_det(self):
+        """`log det L = ½ log det S`."""
+        return jnp.log(self.l11) + jnp.log(self.l22)
+
+
+class _Edges(eqx.Module):
+    """Each edge in whitened coordinates and its quadrature nodes."""
+
+    ok: Array  # (k,) a real edge (not a repeated vertex)
+    d: Array  # (k,) signed distance of the origin from the edge's line (> 0 inside)
+    u_a: Array  # (k,) the along-edge coordinates of its ends
+    u_b: Array
+    length: Array  # (k,) |z_b − z_a|
+    u: Array  # (k, nodes) node coordinates in the window [u_a, u_b] ∩ [−U, U]
+    w: Array  # (k, nodes) their weights (in u)
+    lam: Array  # (k, nodes) the edge parameter of each node, in [0, 1]
+    far: Array  # (k,) d² so large that the edge carries no probability
+
+
+def _edges(z, hazard: RegionHazard) -> _Edges:
+    dtype = z.dtype
+    e = jnp.roll(z, -1, axis=0) - z
+    length2 = jnp.sum(e * e, axis=-1)
+    ok = length2 > float(np.finfo(dtype).tiny) ** 0.5
+    length = jnp.sqrt(jnp.where(ok, length2, 1.0))
+    t = e / length[:, None]
+    n = jnp.stack([t[:, 1], -t[:, 0]], axis=-1)
+    d = jnp.sum(n * z, axis=-1)
+    far = d * d > max_exponent(dtype)
+    d = jnp.where(ok, d, 1.0)
+    u_a = jnp.sum(t * z, axis=-1)
+    u_b = u_a + length
+    lo = jnp.clip(u_a, -EDGE_CUTOFF, EDGE_CUTOFF)
+    hi = jnp.clip(u_b, -EDGE_CUTOFF, EDGE_CUTOFF)
+    x, w = hazard.rule(dtype)
+    u = lo[:, None] + (hi - lo)[:, None] * x[None, :]
+    w = (hi - lo)[:, None] * w[None, :]
+    lam = (u - u_a[:, None]) / length[:, None]
+    return _Edges(ok, d, u_a, u_b, length, u, w, lam, far)
+
+
+def _g(rho):
+    """`(1 − e^{−ρ/2}) / ρ`, entire in `ρ` (`½ − ρ/8 + …` near 0)."""
+    small = rho < 1e-4
+    rho_safe = jnp.where(small, 1.0, rho)
+    series = 0.5 - rho / 8 + rho * rho / 48
+    return jnp.where(small, series, -jnp.expm1(-0.5 * rho_safe) / rho_safe)
+
+
+def _log_prob(edges: _Edges, dtype):
+    """`log P(z ∈ F)` for `z ~ N(0, I)` from the whitened edges.
+
+    Each edge adds the (signed) mass of the triangle `(0, z_a, z_b)`: in polar coordinates
+    `(1/2π) ∫ (1 − e^{−r²/2}) dθ` over the angle it subtends, and with `dθ = d du/(d² + u²)`,
+    `r² = d² + u²`, the integral `(d/2π) ∫ g(d² + u²) du`, `g(ρ) = (1 − e^{−ρ/2})/ρ` (smooth,
+    bounded by ½: no peak when the origin nears the edge). Beyond `|u| = U`, `g = 1/ρ` to
+    rounding and the integral is an arctangent. Where the origin is inside and `P > ½`,
+    `log P = log1p(−Q)` with `Q = Σ (1/2π) ∫ e^{−r²/2} dθ`, so tiny `1 − P` keep their
+    relative accuracy (an edge at `d < 4` contributes `Δθ/2π − P_edge` to `Q`)."""
+    d, u, w = edges.d, edges.u, edges.w
+    rho = d[:, None] ** 2 + u * u
+    inner = d * jnp.sum(w * _g(rho), axis=-1)
+    U = EDGE_CUTOFF
+    # Outer parts in closed form: ∫ d/(d² + u²) du = −atan(d/u) on |u| ≥ U.
+    ub = jnp.where(edges.u_b > U, edges.u_b, U)
+    ua = jnp.where(edges.u_a < -U, edges.u_a, -U)
+    outer = (jnp.arctan(d / U) - jnp.arctan(d / ub)) + (jnp.arctan(d / U) + jnp.arctan(d / ua))
+    p_edge = jnp.where(edges.ok, (inner + outer) / (2 * np.pi), 0.0)
+    p = jnp.sum(p_edge)
+    # Q for the origin inside: direct where d ≥ 4 (the poles of 1/(d² + u²) at ±i d are then
+    # far enough from the window for the rule; below, Q_edge ≥ ~1e-4 and the difference is
+    # exact to rounding).
+    direct = d >= 4
+    d_q = jnp.where(direct, d, 1.0)
+    rho_q = d_q[:, None] ** 2 + u * u
+    q_direct = d_q * jnp.sum(w * jnp.exp(-0.5 * rho_q) / rho_q, axis=-1) / (2 * np.pi)
+    # The angle subtended: atan of the edge's ends seen from the origin (d > 0 inside).
+    d_pos = jnp.where(d > 0, d, 1.0)
+    angle = jnp.arctan(edges.u_b / d_pos) - jnp.arctan(edges.u_a / d_pos)
+    q_edge = jnp.where(direct, q_direct, angle / (2 * np.pi) - p_edge)
+    q = jnp.sum(jnp.where(edges.ok, q_edge, 0.0))
+    inside = jnp.all(~edges.ok | (d > 0))
+    use_q = inside & (p > 0.5)
+    tiny = float(np.finfo(dtype).tiny)
+    log_p = jnp.log(jnp.where(use_q | (p <= tiny), 1.0, p))
+    log_1mq = jnp.log1p(-jnp.where(use_q, jnp.minimum(q, 0.5), 0.0))
+    return jnp.maximum(jnp.where(use_q, log_1mq, jnp.where(p > tiny, log_p, np.log(tiny))),
+                       np.log(tiny))
+
+
+def log_prob_in_region(vertices: Float[Array, "k 2"], S: Float[Array, "2 2"],
+                       hazard: RegionHazard | None = None) -> Float[Array, ""]:
+    """`log P(y ∈ F)` for `y ~ N(0, S)` and the convex counter-clockwise polygon `vertices`
+    (repeated vertices allowed). A singular `S` (the start from rest) gives `0` where the
+    origin is inside and `log(tiny)` elsewhere."""
+    hazard = RegionHazard() if hazard is None else hazard
+    dtype = S.dtype
+    vertices = vertices.astype(dtype)
+    white = _Whitened.of(S)
+    edges = _edges(white.solve(vertices), hazard)
+    log_p = _log_prob(edges, dtype)
+    cross = vertices[:, 0] * jnp.roll(vertices[:, 1], -1) - vertices[:, 1] * jnp.roll(
+        vertices[:, 0], -1)
+    inside = jnp.all(cross >= 0) & jnp.any(cross > 0)
+    log_p_rest = jnp.where(inside, 0.0, float(np.log(np.finfo(dtype).tiny)))
+    return jnp.where(white.degenerate, log_p_rest, log_p)
+
+
+def region_hazard(hazard: RegionHazard, vertices: Float[Array, "k 2"],
+                  velocities: Float[Array, "k 2"], S: Float[Array, "2 2"],
+                  R: Float[Array, "2 2"], V: Float[Array, "2 2"]) -> Float[Array, ""]:
+    """`h = Σ_edges ∫ f_y E[(n·ẏ − v_n)⁺ | y] ds / P(y ∈ F)` for the polygon `vertices`
+    moving at `velocities`, from `S = Var(y)`, `R = Cov(ẏ, y)`, `V = Var(ẏ)` (all 2×2).
+    0 for a singular `S`."""
+    dtype = S.dtype
+    white = _Whitened.of(S)
+    z = white.solve(vertices)
+    edges = _edges(z, hazard)
+    log_p = _log_prob(edges, dtype)
+    # y-space edge geometry: outward normal n and length ℓ; ds = (ℓ / ℓ_z) du.
+    e = jnp.roll(vertices, -1, axis=0) - vertices
+    ell2 = jnp.sum(e * e, axis=-1)
+    ok = edges.ok & (ell2 > 0)
+    ell = jnp.sqrt(jnp.where(ok, ell2, 1.0))
+    n = jnp.stack([e[:, 1], -e[:, 0]], axis=-1) / ell[:, None]
+    # Conditional law of n·ẏ given y on the edge: mean r_n · z, variance nᵀVn − |r_n|²,
+    # with r_n = L⁻¹ Rᵀ n (so that nᵀ R S⁻¹ y = r_n · L⁻¹ y).
+    r_n = white.solve(n @ R)  # (k, 2): (Rᵀ n) = n @ R per row
+    var_c = jnp.maximum(jnp.einsum("ki,ij,kj->k", n, V, n) - jnp.sum(r_n * r_n, -1), 0.0)
+    z_a = z
+    dz = jnp.roll(z, -1, axis=0) - z
+    lam = edges.lam
+    z_nodes = z_a[:, None, :] + lam[..., None] * dz[:, None, :]  # (k, nodes, 2)
+    mu = jnp.sum(r_n[:, None, :] * z_nodes, axis=-1)
+    v_a = jnp.sum(n * velocities, axis=-1)
+    v_b = jnp.sum(n * jnp.roll(velocities, -1, axis=0), axis=-1)
+    v_n = v_a[:, None] + lam * (v_b - v_a)[:, None]
+    flux = expected_positive_part(mu - v_n, var_c[:, None])
+    d = jnp.where(edges.far, 0.0, edges.d)
+    log_density = -0.5 * (d[:, None] ** 2 + edges.u ** 2) - _LOG_2PI - white.log_det - log_p
+    density = jnp.exp(log_density)
+    per_edge = jnp.sum(edges.w * density * flux, axis=-1) * ell / edges.length
+    per_edge = jnp.where(ok & ~edges.far, per_edge, 0.0)
+    return jnp.where(white.degenerate, 0.0, jnp.sum(per_edge))
+
+
+def region_moments(A, C, cov):
+    """`(S, R, V)`: `C Σ Cᵀ`, `C A Σ Cᵀ` (`Cov(ẏ, y)`), `C A Σ Aᵀ Cᵀ` for `C (2, q)`."""
+    CA = C @ A
+    S = C @ cov @ C.T
+    R = CA @ cov @ C.T
+    V = CA @ cov @ CA.T
+    return 0.5 * (S + S.T), R, 0.5 * (V + V.T)
+
+
+def hazard_at(hazard: RegionHazard, system, region, t, cov, side: str = "right"):
+    """The hazard at `t` (0 where the region is off), given `Σ(t)`."""
+    dtype = cov.dtype
+    A = system.A(t)
+    S, R, V = region_moments(A, system.C.astype(dtype), 0.5 * (cov + cov.T))
+    vertices, velocities = region.vertices_at(t, side)
+    h = region_hazard(hazard, vertices.astype(dtype), velocities.astype(dtype), S, R, V)
+    return jnp.where(region.is_on(t, side), h, 0.0).astype(dtype)
+
+
+def log_jump_factor(hazard: RegionHazard, region, t, S):
+    """`log(P(y ∈ F⁻ ∩ F⁺) / P(y ∈ F⁻))` at a jump time `t` (switch-on: `log P(y ∈ F⁺)`), the
+    fraction of the truncated-Gaussian survivors inside the new polygon too."""
+    dtype = S.dtype
+    left, _ = region.vertices_at(t, "left")
+    right, _ = region.vertices_at(t, "right")
+    left, right = left.astype(dtype), right.astype(dtype)
+    both = intersect_polygons(left, right)
+    log_right = log_prob_in_region(right, S, hazard)
+    log_both = log_prob_in_region(both, S, hazard) - log_prob_in_region(left, S, hazard)
+    on_left = region.is_on(t, "left")
+    on_right = region.is_on(t, "right")
+    return jnp.where(on_right, jnp.where(on_left, jnp.minimum(log_both, 0.0), log_right), 0.0)
+
