@@ -43,6 +43,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from ._corridor import Corridor, fluctuation_walls
 from ._linalg import psd_factor
+from ._region import AbstractRegion
 from ._system import LinearSystem, covariance_rhs, mean_rhs, van_loan
 from ._validation import Problem, check_problem, make_problem
 
@@ -496,6 +497,13 @@ def monte_carlo(
     A validator, not a differentiable solver: the grid is built in Python from the times,
     and each chunk of paths runs as one jit-compiled `lax.scan` over the grid.
     """
+    if isinstance(corridor, AbstractRegion) or (isinstance(system, LinearSystem)
+                                                and system.C.ndim == 2):
+        from ._region_montecarlo import region_monte_carlo  # a two-channel output
+        return region_monte_carlo(system, corridor, t0, t1, ts=ts, num_paths=num_paths, key=key,
+                                  dt=dt, cov0=cov0, mean0=mean0, chunk_size=chunk_size,
+                                  num_trajectories=num_trajectories, crossing=crossing,
+                                  progress=progress, rtol=rtol, atol=atol)
     if corridor is None:
         raise TypeError("`corridor` must be a fxjax.Corridor, got None")
     problem = make_problem(system, corridor, t0, t1, ts, cov0, mean0)

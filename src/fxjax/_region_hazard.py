@@ -199,10 +199,11 @@ def _log_prob(edges: _Edges, dtype):
     inside = jnp.all(~edges.ok | (d > 0))
     use_q = inside & (p > 0.5)
     tiny = float(np.finfo(dtype).tiny)
+    log_tiny = float(np.log(tiny))  # a Python float: weakly typed, keeps float32 float32
     log_p = jnp.log(jnp.where(use_q | (p <= tiny), 1.0, p))
     log_1mq = jnp.log1p(-jnp.where(use_q, jnp.minimum(q, 0.5), 0.0))
-    return jnp.maximum(jnp.where(use_q, log_1mq, jnp.where(p > tiny, log_p, np.log(tiny))),
-                       np.log(tiny))
+    return jnp.maximum(jnp.where(use_q, log_1mq, jnp.where(p > tiny, log_p, log_tiny)),
+                       log_tiny)
 
 
 def log_prob_in_region(vertices: Float[Array, "k 2"], S: Float[Array, "2 2"],

@@ -1,0 +1,314 @@
+"""Regions (a two-channel output inside a convex polygon): the exact reductions to the scalar
+`"rice"` engine, `P(y ∈ F)` against adaptive quadrature, jumps, gradients against central
+differences, jit/vmap/float32, and the input checks."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.integrate
+import scipy.stats
+
+import fxjax
+from fxjax._region import intersect_polygons
+from fxjax._region_hazard import log_prob_in_region
+
+TIGHT = dict(rtol=1e-10, atol=1e-13)
+T1 = 12.0
+TS = jnp.linspace(0.0, T1, 7)
+
+
+def oscillator(omega, zeta, g):
+    return (np.array([[0.0, 1.0], [-omega**2, -2 * zeta * omega]]), np.array([[0.0], [g]]))
+
+
+A1, G1 = oscillator(1.0, 0.3, 0.6)
+A2, G2 = oscillator(1.7, 0.4, 0.9)
+C2 = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+# Two independent oscillators observed together, and each on its own.
+INDEPENDENT = fxjax.LinearSystem(np.block([[A1, np.zeros((2, 2))], [np.zeros((2, 2)), A2]]),
+                                 np.block([[G1, np.zeros((2, 1))], [np.zeros((2, 1)), G2]]),
+                                 C2)
+CHANNEL1 = fxjax.LinearSystem(A1, G1, np.array([1.0, 0.0]))
+CHANNEL2 = fxjax.LinearSystem(A2, G2, np.array([1.0, 0.0]))
+
+
+def rectangle(lo1, hi1, lo2, hi2):
+    return jnp.stack([jnp.stack([lo1, lo2]), jnp.stack([hi1, lo2]), jnp.stack([hi1, hi2]),
+                      jnp.stack([lo1, hi2])])
+
+
+class MovingRectangle(eqx.Module):
+    """`[d_L1(t), d_U1(t)] × [d_L2, d_U2]` with sinusoidal walls in channel 1."""
+
+    walls1: tuple
+    half2: jax.Array
+
+    def __call__(self, t):
+        lo, hi = (w(t) for w in self.walls1)
+        return rectangle(lo, hi, -self.half2, self.half2)
+
+
+def rice(system, corridor, **kw):
+    return fxjax.first_excursion(system, corridor, 0.0, T1, ts=TS, method="rice",
+                                 engine="joint", **TIGHT, **kw)
+
+
+def test_independent_channels_in_a_moving_rectangle_are_the_product_of_two_1d_rice_solves():
+    """For independent channels and an axis-aligned rectangle the flux through each edge is
+    the scalar Rice flux of its wall times the other channel's inside probability, so
+    `h = h₁ + h₂` and `P_a = P_a¹ P_a²`, also with moving walls, a switch-on and a `cov0`."""
+    walls1 = (fxjax.SinusoidWall(-0.9, 0.15, 5.0), fxjax.SinusoidWall(1.1, 0.2, 3.0, 1.0))
+    region = fxjax.ConvexPolygon(MovingRectangle(walls1, jnp.asarray(0.8)), t_on=2.0)
+    cov0 = 0.05 * np.eye(4)
+    sol = fxjax.first_excursion(INDEPENDENT, region, 0.0, T1, ts=TS, cov0=cov0, **TIGHT)
+    r1 = rice(CHANNEL1, fxjax.Corridor(*walls1, t_on=2.0), cov0=cov0[:2, :2])
+    r2 = rice(CHANNEL2, fxjax.Corridor(-0.8, 0.8, t_on=2.0), cov0=cov0[2:, 2:])
+    assert float(sol.p_hit[-1]) > 0.5  # a real test: most paths leave
+    np.testing.assert_allclose(sol.reliability, r1.reliability * r2.reliability, rtol=0,
+                               atol=1e-9)
+    assert sol.cov_y.shape == (TS.shape[0], 2, 2)
+
+
+def test_a_rectangle_very_wide_in_one_channel_is_the_1d_corridor():
+    region = fxjax.ConvexPolygon(rectangle(*map(jnp.asarray, (-0.7, 0.9, -1e4, 1e4))))
+    sol = fxjax.first_excursion(INDEPENDENT, region, 0.0, T1, ts=TS, **TIGHT)
+    ref = rice(CHANNEL1, fxjax.Corridor(-0.7, 0.9))
+    assert float(ref.p_hit[-1]) > 0.5
+    np.testing.assert_allclose(sol.reliability, ref.reliability, rtol=0, atol=1e-9)
+
+
+def test_a_jumping_rectangle_is_the_product_of_1d_piecewise_walls():
+    """A `PiecewiseRegion` break multiplies `P_a` by `P(F⁻ ∩ F⁺)/P(F⁻)`: for a rectangle
+    that narrows in channel 1 and widens in channel 2, the product of the scalar jump laws."""
+    before = rectangle(*map(jnp.asarray, (-1.2, 1.2, -0.7, 0.7)))
+    after = rectangle(*map(jnp.asarray, (-1.0, 0.8, -0.9, 0.9)))
+    region = fxjax.PiecewiseRegion(6.0, [before, after])
+    sol = fxjax.first_excursion(INDEPENDENT, region, 0.0, T1, ts=TS, **TIGHT)
+    r1 = rice(CHANNEL1, fxjax.Corridor(fxjax.PiecewiseWall(6.0, [-1.2, -1.0]),
+                                       fxjax.PiecewiseWall(6.0, [1.2, 0.8])))
+    r2 = rice(CHANNEL2, fxjax.Corridor(fxjax.PiecewiseWall(6.0, [-0.7, -0.9]),
+                                       fxjax.PiecewiseWall(6.0, [0.7, 0.9])))
+    np.testing.assert_allclose(sol.reliability, r1.reliability * r2.reliability, rtol=0,
+                               atol=1e-9)
+
+
+def _prob_dblquad(vertices, S):
+    """`P(y ∈ F)` by scipy's adaptive 2-D quadrature over vertical slices (the reference)."""
+    Sinv = np.linalg.inv(S)
+    c = 1 / (2 * np.pi * np.sqrt(np.linalg.det(S)))
+    k = len(vertices)
+
+    def bounds(x):
+        ys = []
+        for i in range(k):
+            a, b = vertices[i], vertices[(i + 1) % k]
+            if (a[0] - x) * (b[0] - x) <= 0 and a[0] != b[0]:
+                ys.append(a[1] + (x - a[0]) / (b[0] - a[0]) * (b[1] - a[1]))
+        return min(ys), max(ys)
+
+    def f(y, x):
+        v = np.array([x, y])
+        return c * np.exp(-0.5 * v @ Sinv @ v)
+
+    return scipy.integrate.dblquad(f, vertices[:, 0].min(), vertices[:, 0].max(),
+                                   lambda x: bounds(x)[0], lambda x: bounds(x)[1],
+                                   epsabs=1e-14, epsrel=1e-12)[0]
+
+
+@pytest.mark.parametrize("shift", [(0.2, -0.1), (1.4, 0.3)])
+def test_prob_in_a_correlated_hexagon_matches_adaptive_quadrature(shift):
+    """Origin inside and, shifted, outside the hexagon (the signed triangle decomposition)."""
+    theta = np.linspace(0, 2 * np.pi, 7)[:-1]
+    vertices = np.stack([1.5 * np.cos(theta) + shift[0], np.sin(theta) + shift[1]], -1)
+    S = np.array([[1.0, 0.3], [0.3, 0.5]])
+    p = float(jnp.exp(log_prob_in_region(jnp.asarray(vertices), jnp.asarray(S))))
+    np.testing.assert_allclose(p, _prob_dblquad(vertices, S), rtol=1e-11)
+
+
+@pytest.mark.parametrize("half", [(1000.0, 1.0), (1000.0, 3.99), (4.5, 1e4), (20.0, 30.0),
+                                  (0.05, 0.1)])
+def test_prob_in_a_rectangle_is_the_product_to_relative_rounding(half):
+    """`log P` keeps its relative accuracy when `1 − P` is tiny (20σ and 30σ: `1e-89`) and
+    when `P` is tiny, and long edges (`10⁴ σ`) cost nothing."""
+    a1, a2 = half
+    v = rectangle(*map(jnp.asarray, (-a1, a1, -a2, a2)))
+    ref = sum(np.log1p(-2 * scipy.stats.norm.sf(a)) if a > 1 else
+              np.log(scipy.stats.norm.cdf(a) - scipy.stats.norm.cdf(-a)) for a in half)
+    np.testing.assert_allclose(float(log_prob_in_region(v, jnp.eye(2))), ref, rtol=1e-11)
+
+
+def test_intersection_of_two_convex_polygons():
+    square = jnp.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    theta = np.linspace(0, 2 * np.pi, 7)[:-1]
+    hexagon = jnp.asarray(np.stack([1.2 * np.cos(theta), 1.2 * np.sin(theta)], -1))
+    both = jax.jit(intersect_polygons)(square, hexagon)
+    assert both.shape == (4 + 2 * 6, 2)
+    area = 0.5 * jnp.sum(both[:, 0] * jnp.roll(both[:, 1], -1)
+                         - both[:, 1] * jnp.roll(both[:, 0], -1))
+    xs = np.linspace(-1, 1, 1001)
+    X, Y = np.meshgrid(xs, xs)
+    pts = np.stack([X.ravel(), Y.ravel()], -1)
+    inside_hex = np.all(pts @ _normals(np.asarray(hexagon)).T
+                        <= _offsets(np.asarray(hexagon)) + 1e-12, axis=-1)
+    np.testing.assert_allclose(float(area), inside_hex.mean() * 4.0, rtol=3e-3)
+    empty = jax.jit(intersect_polygons)(square, hexagon + 10.0)
+    assert float(log_prob_in_region(empty, jnp.eye(2))) < -700
+
+
+def _normals(v):
+    e = np.roll(v, -1, axis=0) - v
+    return np.stack([e[:, 1], -e[:, 0]], -1) / np.linalg.norm(e, axis=-1)[:, None]
+
+
+def _offsets(v):
+    return np.sum(_normals(v) * v, axis=-1)
+
+
+# --------------------------------------------------------------------------------------
+# Gradients, jit, vmap, float32
+# --------------------------------------------------------------------------------------
+
+
+class ScaledHexagon(eqx.Module):
+    """A hexagon `scale(t) · (a cos θ, b sin θ) + c t` narrowing and drifting in time."""
+
+    a: jax.Array
+    b: jax.Array
+    drift: jax.Array
+
+    def __call__(self, t):
+        theta = jnp.linspace(0, 2 * jnp.pi, 7)[:-1]
+        shrink = 1.0 - 0.03 * t
+        return jnp.stack([self.a * shrink * jnp.cos(theta) + self.drift * t,
+                          self.b * shrink * jnp.sin(theta)], -1)
+
+
+def coupled_plant(k):
+    A = np.block([[A1, np.zeros((2, 2))], [np.zeros((2, 2)), A2]])
+    A = jnp.asarray(A).at[3, 0].set(k)  # channel 1 drives channel 2
+    return fxjax.LinearSystem(A, np.block([[G1, np.zeros((2, 1))], [np.zeros((2, 1)), G2]]),
+                              C2)
+
+
+def test_gradient_in_vertices_and_plant_matches_central_differences():
+    ts = jnp.array([4.0, 8.0])
+
+    def log_rel(p):
+        region = fxjax.ConvexPolygon(ScaledHexagon(p[0], p[1], p[2]))
+        sol = fxjax.first_excursion(coupled_plant(p[3]), region, 0.0, 8.0, ts=ts, **TIGHT)
+        return sol.log_reliability[-1]
+
+    p0 = jnp.array([1.6, 1.2, 0.05, 0.4])
+    f = jax.jit(log_rel)
+    grad = jax.jit(jax.grad(log_rel))(p0)
+    eps = 1e-5
+    fd = np.array([(f(p0.at[i].add(eps)) - f(p0.at[i].add(-eps))) / (2 * eps)
+                   for i in range(4)])
+    assert np.all(np.abs(fd) > 1e-3)
+    np.testing.assert_allclose(grad, fd, rtol=1e-5)
+
+
+def test_vmap_over_regions_and_float32():
+    def p_hit(a, dtype=jnp.float64):
+        region = fxjax.ConvexPolygon(ScaledHexagon(a, jnp.asarray(1.2, dtype),
+                                                   jnp.asarray(0.0, dtype)))
+        system = coupled_plant(0.4)
+        system = jax.tree.map(lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x,
+                              system)
+        return fxjax.first_excursion(system, region, 0.0, 8.0, ts=jnp.array([8.0], dtype)
+                                     ).p_hit[-1]
+
+    scales = jnp.array([1.4, 1.8])
+    batched = jax.jit(jax.vmap(p_hit))(scales)
+    single = jnp.stack([p_hit(a) for a in scales])
+    np.testing.assert_allclose(batched, single, rtol=1e-12)
+    assert float(batched[0]) > float(batched[1]) > 0.01  # wider is safer
+    p32 = p_hit(jnp.asarray(1.4, jnp.float32), jnp.float32)
+    assert p32.dtype == jnp.float32
+    np.testing.assert_allclose(float(p32), float(single[0]), rtol=1e-4)
+
+
+def test_gradient_from_rest_and_at_a_vertex_on_the_origin_is_finite():
+    """Σ(t0) = 0 (a singular output covariance) and a polygon that later passes over the
+    origin: values and gradients stay finite (double-where throughout)."""
+    def log_rel(drift):
+        region = fxjax.ConvexPolygon(ScaledHexagon(jnp.asarray(1.5), jnp.asarray(1.0), drift))
+        sol = fxjax.first_excursion(coupled_plant(0.4), region, 0.0, 8.0,
+                                    ts=jnp.array([0.0, 8.0]))
+        return jnp.sum(sol.log_reliability)
+
+    value, grad = jax.value_and_grad(log_rel)(jnp.asarray(0.3))  # leaves the origin behind
+    assert np.isfinite(float(value)) and np.isfinite(float(grad))
+    assert float(grad) < 0  # drifting away from the mean costs survival
+    v = jnp.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])  # the origin at a vertex
+    g = jax.grad(lambda v: log_prob_in_region(v, jnp.array([[1.0, 0.2], [0.2, 0.5]])))(v)
+    assert np.all(np.isfinite(np.asarray(g)))
+    g = jax.grad(lambda s: log_prob_in_region(v + 0.1, s * jnp.eye(2)))(0.0)
+    assert np.isfinite(float(g))
+
+
+# --------------------------------------------------------------------------------------
+# Bad input
+# --------------------------------------------------------------------------------------
+
+SQUARE = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+
+
+@pytest.mark.parametrize("vertices, message", [
+    (SQUARE[::-1], "counter-clockwise"),
+    (np.array([[-1.0, -1.0], [1.0, -1.0], [0.0, -0.5], [1.0, 1.0], [-1.0, 1.0]]), "convex"),
+    (np.array([[np.cos(a), np.sin(a)] for a in np.arange(5) * 4 * np.pi / 5]), "convex"),
+    (SQUARE[:2], "at least 3"),
+    (SQUARE + 2.0, "origin"),
+    (np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, -1.0], [-1.0, 1.0]]), "distinct"),
+    (np.ones((4, 3)), "(k, 2)"),
+])
+def test_bad_polygons_are_refused(vertices, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        fxjax.ConvexPolygon(vertices)
+
+
+def test_traced_bad_polygons_raise_inside_jit():
+    def p_hit(v):
+        return fxjax.first_excursion(INDEPENDENT, fxjax.ConvexPolygon(v), 0.0, 1.0,
+                                     ts=jnp.array([1.0])).p_hit
+
+    f = jax.jit(p_hit)
+    with pytest.raises(Exception, match="counter-clockwise"):
+        jax.block_until_ready(f(jnp.asarray(SQUARE[::-1])))
+    with pytest.raises(Exception, match="origin"):
+        jax.block_until_ready(f(jnp.asarray(SQUARE + 2.0)))
+
+
+def test_a_moving_polygon_without_the_origin_at_t_on_is_refused():
+    region = fxjax.ConvexPolygon(lambda t: jnp.asarray(SQUARE) + t, t_on=1.5)
+    with pytest.raises(Exception, match="origin"):
+        jax.block_until_ready(fxjax.first_excursion(INDEPENDENT, region, 0.0, 2.0,
+                                                    ts=jnp.array([2.0])).p_hit)
+
+
+def test_outputs_and_sets_must_match():
+    with pytest.raises(ValueError, match="two-channel"):
+        fxjax.first_excursion(CHANNEL1, fxjax.ConvexPolygon(SQUARE), 0.0, 1.0, ts=[1.0])
+    with pytest.raises(ValueError, match="region"):
+        fxjax.first_excursion(INDEPENDENT, fxjax.Corridor(-1.0, 1.0), 0.0, 1.0, ts=[1.0])
+    with pytest.raises(ValueError, match="region"):
+        fxjax.monte_carlo(INDEPENDENT, fxjax.Corridor(-1.0, 1.0), 0.0, 1.0, ts=[1.0],
+                          num_paths=10, key=jax.random.key(0))
+    with pytest.raises(ValueError, match="region"):
+        fxjax.importance_sampling(INDEPENDENT, fxjax.Corridor(-1.0, 1.0), 0.0, 1.0, ts=[1.0],
+                                  num_paths=10, key=jax.random.key(0))
+    with pytest.raises(ValueError, match="C @ G = 0"):
+        fxjax.LinearSystem(INDEPENDENT.A.value, INDEPENDENT.G.value,
+                           np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]))
+    with pytest.raises(ValueError, match="shape"):
+        fxjax.LinearSystem(np.eye(4), np.zeros((4, 1)), np.ones((3, 4)))
+    with pytest.raises(ValueError, match="rice"):
+        fxjax.first_excursion(INDEPENDENT, fxjax.ConvexPolygon(SQUARE), 0.0, 1.0, ts=[1.0],
+                              method="depletion")
+    with pytest.raises(ValueError, match="breaks"):
+        fxjax.PiecewiseRegion([2.0, 1.0], [SQUARE, SQUARE, SQUARE])
+    with pytest.raises(ValueError, match="t_on"):
+        fxjax.PiecewiseRegion(1.0, [fxjax.ConvexPolygon(SQUARE, t_on=0.5), SQUARE])
