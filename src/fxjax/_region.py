@@ -109,7 +109,7 @@ class AbstractRegion(eqx.Module):
         """Whether the region exists at `t` (`t ≥ t_on`; from the left `t > t_on`)."""
         if self.t_on is None:
             return jnp.ones(jnp.shape(t), bool)
-        return t >= self.t_on if side == "right" else t > self.t_on
+        return jnp.asarray(t >= self.t_on if side == "right" else t > self.t_on)
 
     def jump_times(self) -> Float[Array, " jumps"]:
         """`t_on` (if given) and the polygon's own jump times, `(jumps,)`."""

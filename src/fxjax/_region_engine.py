@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._hazards import AbstractHazard
 from ._region import AbstractRegion, region_checks
 from ._region_hazard import (
     RegionHazard,
@@ -164,7 +165,7 @@ def region_first_excursion(
     ts,
     cov0=None,
     mean0=None,
-    method="rice",
+    method: str | RegionHazard | AbstractHazard = "rice",
     solver=None,
     rtol=None,
     atol=None,
@@ -194,10 +195,8 @@ def region_first_excursion(
         if given:
             raise ValueError(f"{given} are options of the joint solve, not of "
                              "`engine='quadrature'` (use `num_panels`, `nodes_per_panel`)")
-        from ._region_quadrature import solve_region_quadrature
-
-        return solve_region_quadrature(problem, region, hazard, num_panels=num_panels,
-                                       nodes_per_panel=nodes_per_panel, throw=throw)
+        raise NotImplementedError("the quadrature engine for a region is not built yet; use "
+                                  "engine='joint'")
     if num_panels is not None or nodes_per_panel is not None:
         raise ValueError("`num_panels` and `nodes_per_panel` are options of "
                          "`engine='quadrature'`, not of the joint solve")

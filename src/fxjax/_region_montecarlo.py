@@ -23,17 +23,15 @@ from ._montecarlo import (
     _STEP_BLOCK,
     MonteCarloSolution,
     _build_grid,
-    _check_key,
     _concrete_float,
     _cubic_max,
     _noise_factor,
-    _positive_int,
     _transitions,
     default_dt,
 )
 from ._region import AbstractRegion
 from ._region_engine import check_region, make_region_problem
-from ._validation import Problem, check_problem
+from ._validation import Problem, check_choice, check_int, check_key, check_problem
 
 
 def _edge_lines(v):
@@ -156,15 +154,14 @@ def region_monte_carlo(system, region, t0, t1, *, ts, num_paths, key, dt=None, c
     `sample_y` `(trajectories, grid, 2)`."""
     problem = make_region_problem(system, region, t0, t1, ts, cov0, mean0)
     dtype = problem.dtype
-    num_paths = _positive_int(num_paths, "num_paths")
-    chunk_size = _positive_int(chunk_size, "chunk_size")
-    num_trajectories = _positive_int(num_trajectories, "num_trajectories", minimum=0)
+    num_paths = check_int("num_paths", num_paths)
+    chunk_size = check_int("chunk_size", chunk_size)
+    num_trajectories = check_int("num_trajectories", num_trajectories, minimum=0)
     if num_trajectories > num_paths:
         raise ValueError(f"`num_trajectories` = {num_trajectories} exceeds `num_paths` = "
                          f"{num_paths}")
-    if crossing not in ("hermite", "grid"):
-        raise ValueError(f"`crossing` must be 'hermite' or 'grid', got {crossing!r}")
-    key = _check_key(key)
+    check_choice("crossing", crossing, ("hermite", "grid"))
+    key = check_key(key)
     if rtol is None:
         rtol = max(1e-10, 100 * float(jnp.finfo(dtype).eps))
     if atol is None:
