@@ -13,6 +13,8 @@ import scipy.stats
 import fxjax
 from fxjax._region import intersect_polygons
 from fxjax._region_hazard import log_prob_in_region
+from fxjax._region_montecarlo import grid_bias
+from region_cases import CASES
 
 TIGHT = dict(rtol=1e-10, atol=1e-13)
 T1 = 12.0
@@ -247,6 +249,73 @@ def test_gradient_from_rest_and_at_a_vertex_on_the_origin_is_finite():
     assert np.all(np.isfinite(np.asarray(g)))
     g = jax.grad(lambda s: log_prob_in_region(v + 0.1, s * jnp.eye(2)))(0.0)
     assert np.isfinite(float(g))
+
+
+# --------------------------------------------------------------------------------------
+# Monte Carlo (the four cases at >= 1e5 paths are in benchmarks/region.py)
+# --------------------------------------------------------------------------------------
+
+MC_PATHS = 4000
+
+
+def _within(model, mc, stderr, *, rel=0.1, num_se=4.0):
+    """The issue's criterion where `1e-3 <= P_hit <= 0.5`: `|model - MC| <= 4 SE + 10 %`."""
+    model, mc, stderr = map(np.asarray, (model, mc, stderr))
+    judged = (mc >= 1e-3) & (mc <= 0.5)
+    ok = np.abs(model - mc) <= num_se * stderr + rel * mc
+    return judged, ok
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(CASES))
+def test_region_solve_agrees_with_monte_carlo(name):
+    """The four cases of `tests/region_cases.py` (rotated rectangle with correlated channels,
+    a narrowing drifting hexagon, switch-on plus a jump, a square with two equal channels)
+    within 4 SE + 10 % of Monte Carlo (4000 paths here: SE <= 0.008; the model error measured
+    at 1e5 paths is below 7 %, benchmarks/results/region.md)."""
+    case = CASES[name]()
+    args = (case["system"], case["region"], 0.0, case["t1"])
+    sol = fxjax.first_excursion(*args, ts=case["ts"], cov0=case["cov0"])
+    mc = fxjax.monte_carlo(*args, ts=case["ts"], cov0=case["cov0"], num_paths=MC_PATHS,
+                           key=jax.random.key(3))
+    judged, ok = _within(sol.p_hit, mc.p_hit, mc.stderr)
+    assert judged.sum() >= 3, (np.asarray(mc.p_hit), "too few times in the judged range")
+    assert np.all(ok[judged]), (np.asarray(sol.p_hit), np.asarray(mc.p_hit))
+    assert mc.mean_y.shape == (case["ts"].shape[0], 2)
+
+
+def test_the_worst_single_channel_is_clearly_wrong_where_the_region_is_right():
+    """Two equal independent channels in a square: the worst 1-D corridor sees about half of
+    the excursions (below 65 % of P_hit) and fails the criterion wherever `P_hit >= 0.05`;
+    the region solve passes."""
+    case = CASES["square_two_equal_channels"]()
+    args = (case["system"], case["region"], 0.0, case["t1"])
+    sol = fxjax.first_excursion(*args, ts=case["ts"])
+    mc = fxjax.monte_carlo(*args, ts=case["ts"], num_paths=MC_PATHS, key=jax.random.key(4))
+    one_d = np.max([fxjax.first_excursion(s, c, 0.0, case["t1"], ts=case["ts"],
+                                          method="rice").p_hit for s, c in case["one_d"]], 0)
+    judged, ok = _within(sol.p_hit, mc.p_hit, mc.stderr)
+    judged_1d, ok_1d = _within(one_d, mc.p_hit, mc.stderr)
+    assert judged.sum() >= 4 and np.all(ok[judged])
+    clear = judged_1d & (np.asarray(mc.p_hit) >= 0.05)  # where 4 SE is well below 10 %
+    assert clear.sum() >= 4 and not np.any(ok_1d[clear])
+    assert np.all(one_d[clear] < 0.65 * np.asarray(mc.p_hit)[clear])
+
+
+def test_monte_carlo_grid_bias_is_below_the_standard_error_when_the_step_is_halved():
+    """Paired: the same paths tested on the default grid and on it with every step halved
+    (`grid_bias`); the Hermite test changes `P_hit` by less than one SE of the estimate. The
+    grid-only test on the same paths at a
+    coarse step misses excursions (a real difference)."""
+    case = CASES["narrowing_hexagon"]()
+    args = (case["system"], case["region"], 0.0, case["t1"])
+    b = grid_bias(*args, ts=case["ts"], num_paths=MC_PATHS, key=jax.random.key(5))
+    assert np.all(np.abs(np.asarray(b["bias"])) <= np.asarray(b["fine"].stderr))
+    coarse = dict(ts=case["ts"], num_paths=MC_PATHS, key=jax.random.key(5), dt=0.4)
+    hermite = fxjax.monte_carlo(*args, **coarse)
+    grid = fxjax.monte_carlo(*args, crossing="grid", **coarse)
+    assert np.all(np.asarray(grid.num_hits) <= np.asarray(hermite.num_hits))
+    assert int(hermite.num_hits[-1] - grid.num_hits[-1]) > 0.03 * int(hermite.num_hits[-1])
 
 
 # --------------------------------------------------------------------------------------

@@ -427,7 +427,7 @@ def simulation_grid(problem: Problem, dt, rtol, atol):
 
 def monte_carlo(
     system: LinearSystem,
-    corridor: Corridor,
+    corridor: Corridor | AbstractRegion,
     t0: float | Float[ArrayLike, ""],
     t1: float | Float[ArrayLike, ""],
     *,
@@ -484,6 +484,19 @@ def monte_carlo(
 
     A validator, not a differentiable solver: the grid is built in Python from the times,
     and each chunk of paths runs as one jit-compiled `lax.scan` over the grid.
+
+    **A region** (`corridor` a `fxjax.ConvexPolygon` or `fxjax.PiecewiseRegion`, `C` of shape
+    `(2, q)`): the same exact transitions; a path has hit when `y` is outside the polygon.
+    At every grid point each edge's signed distance `g_i = n_i·y − c_i` is tested (outside:
+    some `g_i > 0`), and inside each step `g_i` is replaced by its cubic Hermite interpolant
+    from its values and slopes at both ends (`ġ_i = ṅ_i·y + n_i·ẏ − ċ_i`, `ẏ = C A x` since
+    `C G = 0`, the edges' motion from the vertex velocities), whose maximum over the step is
+    found in closed form: an excursion that starts and ends between two grid points is
+    found whenever the interpolant sees it, and the interpolant's error (`O(dt⁴)` in `g`)
+    is the only time-step bias (halving `dt` changes `P_hit` by less than the standard
+    error, `docs/regions.md`). At a jump of a `PiecewiseRegion` a path outside the new
+    polygon has hit. `mean_y`, `std_y` are then `(times, 2)`, `sample_y`
+    `(trajectories, grid, 2)`; `mean0` and a drift are not supported.
     """
     if isinstance(corridor, AbstractRegion):
         from ._region_montecarlo import region_monte_carlo  # a two-channel output

@@ -98,7 +98,10 @@ def _outside(y, n, c):
 @eqx.filter_jit
 def _run_chunk(g: _RegionGrid, C, init_factor, key: PRNGKeyArray, chunk: Int[Array, ""], *,
                chunk_size: int, num_paths: Int[Array, ""], hermite: Bool[Array, ""],
-               num_record: int):
+               num_record: int, paired: bool = False):
+    """One chunk of paths over the grid: hits per step, sums of `y` and `y²`, the recorded
+    outputs. `paired`: also the hits of the same paths tested on every other grid point only
+    (steps twice as long; the grid must be a halved one), per step (zero at odd points)."""
     dtype = C.dtype
     q = C.shape[-1]
     path_ids = chunk * chunk_size + jnp.arange(chunk_size)
@@ -111,38 +114,55 @@ def _run_chunk(g: _RegionGrid, C, init_factor, key: PRNGKeyArray, chunk: Int[Arr
     n0, c0, on0 = (p[0] for p in g.point)
     hit = valid & on0 & _outside(y, n0, c0)
 
-    def outputs(y, new):
+    def outputs(y, new, new_coarse, apart):
         yv = jnp.where(valid[:, None], y, 0.0)
-        return (jnp.sum(new, dtype=jnp.int32), jnp.sum(yv, 0), jnp.sum(yv * yv, 0)), \
-            y[:num_record]
+        return (jnp.sum(new, dtype=jnp.int32), jnp.sum(yv, 0), jnp.sum(yv * yv, 0),
+                jnp.sum(new_coarse, dtype=jnp.int32),
+                jnp.sum(valid & apart, dtype=jnp.int32)), y[:num_record]
 
-    out0 = outputs(y, hit)
-
-    def step(carry, k):
-        x, y, hit = carry
-        z = normal(jax.random.fold_in(key_steps, k), path_ids)
-        x_new = x @ g.phi[k].T + z @ g.noise[k].T
-        y_new = x_new @ C.T
-        n1, c1, on1 = (p[k + 1] for p in g.point)
-        outside = on1 & _outside(y_new, n1, c1)
-        # Between grid points: the cubic Hermite interpolant of each edge's signed distance.
-        v = x @ g.CA[k].T
-        v_new = x_new @ g.CA[k + 1].T
-        h = g.h[k]
-        na, ca, dna, dca, on_step = (p[k] for p in g.start)
-        nb, cb, dnb, dcb, _ = (p[k] for p in g.end)
+    def peak_between(x, x_new, y, y_new, k_start, k_end, h):
+        """The largest Hermite-interpolated signed distance of each edge over
+        `[t_{k_start}, t_{k_end + 1}]`, `(paths, edges)`."""
+        v = x @ g.CA[k_start].T
+        v_new = x_new @ g.CA[k_end + 1].T
+        na, ca, dna, dca, _ = (p[k_start] for p in g.start)
+        nb, cb, dnb, dcb, _ = (p[k_end] for p in g.end)
         g0 = y @ na.T - ca
         g1 = y_new @ nb.T - cb
         m0 = h * (y @ dna.T + v @ na.T - dca)
         m1 = h * (y_new @ dnb.T + v_new @ nb.T - dcb)
-        peak = _cubic_max(g0, g1, m0, m1)
-        between = on_step & jnp.any(peak > 0, axis=-1)
-        outside = outside | (hermite & between)
-        new = valid & ~hit & outside
-        return (x_new, y_new, hit | new), outputs(y_new, new)
+        return jnp.any(_cubic_max(g0, g1, m0, m1) > 0, axis=-1)
+
+    out0 = outputs(y, hit, hit, jnp.zeros_like(hit))
+
+    def step(carry, k):
+        x, y, hit, x_c, hit_c = carry
+        z = normal(jax.random.fold_in(key_steps, k), path_ids)
+        x_new = x @ g.phi[k].T + z @ g.noise[k].T
+        y_new = x_new @ C.T
+        n1, c1, on1 = (p[k + 1] for p in g.point)
+        at_point = on1 & _outside(y_new, n1, c1)
+        # Between grid points: the cubic Hermite interpolant of each edge's signed distance.
+        between = g.start[4][k] & peak_between(x, x_new, y, y_new, k, k, g.h[k])
+        new = valid & ~hit & (at_point | (hermite & between))
+        if paired:
+            # The same paths on the grid of every other point: [t_{k-1}, t_{k+1}], k odd.
+            kp = jnp.maximum(k - 1, 0)
+            y_c = x_c @ C.T
+            on_c = g.start[4][kp] & g.start[4][k]
+            between_c = on_c & peak_between(x_c, x_new, y_c, y_new, kp, k, g.h[kp] + g.h[k])
+            closes = (k % 2) == 1
+            new_c = closes & valid & ~hit_c & (at_point | (hermite & between_c))
+            x_c = jnp.where(closes, x_new, x_c)
+            hit_c = hit_c | new_c
+        else:
+            new_c = jnp.zeros_like(new)
+        # Paths that one test has found and the other not (paired: at the even points).
+        apart = (hit | new) != hit_c
+        return (x_new, y_new, hit | new, x_c, hit_c), outputs(y_new, new, new_c, apart)
 
     steps = jnp.arange(g.h.shape[0])
-    (_, _, hit), (stats, ys) = jax.lax.scan(step, (x, y, hit), steps)
+    (_, _, hit, _, _), (stats, ys) = jax.lax.scan(step, (x, y, hit, x, hit), steps)
     stats = tuple(jnp.concatenate([a[None], b]) for a, b in zip(out0[0], stats))
     return stats, jnp.concatenate([out0[1][None], ys]).transpose(1, 0, 2), hit[:num_record]
 
@@ -152,6 +172,17 @@ def region_monte_carlo(system, region, t0, t1, *, ts, num_paths, key, dt=None, c
                        progress=False, rtol=None, atol=None) -> MonteCarloSolution:
     """`monte_carlo` for a region (see its docstring): `mean_y`, `std_y` are `(times, 2)`,
     `sample_y` `(trajectories, grid, 2)`."""
+    return _simulate(system, region, t0, t1, ts=ts, num_paths=num_paths, key=key, dt=dt,
+                     cov0=cov0, mean0=mean0, chunk_size=chunk_size,
+                     num_trajectories=num_trajectories, crossing=crossing, progress=progress,
+                     rtol=rtol, atol=atol, paired=False)[0]
+
+
+def _simulate(system, region, t0, t1, *, ts, num_paths, key, dt, cov0, mean0, chunk_size,
+              num_trajectories, crossing, progress, rtol, atol, paired):
+    """`(solution, coarse hits, discordant paths)`. `paired` (for `grid_bias`): every step of
+    the grid is halved and the same paths are also tested on the original grid, whose hits
+    and the paths the two tests disagree on are returned at `ts` (else `None`)."""
     problem = make_region_problem(system, region, t0, t1, ts, cov0, mean0)
     dtype = problem.dtype
     num_paths = check_int("num_paths", num_paths)
@@ -178,6 +209,10 @@ def region_monte_carlo(system, region, t0, t1, *, ts, num_paths, key, dt=None, c
     region = jax.tree.map(lambda x: jnp.asarray(x, dtype) if eqx.is_array(x) and jnp.issubdtype(
         x.dtype, jnp.floating) else x, region)
     grid_np, ts_index = _build_grid(problem.t0, problem.t1, problem.ts, region, dt, dtype)
+    if paired:  # every step halved: the original grid is every other point
+        mid = 0.5 * (grid_np[:-1] + grid_np[1:])
+        grid_np = np.append(np.stack([grid_np[:-1], mid], -1).reshape(-1), grid_np[-1])
+        ts_index = 2 * ts_index
     num_steps = grid_np.shape[0] - 1
     padded = np.pad(grid_np, (0, -num_steps % _STEP_BLOCK), mode="edge")
     g, init_factor = _prepare(problem, region, jnp.asarray(padded, dtype),
@@ -196,12 +231,13 @@ def region_monte_carlo(system, region, t0, t1, *, ts, num_paths, key, dt=None, c
     for c in chunks:
         part, ys, hit = _run_chunk(g, C, init_factor, key, jnp.asarray(c),
                                    chunk_size=chunk_size, num_paths=jnp.asarray(num_paths),
-                                   hermite=hermite, num_record=num_trajectories)
+                                   hermite=hermite, num_record=num_trajectories,
+                                   paired=paired)
         if c == 0:
             sample_y, sample_hit = ys, hit
         totals = part if totals is None else tuple(a + b for a, b in zip(totals, part))
     assert totals is not None
-    new_hits, s1, s2 = totals
+    new_hits, s1, s2, new_hits_coarse, discordant = totals
     idx = jnp.asarray(ts_index)
     num_hits = jnp.cumsum(new_hits)[idx]
     p_hit = num_hits.astype(dtype) / num_paths
@@ -216,8 +252,33 @@ def region_monte_carlo(system, region, t0, t1, *, ts, num_paths, key, dt=None, c
         sample_ts = jnp.asarray(grid_np, dtype)
     else:
         sample_y = sample_hit = None
-    return MonteCarloSolution(
+    solution = MonteCarloSolution(
         ts=problem.ts, p_hit=p_hit, stderr=stderr, num_hits=num_hits, mean_y=mean_y,
         std_y=jnp.sqrt(var_y), num_paths=num_paths, num_steps=int(num_steps),
         dt=float(np.max(np.diff(grid_np))), crossing=crossing, sample_ts=sample_ts,
         sample_y=sample_y, sample_hit=sample_hit)
+    if paired:
+        return solution, jnp.cumsum(new_hits_coarse)[idx], discordant[idx]
+    return solution, None, None
+
+
+def grid_bias(system, region, t0, t1, *, ts, num_paths, key, dt=None, cov0=None,
+              chunk_size=8192):
+    """The time-step bias of the region Monte Carlo, paired: the same paths tested on a grid
+    of step `dt` and on that grid with every step halved. Returns a dict: `fine` (the
+    `MonteCarloSolution` on the halved grid), `p_coarse` (`P_hit` on the `dt` grid),
+    `bias` (`p_fine - p_coarse`, `(times,)`: what halving the step changes) and `bias_se`
+    (its standard error from the paths the two tests disagree on by each time, `sqrt(D) / N`),
+    `discordant` (`D`, `(times,)`)."""
+    if dt is None:
+        dt = default_dt(system, float(t0), float(t1))
+    fine, hits_coarse, discordant = _simulate(
+        system, region, t0, t1, ts=ts, num_paths=num_paths, key=key, dt=dt, cov0=cov0,
+        mean0=None, chunk_size=chunk_size, num_trajectories=0, crossing="hermite",
+        progress=False, rtol=None, atol=None, paired=True)
+    assert hits_coarse is not None and discordant is not None
+    diff = fine.num_hits - hits_coarse
+    n = fine.num_paths
+    return {"fine": fine, "p_coarse": hits_coarse / n, "bias": diff / n,
+            "bias_se": jnp.sqrt(discordant.astype(fine.p_hit.dtype)) / n,
+            "discordant": discordant}
