@@ -14,7 +14,7 @@ import fxjax
 from fxjax._region import intersect_polygons
 from fxjax._region_hazard import log_prob_in_region
 from fxjax._region_montecarlo import grid_bias
-from region_cases import CASES
+from region_cases import CASES, NarrowingHexagon
 
 TIGHT = dict(rtol=1e-10, atol=1e-13)
 T1 = 12.0
@@ -60,11 +60,13 @@ def rice(system, corridor, **kw):
 def test_independent_channels_in_a_moving_rectangle_are_the_product_of_two_1d_rice_solves():
     """For independent channels and an axis-aligned rectangle the flux through each edge is
     the scalar Rice flux of its wall times the other channel's inside probability, so
-    `h = h₁ + h₂` and `P_a = P_a¹ P_a²`, also with moving walls, a switch-on and a `cov0`."""
+    `h = h₁ + h₂` and `P_a = P_a¹ P_a²`, also with moving walls, a switch-on and a `cov0`
+    (the joint engine here; the other reductions run in the default quadrature engine)."""
     walls1 = (fxjax.SinusoidWall(-0.9, 0.15, 5.0), fxjax.SinusoidWall(1.1, 0.2, 3.0, 1.0))
     region = fxjax.ConvexPolygon(MovingRectangle(walls1, jnp.asarray(0.8)), t_on=2.0)
     cov0 = 0.05 * np.eye(4)
-    sol = fxjax.first_excursion(INDEPENDENT, region, 0.0, T1, ts=TS, cov0=cov0, **TIGHT)
+    sol = fxjax.first_excursion(INDEPENDENT, region, 0.0, T1, ts=TS, cov0=cov0, engine="joint",
+                                **TIGHT)
     r1 = rice(CHANNEL1, fxjax.Corridor(*walls1, t_on=2.0), cov0=cov0[:2, :2])
     r2 = rice(CHANNEL2, fxjax.Corridor(-0.8, 0.8, t_on=2.0), cov0=cov0[2:, 2:])
     assert float(sol.p_hit[-1]) > 0.5  # a real test: most paths leave
@@ -249,6 +251,51 @@ def test_gradient_from_rest_and_at_a_vertex_on_the_origin_is_finite():
     assert np.all(np.isfinite(np.asarray(g)))
     g = jax.grad(lambda s: log_prob_in_region(v + 0.1, s * jnp.eye(2)))(0.0)
     assert np.isfinite(float(g))
+
+
+# --------------------------------------------------------------------------------------
+# The quadrature engine (the default for a time-invariant plant)
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["narrowing_hexagon", "switch_on_and_jump"])
+def test_quadrature_engine_matches_the_joint_engine(name):
+    """At its defaults (`atol + rtol · P_hit` = 1e-10 + 1e-7 P_hit) against the joint solve
+    at rtol 1e-11: a moving polygon, and a switch-on plus a jump (panel ends at both)."""
+    case = CASES[name]()
+    args = (case["system"], case["region"], 0.0, case["t1"])
+    quad = fxjax.first_excursion(*args, ts=case["ts"], cov0=case["cov0"])
+    joint = fxjax.first_excursion(*args, ts=case["ts"], cov0=case["cov0"], engine="joint",
+                                  rtol=1e-11, atol=1e-14)
+    assert "quadrature_panels" in quad.stats and "quadrature_panels" not in joint.stats
+    p, ref = np.asarray(quad.p_hit), np.asarray(joint.p_hit)
+    assert ref[-1] > 0.1
+    assert np.all(np.abs(p - ref) <= 1e-10 + 1e-7 * ref)
+    assert np.all(np.asarray(quad.stats["error_estimate"]) <= 1e-10 + 1e-7 * p)
+
+
+def test_quadrature_error_control_refines_concretely_and_reports_under_jit():
+    """A grid too coarse for the tolerance: on concrete inputs the engine refines until its
+    estimate meets it; under `jit` (traced vertices) `throw=False` returns
+    `RESULTS.quadrature_tolerance_not_met` and `throw=True` raises."""
+    case = CASES["narrowing_hexagon"]()
+    system, t1, ts = case["system"], case["t1"], case["ts"]
+    coarse = dict(num_panels=2, nodes_per_panel=2, rtol=1e-9, atol=1e-12)
+    sol = fxjax.first_excursion(system, case["region"], 0.0, t1, ts=ts, **coarse)
+    assert int(sol.stats["quadrature_panels"]) > 2 and sol.result == fxjax.RESULTS.successful
+    ref = fxjax.first_excursion(system, case["region"], 0.0, t1, ts=ts, engine="joint",
+                                rtol=1e-11, atol=1e-14)
+    np.testing.assert_allclose(sol.p_hit, ref.p_hit, rtol=1e-7, atol=1e-11)
+
+    def solve(a, throw):
+        region = fxjax.ConvexPolygon(NarrowingHexagon(a, jnp.asarray(1.7), jnp.asarray(0.03),
+                                                      jnp.asarray(0.04)))
+        return fxjax.first_excursion(system, region, 0.0, t1, ts=ts, throw=throw, **coarse)
+
+    out = jax.jit(lambda a: solve(a, False))(jnp.asarray(2.2))
+    assert out.result == fxjax.RESULTS.quadrature_tolerance_not_met
+    with pytest.raises(Exception, match="error estimate"):
+        jax.block_until_ready(jax.jit(lambda a: solve(a, True).p_hit)(jnp.asarray(2.2)))
 
 
 # --------------------------------------------------------------------------------------

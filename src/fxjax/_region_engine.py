@@ -26,10 +26,15 @@ from ._region_hazard import (
     log_prob_in_region,
     resolve_region_hazard,
 )
-from ._solution import FirstExcursionSolution, log_reliability_from_parts
+from ._solution import (
+    FirstExcursionSolution,
+    _promote as promote_result,
+    log_reliability_from_parts,
+)
 from ._system import LinearSystem, covariance_rhs
 from ._validation import (
     Problem,
+    check_choice,
     check_problem,
     check_samples,
     default_tolerances,
@@ -85,10 +90,11 @@ def _output_cov(C, covs):
     return jnp.einsum("ri,...ij,sj->...rs", C, covs, C)
 
 
-def _assemble(problem, region, hazard, cum_hazard, covs, jumps, cov_jumps, stats, result):
-    """`FirstExcursionSolution` from `Λ` at `ts`, `Σ` at `ts` and at the jump times."""
-    system, dtype = problem.system, problem.dtype
-    C = system.C.astype(dtype)
+def region_log_reliability(problem, region, hazard, cum_hazard, jumps, cov_jumps):
+    """`log P_a` at `ts` from `Λ` at `ts` and `Σ` at the (clipped) jump times: the start
+    `P(y ∈ F(t0))` (where on), the jump factors, the hazard."""
+    dtype = problem.dtype
+    C = problem.system.C.astype(dtype)
     ts, t0 = problem.ts, problem.t0
     if jumps.shape[0]:
         S_jumps = _output_cov(C, cov_jumps)
@@ -99,14 +105,19 @@ def _assemble(problem, region, hazard, cum_hazard, covs, jumps, cov_jumps, stats
     S0 = _output_cov(C, problem.cov0)
     v0, _ = region.vertices_at(t0)
     log_n0 = jnp.where(region.is_on(t0), log_prob_in_region(v0, S0, hazard), 0.0)
-    log_rel = log_reliability_from_parts(ts, t0, log_n0, jumps, log_factors, cum_hazard)
+    return log_reliability_from_parts(ts, t0, log_n0, jumps, log_factors, cum_hazard)
+
+
+def region_solution(problem, log_rel, covs, stats, result) -> FirstExcursionSolution:
+    """The solution from `log P_a` and `Σ` at `ts` (`cov_y` `(..., times, 2, 2)`)."""
+    C = problem.system.C.astype(problem.dtype)
     covs = 0.5 * (covs + jnp.swapaxes(covs, -1, -2))
     cov_y = _output_cov(C, covs)
     shape = log_rel.shape
     return FirstExcursionSolution(
-        ts=jnp.broadcast_to(ts, shape), log_reliability=log_rel,
-        cov_y=jnp.broadcast_to(cov_y, shape + (2, 2)), cov=covs, stats=stats, result=result,
-        mean_y=jnp.zeros(shape + (2,), dtype))
+        ts=jnp.broadcast_to(problem.ts, shape), log_reliability=log_rel,
+        cov_y=jnp.broadcast_to(cov_y, shape + (2, 2)), cov=covs, stats=stats,
+        result=promote_result(result), mean_y=jnp.zeros(shape + (2,), problem.dtype))
 
 
 # --------------------------------------------------------------------------------------
@@ -152,8 +163,9 @@ def _solve_joint(problem: Problem, region: AbstractRegion, hazard: RegionHazard,
         (covs, lam), (cov_jumps, _) = sol.ys
     else:
         (covs, lam), cov_jumps = sol.ys, None
-    return _assemble(problem, region, hazard, lam * HAZARD_SCALE, covs, jumps, cov_jumps,
-                     sol.stats, sol.result)
+    log_rel = region_log_reliability(problem, region, hazard, lam * HAZARD_SCALE, jumps,
+                                     cov_jumps)
+    return region_solution(problem, log_rel, covs, sol.stats, sol.result)
 
 
 def region_first_excursion(
@@ -180,26 +192,34 @@ def region_first_excursion(
 ) -> FirstExcursionSolution:
     """`first_excursion` for a region (see its docstring): `method` is `"rice"` (or a
     `RegionHazard`; `"paper"`, the 1-D default, is taken to mean the same flux), `engine`
-    `"joint"`, `"quadrature"` (Gauss-Kronrod panels with an error estimate) or `"auto"`
-    (`"joint"`)."""
+    `"joint"`, `"quadrature"` (Gauss-Kronrod panels with an error estimate, the scalar
+    engine's contract) or `"auto"` (`"quadrature"` for a time-invariant plant when no option
+    of the joint solve alone is given, else `"joint"`)."""
     problem = make_region_problem(system, region, t0, t1, ts, cov0, mean0)
     hazard = resolve_region_hazard("rice" if method == "paper" else method)
-    if engine not in ("auto", "quadrature", "joint"):
-        raise ValueError(f"`engine` must be 'auto', 'quadrature' or 'joint', got {engine!r}")
-    joint_options = {"solver": solver, "rtol": rtol, "atol": atol,
-                     "stepsize_controller": stepsize_controller, "adjoint": adjoint, "dt0": dt0}
+    check_choice("engine", engine, ("auto", "quadrature", "joint"))
+    joint_options = {"solver": solver, "stepsize_controller": stepsize_controller,
+                     "adjoint": adjoint, "dt0": dt0}
     given = sorted(k for k, v in joint_options.items() if v is not None)
     if engine == "auto":
-        engine = "joint"
+        engine = "quadrature" if system.time_invariant and not given else "joint"
     if engine == "quadrature":
         if given:
             raise ValueError(f"{given} are options of the joint solve, not of "
-                             "`engine='quadrature'` (use `num_panels`, `nodes_per_panel`)")
-        raise NotImplementedError("the quadrature engine for a region is not built yet; use "
-                                  "engine='joint'")
+                             "`engine='quadrature'` (use `num_panels`, `nodes_per_panel`, "
+                             "`rtol`, `atol`, `max_steps`)")
+        from ._region_quadrature import solve_region_quadrature
+
+        return solve_region_quadrature(problem, region, hazard, num_panels=num_panels,
+                                       nodes_per_panel=nodes_per_panel, rtol=rtol, atol=atol,
+                                       max_steps=max_steps, throw=throw,
+                                       from_rest=cov0 is None)
     if num_panels is not None or nodes_per_panel is not None:
         raise ValueError("`num_panels` and `nodes_per_panel` are options of "
                          "`engine='quadrature'`, not of the joint solve")
+    if stepsize_controller is not None and (rtol is not None or atol is not None):
+        raise ValueError("`rtol`/`atol` would be ignored: the given `stepsize_controller` "
+                         "carries its own tolerances")
     rtol, atol = default_tolerances(problem.dtype, rtol, atol)
     solver = diffrax.Dopri8() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint

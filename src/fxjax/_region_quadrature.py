@@ -1,0 +1,126 @@
+"""The quadrature engine for a region: the scalar engine's grid (`fxjax._quadrature`: `Σ` in
+closed form at the nodes of Gauss-Kronrod panels, or from one ODE solve for a time-varying
+plant), the region's flux hazard at every node in one vectorised call, `Λ` by the rule's
+weights, and the same error control: the embedded Gauss rule's estimate of the error of
+`P_hit` must meet `atol + rtol · P_hit` at every report time, refined on concrete inputs,
+`eqx.error_if` / `RESULTS.quadrature_tolerance_not_met` under `jit`.
+
+`region_candidate` is one region on a shared grid; `first_excursion_batch` maps it over
+many regions (`fxjax._region_batch`).
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._quadrature._candidate import cumulative_error
+from ._quadrature._covariance import closed_form_applies
+from ._quadrature._engine import (
+    check_max_panels,
+    check_quadrature_options,
+    initial_num_panels,
+    p_hit_error,
+    quadrature_stats,
+    refine,
+    vouch,
+)
+from ._quadrature._grid import (
+    SharedGrid,
+    constant_base_grid,
+    interpolate,
+    make_grid,
+    report_weights,
+    split_at_jumps,
+)
+from ._region import AbstractRegion
+from ._region_engine import check_region, region_log_reliability, region_solution
+from ._region_hazard import RegionHazard, hazard_at
+from ._validation import Problem, check_problem, default_tolerances, is_concrete
+
+
+def region_candidate(region: AbstractRegion, *, own_jumps, problem: Problem,
+                     hazard: RegionHazard, grid: SharedGrid):
+    """`(log P_a (times,), error estimate of Λ (times,))` of one region on the shared grid.
+    `own_jumps (J,)` (or `None`): this region's jump times that are not panel ends of the
+    grid; they split its panels (`Σ` at the moved nodes from the covariance interpolants)."""
+    system, t0, t1, ts, dtype = problem.system, problem.t0, problem.t1, problem.ts, problem.dtype
+    rule = grid.rule
+    if own_jumps is not None and own_jumps.shape[0]:
+        breaks, nodes, cov = split_at_jumps(grid, own_jumps.astype(dtype), t0, t1)
+        weights = report_weights(breaks, ts, rule.weights, rule.integral_coefficients)
+        weights = weights.reshape(ts.shape[0], -1)
+    else:
+        breaks, nodes, cov, weights = grid.breaks, grid.nodes, grid.cov, grid.report_weights
+    flat_cov = cov.reshape((-1,) + cov.shape[-2:])
+    rate = jax.vmap(lambda t, S: hazard_at(hazard, system, region, t, S))(
+        nodes.reshape(-1), flat_cov).astype(dtype)
+    cum_hazard = weights @ rate
+    lambda_error = cumulative_error(breaks, ts, rate.reshape(nodes.shape), rule)
+    jumps = jnp.sort(region.jump_times().astype(dtype))
+    cov_jumps = interpolate(grid, jnp.clip(jumps, t0, t1)) if jumps.shape[0] else None
+    log_rel = region_log_reliability(problem, region, hazard, cum_hazard, jumps, cov_jumps)
+    return log_rel, lambda_error
+
+
+@eqx.filter_jit
+def solve_region_single(problem: Problem, region: AbstractRegion, hazard: RegionHazard, *,
+                        num_panels, nodes_per_panel, grading, covariance, rtol, atol,
+                        max_panels, enforce, throw, base_grid=None):
+    """The quadrature engine for one region: every jump time of the region a panel end.
+    Returns the solution and the excess of the error estimate over the tolerance."""
+    problem = check_problem(problem)
+    dtype = problem.dtype
+    jumps = region.jump_times().astype(dtype)
+    cov_rtol, cov_atol = default_tolerances(dtype, kind="covariance")
+    grid, result, stats = make_grid(problem, jumps if jumps.shape[0] else None,
+                                    base=base_grid, num_panels=num_panels,
+                                    nodes_per_panel=nodes_per_panel, grading=grading,
+                                    covariance=covariance, solver=diffrax.Tsit5(),
+                                    rtol=cov_rtol, atol=cov_atol, max_steps=4096,
+                                    throw=throw, shared_mean=False)
+    log_rel, lambda_error = region_candidate(region, own_jumps=None, problem=problem,
+                                             hazard=hazard, grid=grid)
+    log_rel = check_region(problem, region, log_rel)
+    estimate, excess = p_hit_error(log_rel, lambda_error, rtol, atol)
+    log_rel, result = vouch(log_rel, result, excess, num_panels=num_panels,
+                            max_panels=max_panels, enforce=enforce, throw=throw)
+    stats = dict(stats, **quadrature_stats(grid), error_estimate=estimate)
+    stats.setdefault("num_steps", stats["quadrature_panels"])
+    solution = region_solution(problem, log_rel, interpolate(grid, problem.ts), stats, result)
+    return solution, excess
+
+
+def solve_region_quadrature(problem: Problem, region: AbstractRegion, hazard: RegionHazard,
+                            *, num_panels, nodes_per_panel, rtol, atol, max_steps, throw,
+                            from_rest):
+    """`first_excursion(system, region, engine="quadrature")`: the options of the scalar
+    engine, the starting grid from the problem, refined on concrete inputs, the contract
+    enforced under `jit`."""
+    closed_form = closed_form_applies(problem.system)
+    num_panels, nodes_per_panel, grading = check_quadrature_options(
+        num_panels, nodes_per_panel, None, time_invariant=closed_form, from_rest=from_rest)
+    max_panels = check_max_panels(max_steps)
+    covariance = "closed_form" if closed_form else "ode"
+    rtol, atol = default_tolerances(problem.dtype, rtol, atol, kind="p_hit")
+    if num_panels is None:
+        num_panels = initial_num_panels(problem, (), max_panels=max_panels)
+    num_panels = min(num_panels, max_panels)
+    concrete = is_concrete(*jax.tree.leaves((problem, region)))
+
+    def solve(panels, enforce):
+        base = constant_base_grid(problem, covariance=covariance, num_panels=panels,
+                                  nodes_per_panel=nodes_per_panel, grading=grading,
+                                  shared_mean=False)
+        return solve_region_single(problem, region, hazard, num_panels=panels,
+                                   nodes_per_panel=nodes_per_panel, grading=grading,
+                                   covariance=covariance, rtol=rtol, atol=atol,
+                                   max_panels=max_panels, enforce=enforce, throw=throw,
+                                   base_grid=base)
+
+    if not concrete:
+        return solve(num_panels, True)[0]
+    return refine(solve, num_panels, max_panels=max_panels, nodes_per_panel=nodes_per_panel,
+                  throw=throw)
