@@ -298,6 +298,36 @@ def test_quadrature_error_control_refines_concretely_and_reports_under_jit():
         jax.block_until_ready(jax.jit(lambda a: solve(a, True).p_hit)(jnp.asarray(2.2)))
 
 
+def test_batch_of_regions_matches_single_joint_solves():
+    """`first_excursion_batch(system, region_fn, params)`: hexagons sharing one `Σ`, and
+    regions whose switch-on and break times are parameters (each candidate's own panel
+    ends), candidate by candidate against the joint engine."""
+    case = CASES["narrowing_hexagon"]()
+    system, t1, ts = case["system"], case["t1"], case["ts"]
+
+    def hexagon(p):
+        return fxjax.ConvexPolygon(NarrowingHexagon(p[0], p[1], p[2], p[3]))
+
+    def jumping(p):
+        return fxjax.PiecewiseRegion(p[0], [rectangle(*map(jnp.asarray, (-1.6, 1.6, -1.4, 1.4))),
+                                            rectangle(*map(jnp.asarray, (-1.1, 1.3, -1.2, 1.0)))],
+                                     t_on=p[1])
+
+    for fn, params in ((hexagon, jnp.array([[2.2, 1.7, 0.03, 0.04], [1.9, 2.0, 0.0, -0.05]])),
+                       (jumping, jnp.array([[6.0, 2.0], [5.3, 1.1], [8.2, 0.4]]))):
+        batch = fxjax.first_excursion_batch(system, fn, params, 0.0, t1, ts=ts)
+        assert batch.p_hit.shape == (params.shape[0], ts.shape[0])
+        assert batch.cov_y.shape == (params.shape[0], ts.shape[0], 2, 2)
+        for i in range(params.shape[0]):
+            ref = fxjax.first_excursion(system, fn(params[i]), 0.0, t1, ts=ts, engine="joint",
+                                        rtol=1e-11, atol=1e-14)
+            assert float(ref.p_hit[-1]) > 0.05
+            np.testing.assert_allclose(batch.p_hit[i], ref.p_hit, rtol=1e-7, atol=1e-10)
+    with pytest.raises(TypeError, match="region"):
+        fxjax.first_excursion_batch(system, lambda p: fxjax.Corridor(-p, p), jnp.ones(2), 0.0,
+                                    t1, ts=ts)
+
+
 # --------------------------------------------------------------------------------------
 # Monte Carlo (the four cases at >= 1e5 paths are in benchmarks/region.py)
 # --------------------------------------------------------------------------------------

@@ -160,7 +160,25 @@ def first_excursion_batch(
     `chunk_size`, an unknown `covariance`, `"closed_form"` for a time-varying plant (or a
     time-varying drift), a `drift_fn` that is not callable, or no `devices`. Traced values
     are checked with `eqx.error_if`, for every candidate.
+
+    **Regions:** for a two-channel output (`C` of shape `(2, q)`), `corridor_fn` returns a
+    region (`fxjax.ConvexPolygon`, `fxjax.PiecewiseRegion`) and every candidate gets the
+    flux hazard of `first_excursion(system, region, ...)` on the shared grid, with the same
+    error control; `cov_y` is then `(batch, times, 2, 2)`. `mean0`, `drift_fn`, `grading`,
+    `covariance`, `solver` and `devices` are not options there.
     """
+    if isinstance(system, LinearSystem) and system.C.ndim == 2:
+        unsupported = {"drift_fn": drift_fn, "grading": grading, "solver": solver,
+                       "devices": devices}
+        given = sorted(k for k, v in unsupported.items() if v is not None)
+        if given or covariance != "auto":
+            raise ValueError(f"{given or ['covariance']} are not options of a batch of regions")
+        from ._region_quadrature import region_first_excursion_batch
+
+        return region_first_excursion_batch(
+            system, corridor_fn, params, t0, t1, ts=ts, cov0=cov0, mean0=mean0, method=method,
+            num_panels=num_panels, nodes_per_panel=nodes_per_panel, rtol=rtol, atol=atol,
+            max_steps=max_steps, chunk_size=chunk_size, throw=throw)
     problem = make_problem(system, None, t0, t1, ts, cov0, mean0)
     if drift_fn is not None and not callable(drift_fn):
         raise TypeError(f"`drift_fn` must be a callable `params -> drift`, got {drift_fn!r}")

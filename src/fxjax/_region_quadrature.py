@@ -15,7 +15,9 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from ._batch import _abstract_probe
 from ._quadrature._candidate import cumulative_error
 from ._quadrature._covariance import closed_form_applies
 from ._quadrature._engine import (
@@ -36,8 +38,13 @@ from ._quadrature._grid import (
     split_at_jumps,
 )
 from ._region import AbstractRegion
-from ._region_engine import check_region, region_log_reliability, region_solution
-from ._region_hazard import RegionHazard, hazard_at
+from ._region_engine import (
+    check_region,
+    make_region_problem,
+    region_log_reliability,
+    region_solution,
+)
+from ._region_hazard import RegionHazard, hazard_at, resolve_region_hazard
 from ._validation import Problem, check_problem, default_tolerances, is_concrete
 
 
@@ -124,3 +131,121 @@ def solve_region_quadrature(problem: Problem, region: AbstractRegion, hazard: Re
         return solve(num_panels, True)[0]
     return refine(solve, num_panels, max_panels=max_panels, nodes_per_panel=nodes_per_panel,
                   throw=throw)
+
+
+# --------------------------------------------------------------------------------------
+# Many regions sharing one Σ: first_excursion_batch(system, region_fn, params, ...)
+# --------------------------------------------------------------------------------------
+
+
+def _check_is_region(region):
+    if not isinstance(region, AbstractRegion):
+        raise TypeError("for a two-channel output (`C` of shape (2, q)) `corridor_fn` must "
+                        "return a region (fxjax.ConvexPolygon, fxjax.PiecewiseRegion), got "
+                        f"{type(region).__name__}")
+
+
+def region_first_excursion_batch(system, region_fn, params, t0, t1, *, ts, cov0, mean0,
+                                 method, num_panels, nodes_per_panel, rtol, atol, max_steps,
+                                 chunk_size, throw):
+    """`first_excursion_batch` for regions: `region_fn(p)` one candidate region; `Σ` shared
+    on one grid (closed form for a time-invariant plant), each candidate's hazard at the
+    nodes, its own jump times splitting its panels where they depend on `p` (constant ones
+    are panel ends of the shared grid). The error control of `first_excursion`."""
+    problem = make_region_problem(system, None, t0, t1, ts, cov0, mean0)
+    if not callable(region_fn):
+        raise TypeError(f"`corridor_fn` must be a callable `params -> region`, got "
+                        f"{region_fn!r}")
+    leaves = [jnp.asarray(x) for x in jax.tree.leaves(params)]
+    if not leaves or any(x.ndim == 0 for x in leaves):
+        raise ValueError("every leaf of `params` needs a leading batch axis")
+    sizes = {x.shape[0] for x in leaves}
+    if len(sizes) != 1 or 0 in sizes:
+        raise ValueError(f"the leaves of `params` must share a non-empty leading batch axis, "
+                         f"got sizes {sorted(sizes)}")
+    batch = sizes.pop()
+    hazard = resolve_region_hazard("rice" if method == "paper" else method)
+    closed_form = closed_form_applies(system)
+    num_panels, nodes_per_panel, grading = check_quadrature_options(
+        num_panels, nodes_per_panel, None, time_invariant=closed_form,
+        from_rest=cov0 is None)
+    max_panels = check_max_panels(max_steps)
+    covariance = "closed_form" if closed_form else "ode"
+    rtol, atol = default_tolerances(problem.dtype, rtol, atol, kind="p_hit")
+    if chunk_size is None:
+        chunk_size = -(-batch // -(-batch // 2048))
+    if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+        raise ValueError(f"`chunk_size` must be a positive integer, got {chunk_size!r}")
+    first = jax.tree.map(lambda x: jnp.asarray(x)[0], params)
+    probe = eqx.filter_eval_shape(region_fn, first)
+    _check_is_region(probe)
+    if num_panels is None:
+        num_panels = initial_num_panels(problem, (), max_panels=max_panels)
+    num_panels = min(num_panels, max_panels)
+
+    def solve(panels, enforce):
+        base = constant_base_grid(problem, covariance=covariance, num_panels=panels,
+                                  nodes_per_panel=nodes_per_panel, grading=grading,
+                                  shared_mean=False)
+        return _solve_region_batch(problem, region_fn, params, hazard, num_panels=panels,
+                                   nodes_per_panel=nodes_per_panel, grading=grading,
+                                   covariance=covariance, rtol=rtol, atol=atol,
+                                   max_panels=max_panels, enforce=enforce,
+                                   chunk_size=int(chunk_size), throw=throw, batch=batch,
+                                   base_grid=base)
+
+    if not is_concrete(*leaves, *jax.tree.leaves(problem)):
+        return solve(num_panels, True)[0]
+    return refine(solve, num_panels, max_panels=max_panels, nodes_per_panel=nodes_per_panel,
+                  throw=throw)
+
+
+@eqx.filter_jit
+def _solve_region_batch(problem: Problem, region_fn, params, hazard, *, num_panels,
+                        nodes_per_panel, grading, covariance, rtol, atol, max_panels, enforce,
+                        chunk_size, throw, batch, base_grid=None):
+    problem = check_problem(problem)
+    dtype = problem.dtype
+    params = jax.tree.map(jnp.asarray, params)
+    # Jump times that do not depend on the parameters are panel ends of the shared grid;
+    # the others split each candidate's own panels.
+    jumps_probe = _abstract_probe(lambda p: region_fn(p).jump_times(),
+                                  jax.tree.map(lambda x: x[0], params))
+    shared = is_concrete(jumps_probe)
+    shared_jumps = jnp.asarray(jumps_probe, dtype) if shared and jumps_probe.shape[0] else None
+    cov_rtol, cov_atol = default_tolerances(dtype, kind="covariance")
+    grid, result, stats = make_grid(problem, shared_jumps, base=base_grid,
+                                    num_panels=num_panels, nodes_per_panel=nodes_per_panel,
+                                    grading=grading, covariance=covariance,
+                                    solver=diffrax.Tsit5(), rtol=cov_rtol, atol=cov_atol,
+                                    max_steps=4096, throw=throw, shared_mean=False)
+
+    def one(p):
+        region = region_fn(p)
+        own = None if shared else region.jump_times()
+        log_rel, lambda_error = region_candidate(region, own_jumps=own, problem=problem,
+                                                 hazard=hazard, grid=grid)
+        return check_region(problem, region, log_rel), lambda_error
+
+    num_chunks = -(-batch // chunk_size)
+    padded = num_chunks * chunk_size
+
+    def pad(leaf):
+        extra = jnp.broadcast_to(leaf[-1:], (padded - batch,) + leaf.shape[1:])
+        leaf = jnp.concatenate([leaf, extra]) if padded > batch else leaf
+        return leaf.reshape((num_chunks, chunk_size) + leaf.shape[1:])
+
+    chunks = jax.tree.map(pad, params)
+    if num_chunks == 1:
+        outs = jax.tree.map(lambda x: x[None], jax.vmap(one)(jax.tree.map(lambda c: c[0],
+                                                                         chunks)))
+    else:
+        outs = jax.lax.map(jax.vmap(one), chunks)
+    log_rel, lambda_error = jax.tree.map(lambda x: x.reshape((padded,) + x.shape[2:])[:batch],
+                                         outs)
+    estimate, excess = p_hit_error(log_rel, lambda_error, rtol, atol)
+    log_rel, result = vouch(log_rel, result, excess, num_panels=num_panels,
+                            max_panels=max_panels, enforce=enforce, throw=throw)
+    stats = dict(stats, **quadrature_stats(grid), error_estimate=estimate)
+    solution = region_solution(problem, log_rel, interpolate(grid, problem.ts), stats, result)
+    return solution, excess
