@@ -214,6 +214,30 @@ def test_gradient_in_vertices_and_plant_matches_central_differences():
     np.testing.assert_allclose(grad, fd, rtol=1e-5)
 
 
+@pytest.mark.parametrize("engine", ["quadrature", pytest.param("joint", marks=pytest.mark.slow)])
+def test_gradient_in_switch_on_and_break_times_matches_central_differences(engine):
+    """`t_on` and a `PiecewiseRegion` break as differentiable times (the jump factors move
+    with them, and the panels or steps end on them)."""
+    before = rectangle(*map(jnp.asarray, (-1.6, 1.6, -1.4, 1.4)))
+    after = rectangle(*map(jnp.asarray, (-1.1, 1.3, -1.2, 1.0)))
+    ts = jnp.array([5.0, 9.0])
+
+    def log_rel(times):
+        region = fxjax.PiecewiseRegion(times[0], [before, after], t_on=times[1])
+        sol = fxjax.first_excursion(coupled_plant(0.4), region, 0.0, 9.0, ts=ts, engine=engine,
+                                    **TIGHT)
+        return jnp.sum(sol.log_reliability)
+
+    x0 = jnp.array([6.0, 3.0])
+    grad = jax.jit(jax.grad(log_rel))(x0)
+    f = jax.jit(log_rel)
+    eps = 1e-5
+    fd = np.array([(f(x0.at[i].add(eps)) - f(x0.at[i].add(-eps))) / (2 * eps)
+                   for i in range(2)])
+    assert np.all(np.abs(fd) > 1e-3)
+    np.testing.assert_allclose(grad, fd, rtol=1e-5)
+
+
 def test_vmap_over_regions_and_float32():
     def p_hit(a, dtype=jnp.float64):
         region = fxjax.ConvexPolygon(ScaledHexagon(a, jnp.asarray(1.2, dtype),
