@@ -86,6 +86,7 @@ nav:
       - Low damping: low_damping.md
       - Log space, float32 and float64: numerics.md
       - A known drift (nonzero mean): drift.md
+      - "Regions: a two-channel output in a polygon": regions.md
       - Rare events and importance sampling: rare_events.md
   - How-to guides:
       - Score many corridors: guides/batch.md

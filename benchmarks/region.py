@@ -9,8 +9,9 @@ Measures
 - `first_excursion_batch` over 1000 candidate hexagons sharing one `Σ`.
 
 Monte Carlo results are cached in `benchmarks/results/region_mc.json` (`--fresh-mc` reruns
-them). Run: `PYTHONPATH=src python benchmarks/region.py [--quick] [--fresh-mc]`
--> benchmarks/results/region.md
+them; `--mc-only` skips the timings). Run:
+`PYTHONPATH=src python benchmarks/region.py [--quick] [--fresh-mc] [--mc-only]`
+-> benchmarks/results/region.md (`--quick`: a smoke run at tiny sizes, to a temporary folder)
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import json
 import os
 import pathlib
 import sys
+import tempfile
 import time
 
 import jax
@@ -31,15 +33,16 @@ HERE = pathlib.Path(__file__).parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "tests"))
 import fxjax  # noqa: E402
-from _timing import machine  # noqa: E402
+from _timing import alternating, compile_time, machine  # noqa: E402
 from fxjax._region_montecarlo import grid_bias  # noqa: E402
 from region_cases import CASES, NarrowingHexagon  # noqa: E402
 
 QUICK = "--quick" in sys.argv
 FRESH = "--fresh-mc" in sys.argv or QUICK
 NUM_PATHS = 4000 if QUICK else 100_000
-OUT = HERE / "results"
-MC_CACHE = OUT / ("region_mc_quick.json" if QUICK else "region_mc.json")
+# --quick (a smoke run) writes to a temporary folder, not over the results.
+OUT = pathlib.Path(tempfile.mkdtemp()) if QUICK else HERE / "results"
+MC_CACHE = OUT / "region_mc.json"
 
 
 def run_mc():
@@ -130,13 +133,71 @@ def main():
     lines += accuracy_section(cache)
     if "--mc-only" not in sys.argv:
         lines += speed_section()
-    name = "region_quick.md" if QUICK else "region.md"
-    (OUT / name).write_text("\n".join(lines) + "\n")
+        lines += [f"Load average at the end: {' '.join(f'{x:.1f}' for x in os.getloadavg())} "
+                  "(the machine is shared: timings under load are slower than on a quiet "
+                  "machine).", ""]
+    (OUT / "region.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
 def speed_section():
-    return []
+    """One hexagon solve at the defaults (jit-compiled, 7 report times), the joint engine,
+    Monte Carlo at SE 0.001, and a batch of 1000 hexagons."""
+    case = CASES["narrowing_hexagon"]()
+    system, t1, ts = case["system"], case["t1"], jnp.asarray(case["ts"])
+    p0 = jnp.array([2.2, 1.7, 0.03, 0.04])
+
+    def region_fn(p):
+        return fxjax.ConvexPolygon(NarrowingHexagon(p[0], p[1], p[2], p[3]))
+
+    def solve(p, engine="auto"):
+        return fxjax.first_excursion(system, region_fn(p), 0.0, t1, ts=ts,
+                                     engine=engine).p_hit
+
+    default = jax.jit(solve)
+    joint = jax.jit(lambda p: solve(p, "joint"))
+    compile_default = compile_time(lambda: default(p0))
+    compile_joint = compile_time(lambda: joint(p0))
+    times = alternating({"default": lambda: default(p0), "joint": lambda: joint(p0)})
+    p_final = float(default(p0)[-1])
+    num_mc = int(np.ceil(p_final * (1 - p_final) / 1e-6))
+    mc_args = (system, region_fn(p0), 0.0, t1)
+    fxjax.monte_carlo(*mc_args, ts=ts, num_paths=1000, key=jax.random.key(0))  # compile
+    start = time.perf_counter()
+    mc = fxjax.monte_carlo(*mc_args, ts=ts, num_paths=num_mc, key=jax.random.key(1))
+    jax.block_until_ready(mc.p_hit)
+    mc_seconds = time.perf_counter() - start
+    n = 10 if QUICK else 1000
+    rng = np.random.default_rng(0)
+    params = jnp.asarray(np.stack([rng.uniform(1.8, 2.6, n), rng.uniform(1.4, 2.0, n),
+                                   rng.uniform(0.0, 0.04, n), rng.uniform(-0.05, 0.05, n)],
+                                  -1))
+
+    def batch():
+        return fxjax.first_excursion_batch(system, region_fn, params, 0.0, t1, ts=ts).p_hit
+
+    compile_batch = compile_time(batch)
+    batch_seconds = alternating({"batch": batch}, repeats=3)["batch"]
+    out = np.asarray(batch())
+    check = [0, n // 2, n - 1]
+    errs = [float(np.max(np.abs(out[i] - np.asarray(fxjax.first_excursion(
+        system, region_fn(params[i]), 0.0, t1, ts=ts, engine="joint", rtol=1e-11,
+        atol=1e-14).p_hit)))) for i in check]
+    return ["## Speed (float64)", "",
+            "The narrowing hexagon on the 4-state plant, 7 report times, `jax.jit` of "
+            "`first_excursion(...).p_hit` at the defaults (the quadrature engine), medians "
+            "of alternated runs after compilation.", "",
+            "| | time | |", "|---|---|---|",
+            f"| one solve, default engine | {1e3 * times['default']:.2f} ms | compile "
+            f"{compile_default:.1f} s; target ≤ 1 ms |",
+            f"| one solve, `engine=\"joint\"` | {1e3 * times['joint']:.2f} ms | compile "
+            f"{compile_joint:.1f} s |",
+            f"| Monte Carlo at SE 0.001 ({num_mc:,} paths, P_hit = {p_final:.3f}) | "
+            f"{mc_seconds:.1f} s | {mc_seconds / times['default']:,.0f}× one solve; "
+            "target ≥ 1000× |",
+            f"| `first_excursion_batch`, {n} hexagons | {batch_seconds:.3f} s | compile "
+            f"{compile_batch:.1f} s; max \\|ΔP_hit\\| against the joint engine "
+            f"{max(errs):.1e} (3 candidates); target ≤ 0.5 s |", ""]
 
 
 if __name__ == "__main__":
