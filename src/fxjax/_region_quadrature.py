@@ -23,7 +23,6 @@ from ._quadrature._covariance import closed_form_applies
 from ._quadrature._engine import (
     check_max_panels,
     check_quadrature_options,
-    initial_num_panels,
     p_hit_error,
     quadrature_stats,
     refine,
@@ -46,6 +45,12 @@ from ._region_engine import (
 )
 from ._region_hazard import RegionHazard, hazard_at, resolve_region_hazard
 from ._validation import Problem, check_problem, default_tolerances, is_concrete
+
+# The starting panels for a region: half the scalar engine's 16 (the dyadic start from rest
+# adds 4). A region's hazard costs ~100 scalar ones (edges × edge nodes), and on the cases of
+# tests/region_cases.py 8 panels meet the default tolerance with an estimate below 2e-11 (the
+# error against a tight joint solve below 3e-13); concrete inputs refine where they do not.
+REGION_NUM_PANELS = 8
 
 
 def region_candidate(region: AbstractRegion, *, own_jumps, problem: Problem,
@@ -113,7 +118,7 @@ def solve_region_quadrature(problem: Problem, region: AbstractRegion, hazard: Re
     covariance = "closed_form" if closed_form else "ode"
     rtol, atol = default_tolerances(problem.dtype, rtol, atol, kind="p_hit")
     if num_panels is None:
-        num_panels = initial_num_panels(problem, (), max_panels=max_panels)
+        num_panels = REGION_NUM_PANELS
     num_panels = min(num_panels, max_panels)
     concrete = is_concrete(*jax.tree.leaves((problem, region)))
 
@@ -180,7 +185,7 @@ def region_first_excursion_batch(system, region_fn, params, t0, t1, *, ts, cov0,
     probe = eqx.filter_eval_shape(region_fn, first)
     _check_is_region(probe)
     if num_panels is None:
-        num_panels = initial_num_panels(problem, (), max_panels=max_panels)
+        num_panels = REGION_NUM_PANELS
     num_panels = min(num_panels, max_panels)
 
     def solve(panels, enforce):
