@@ -51,6 +51,7 @@ from ._validation import Problem, check_problem, default_tolerances, is_concrete
 # tests/region_cases.py 8 panels meet the default tolerance with an estimate below 2e-11 (the
 # error against a tight joint solve below 3e-13); concrete inputs refine where they do not.
 REGION_NUM_PANELS = 8
+REGION_CHUNK_SIZE = 32
 
 
 def region_candidate(region: AbstractRegion, *, own_jumps, problem: Problem,
@@ -178,7 +179,10 @@ def region_first_excursion_batch(system, region_fn, params, t0, t1, *, ts, cov0,
     covariance = "closed_form" if closed_form else "ode"
     rtol, atol = default_tolerances(problem.dtype, rtol, atol, kind="p_hit")
     if chunk_size is None:
-        chunk_size = -(-batch // -(-batch // 2048))
+        # Small chunks (lax.map over them): a region's per-node work is (edges × edge nodes)
+        # wide, and 1000 candidates at once are memory-bound (1000 hexagons: 2.6 s at once,
+        # 1.7-1.8 s in chunks of 8 to 128 on a 2-core CPU).
+        chunk_size = min(batch, REGION_CHUNK_SIZE)
     if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
         raise ValueError(f"`chunk_size` must be a positive integer, got {chunk_size!r}")
     first = jax.tree.map(lambda x: jnp.asarray(x)[0], params)
