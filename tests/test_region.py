@@ -81,6 +81,9 @@ def test_a_rectangle_very_wide_in_one_channel_is_the_1d_corridor():
     ref = rice(CHANNEL1, fxjax.Corridor(-0.7, 0.9))
     assert float(ref.p_hit[-1]) > 0.5
     np.testing.assert_allclose(sol.reliability, ref.reliability, rtol=0, atol=1e-9)
+    # risk_cost is unchanged: J = T / (1 - P_hit(T)) of the region's solution.
+    np.testing.assert_allclose(fxjax.risk_cost(sol), T1 / float(sol.reliability[-1]),
+                               rtol=1e-12)
 
 
 def test_a_jumping_rectangle_is_the_product_of_1d_piecewise_walls():
