@@ -354,6 +354,20 @@ def test_batch_of_regions_matches_single_joint_solves():
         fxjax.first_excursion_batch(system, lambda p: fxjax.Corridor(-p, p), jnp.ones(2), 0.0,
                                     t1, ts=ts)
 
+    # Gradients through the batch (traced parameters: the 8-panel grid, no refinement).
+    def total(params):
+        return jnp.sum(fxjax.first_excursion_batch(system, hexagon, params, 0.0, t1,
+                                                   ts=ts).log_reliability[:, -1])
+
+    params = jnp.array([[2.2, 1.7, 0.03, 0.04], [1.9, 2.0, 0.0, -0.05]])
+    grad = jax.jit(jax.grad(total))(params)
+    f = jax.jit(total)
+    eps = 1e-5
+    for i, j in ((0, 0), (1, 1), (0, 3)):
+        fd = (f(params.at[i, j].add(eps)) - f(params.at[i, j].add(-eps))) / (2 * eps)
+        assert abs(float(fd)) > 1e-3
+        np.testing.assert_allclose(grad[i, j], fd, rtol=1e-5)
+
 
 # --------------------------------------------------------------------------------------
 # Monte Carlo (the four cases at >= 1e5 paths are in benchmarks/region.py)
