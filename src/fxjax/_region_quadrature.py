@@ -23,7 +23,10 @@ from ._quadrature._covariance import closed_form_applies
 from ._quadrature._engine import (
     check_max_panels,
     check_quadrature_options,
+    initial_num_panels,
     p_hit_error,
+    panel_limit,
+    panels_for_tolerance,
     quadrature_stats,
     refine,
     vouch,
@@ -46,12 +49,20 @@ from ._region_engine import (
 from ._region_hazard import RegionHazard, hazard_at, resolve_region_hazard
 from ._validation import Problem, check_problem, default_tolerances, is_concrete
 
-# The starting panels for a region: half the scalar engine's 16 (the dyadic start from rest
-# adds 4). A region's hazard costs ~100 scalar ones (edges × edge nodes), and on the cases of
+# The starting panels for a region: half the scalar engine's (16, the dyadic start from rest
+# adds 8; more for a long horizon against the plant's period or a tight tolerance). A region's
+# hazard costs ~100 scalar ones (edges × edge nodes), and on the cases of
 # tests/region_cases.py 8 panels meet the default tolerance with an estimate below 2e-11 (the
 # error against a tight joint solve below 3e-13); concrete inputs refine where they do not.
-REGION_NUM_PANELS = 8
 REGION_CHUNK_SIZE = 32
+
+
+def region_num_panels(problem: Problem, rtol, atol, nodes_per_panel, max_panels) -> int:
+    """Half of the scalar engine's starting panels for this plant, horizon and tolerance."""
+    scalar = initial_num_panels(problem, None, max_panels=max_panels)
+    scalar = panels_for_tolerance(scalar, rtol, atol, problem.dtype, nodes_per_panel,
+                                  max_panels=max_panels)
+    return max(1, min(scalar // 2, max_panels))
 
 
 def region_candidate(region: AbstractRegion, *, own_jumps, problem: Problem,
@@ -81,7 +92,7 @@ def region_candidate(region: AbstractRegion, *, own_jumps, problem: Problem,
 @eqx.filter_jit
 def solve_region_single(problem: Problem, region: AbstractRegion, hazard: RegionHazard, *,
                         num_panels, nodes_per_panel, grading, covariance, rtol, atol,
-                        max_panels, enforce, throw, base_grid=None):
+                        max_steps, enforce, throw, base_grid=None):
     """The quadrature engine for one region: every jump time of the region a panel end.
     Returns the solution and the excess of the error estimate over the tolerance."""
     problem = check_problem(problem)
@@ -99,7 +110,7 @@ def solve_region_single(problem: Problem, region: AbstractRegion, hazard: Region
     log_rel = check_region(problem, region, log_rel)
     estimate, excess = p_hit_error(log_rel, lambda_error, rtol, atol)
     log_rel, result = vouch(log_rel, result, excess, num_panels=num_panels,
-                            max_panels=max_panels, enforce=enforce, throw=throw)
+                            max_steps=max_steps, enforce=enforce, throw=throw)
     stats = dict(stats, **quadrature_stats(grid), error_estimate=estimate)
     stats.setdefault("num_steps", stats["quadrature_panels"])
     solution = region_solution(problem, log_rel, interpolate(grid, problem.ts), stats, result)
@@ -115,11 +126,12 @@ def solve_region_quadrature(problem: Problem, region: AbstractRegion, hazard: Re
     closed_form = closed_form_applies(problem.system)
     num_panels, nodes_per_panel, grading = check_quadrature_options(
         num_panels, nodes_per_panel, None, time_invariant=closed_form, from_rest=from_rest)
-    max_panels = check_max_panels(max_steps)
+    max_steps = check_max_panels(max_steps)
+    max_panels = panel_limit(max_steps, grading)
     covariance = "closed_form" if closed_form else "ode"
     rtol, atol = default_tolerances(problem.dtype, rtol, atol, kind="p_hit")
     if num_panels is None:
-        num_panels = REGION_NUM_PANELS
+        num_panels = region_num_panels(problem, rtol, atol, nodes_per_panel, max_panels)
     num_panels = min(num_panels, max_panels)
     concrete = is_concrete(*jax.tree.leaves((problem, region)))
 
@@ -130,7 +142,7 @@ def solve_region_quadrature(problem: Problem, region: AbstractRegion, hazard: Re
         return solve_region_single(problem, region, hazard, num_panels=panels,
                                    nodes_per_panel=nodes_per_panel, grading=grading,
                                    covariance=covariance, rtol=rtol, atol=atol,
-                                   max_panels=max_panels, enforce=enforce, throw=throw,
+                                   max_steps=max_steps, enforce=enforce, throw=throw,
                                    base_grid=base)
 
     if not concrete:
@@ -175,7 +187,8 @@ def region_first_excursion_batch(system, region_fn, params, t0, t1, *, ts, cov0,
     num_panels, nodes_per_panel, grading = check_quadrature_options(
         num_panels, nodes_per_panel, None, time_invariant=closed_form,
         from_rest=cov0 is None)
-    max_panels = check_max_panels(max_steps)
+    max_steps = check_max_panels(max_steps)
+    max_panels = panel_limit(max_steps, grading)
     covariance = "closed_form" if closed_form else "ode"
     rtol, atol = default_tolerances(problem.dtype, rtol, atol, kind="p_hit")
     if chunk_size is None:
@@ -189,7 +202,7 @@ def region_first_excursion_batch(system, region_fn, params, t0, t1, *, ts, cov0,
     probe = eqx.filter_eval_shape(region_fn, first)
     _check_is_region(probe)
     if num_panels is None:
-        num_panels = REGION_NUM_PANELS
+        num_panels = region_num_panels(problem, rtol, atol, nodes_per_panel, max_panels)
     num_panels = min(num_panels, max_panels)
 
     def solve(panels, enforce):
@@ -199,7 +212,7 @@ def region_first_excursion_batch(system, region_fn, params, t0, t1, *, ts, cov0,
         return _solve_region_batch(problem, region_fn, params, hazard, num_panels=panels,
                                    nodes_per_panel=nodes_per_panel, grading=grading,
                                    covariance=covariance, rtol=rtol, atol=atol,
-                                   max_panels=max_panels, enforce=enforce,
+                                   max_steps=max_steps, enforce=enforce,
                                    chunk_size=int(chunk_size), throw=throw, batch=batch,
                                    base_grid=base)
 
@@ -211,7 +224,7 @@ def region_first_excursion_batch(system, region_fn, params, t0, t1, *, ts, cov0,
 
 @eqx.filter_jit
 def _solve_region_batch(problem: Problem, region_fn, params, hazard, *, num_panels,
-                        nodes_per_panel, grading, covariance, rtol, atol, max_panels, enforce,
+                        nodes_per_panel, grading, covariance, rtol, atol, max_steps, enforce,
                         chunk_size, throw, batch, base_grid=None):
     problem = check_problem(problem)
     dtype = problem.dtype
@@ -254,7 +267,7 @@ def _solve_region_batch(problem: Problem, region_fn, params, hazard, *, num_pane
                                          outs)
     estimate, excess = p_hit_error(log_rel, lambda_error, rtol, atol)
     log_rel, result = vouch(log_rel, result, excess, num_panels=num_panels,
-                            max_panels=max_panels, enforce=enforce, throw=throw)
+                            max_steps=max_steps, enforce=enforce, throw=throw)
     stats = dict(stats, **quadrature_stats(grid), error_estimate=estimate)
     solution = region_solution(problem, log_rel, interpolate(grid, problem.ts), stats, result)
     return solution, excess
