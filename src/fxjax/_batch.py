@@ -168,7 +168,7 @@ def first_excursion_batch(
     **Regions:** for a two-channel output (`C` of shape `(2, q)`), `corridor_fn` returns a
     region (`fxjax.ConvexPolygon`, `fxjax.PiecewiseRegion`) and every candidate gets the
     flux hazard of `first_excursion(system, region, ...)` on the shared grid, with the same
-    error control (starting from 8 panels; `chunk_size` default 32); `cov_y` is then
+    error control (from half the scalar engine's panels; `chunk_size` default 32); `cov_y` is then
     `(batch, times, 2, 2)`. `mean0`, `drift_fn`, `grading`, `covariance`, `solver` and
     `devices` are not options there.
     """

@@ -105,7 +105,7 @@ def first_excursion(
       or `fxjax.PiecewiseRegion`, with the flux hazard `"rice"` through its moving edges,
       `P(y ∈ F(t_on))` at switch-on and `P(y ∈ F⁻ ∩ F⁺) / P(y ∈ F⁻)` at a jump; both engines
       and the options above apply (not `mean0` or a drift; the quadrature engine starts
-      from 8 panels; `cov_y` is `(times, 2, 2)`; see `docs/regions.md`).
+      from half the scalar engine's panels; `cov_y` is `(times, 2, 2)`; see `docs/regions.md`).
     - `t0`, `t1`: the solve interval; the plant starts at `t0` with `Σ(t0) = cov0`.
     - `ts`: `(times,)` non-decreasing times in `[t0, t1]` at which to report.
     - `cov0`: `(q, q)` initial state covariance (default zero, the paper's examples).
