@@ -301,6 +301,24 @@ def test_quadrature_engine_matches_the_joint_engine(name):
     assert np.all(np.asarray(quad.stats["error_estimate"]) <= 1e-10 + 1e-7 * p)
 
 
+def test_time_varying_plant_joint_by_default_and_quadrature_with_the_covariance_ode():
+    """A time-varying plant: `"auto"` is the joint engine; `engine="quadrature"` takes `Σ`
+    from one ODE solve at its nodes and agrees with a tight joint solve."""
+    case = CASES["narrowing_hexagon"]()
+    A0 = jnp.asarray(case["system"].A.value)
+    system = fxjax.LinearSystem(lambda t: A0.at[1, 0].add(-0.02 * t),
+                                case["system"].G.value, case["system"].C)
+    args = (system, case["region"], 0.0, case["t1"])
+    auto = fxjax.first_excursion(*args, ts=case["ts"])
+    quad = fxjax.first_excursion(*args, ts=case["ts"], engine="quadrature")
+    joint = fxjax.first_excursion(*args, ts=case["ts"], engine="joint", rtol=1e-11, atol=1e-14)
+    assert "quadrature_panels" not in auto.stats and "quadrature_panels" in quad.stats
+    ref = np.asarray(joint.p_hit)
+    assert ref[-1] > 0.1
+    assert np.all(np.abs(np.asarray(quad.p_hit) - ref) <= 1e-10 + 1e-7 * ref)
+    np.testing.assert_allclose(auto.p_hit, ref, rtol=1e-6, atol=1e-9)
+
+
 def test_quadrature_error_control_refines_concretely_and_reports_under_jit():
     """A grid too coarse for the tolerance: on concrete inputs the engine refines until its
     estimate meets it; under `jit` (traced vertices) `throw=False` returns
