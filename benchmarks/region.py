@@ -189,15 +189,14 @@ def speed_section():
             "of alternated runs after compilation.", "",
             "| | time | |", "|---|---|---|",
             f"| one solve, default engine | {1e3 * times['default']:.2f} ms | compile "
-            f"{compile_default:.1f} s; target ≤ 1 ms |",
+            f"{compile_default:.1f} s |",
             f"| one solve, `engine=\"joint\"` | {1e3 * times['joint']:.2f} ms | compile "
             f"{compile_joint:.1f} s |",
             f"| Monte Carlo at SE 0.001 ({num_mc:,} paths, P_hit = {p_final:.3f}) | "
-            f"{mc_seconds:.1f} s | {mc_seconds / times['default']:,.0f}× one solve; "
-            "target ≥ 1000× |",
+            f"{mc_seconds:.1f} s | {mc_seconds / times['default']:,.0f}× one solve |",
             f"| `first_excursion_batch`, {n} hexagons | {batch_seconds:.3f} s | compile "
             f"{compile_batch:.1f} s; max \\|ΔP_hit\\| against the joint engine "
-            f"{max(errs):.1e} (3 candidates); target ≤ 0.5 s |", ""]
+            f"{max(errs):.1e} (3 candidates) |", ""]
 
 
 if __name__ == "__main__":

@@ -395,7 +395,7 @@ MC_PATHS = 4000
 
 
 def _within(model, mc, stderr, *, rel=0.1, num_se=4.0):
-    """The issue's criterion where `1e-3 <= P_hit <= 0.5`: `|model - MC| <= 4 SE + 10 %`."""
+    """The acceptance criterion where `1e-3 <= P_hit <= 0.5`: `|model - MC| <= 4 SE + 10 %`."""
     model, mc, stderr = map(np.asarray, (model, mc, stderr))
     judged = (mc >= 1e-3) & (mc <= 0.5)
     ok = np.abs(model - mc) <= num_se * stderr + rel * mc
