@@ -20,6 +20,8 @@ from jaxtyping import Array, ArrayLike, Float
 from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
 from ._hazards import AbstractHazard, AbstractKinkedHazard, hazard_rate, resolve_hazard
 from ._quadrature._engine import first_excursion_quadrature
+from ._region import AbstractRegion
+from ._region_engine import region_first_excursion
 from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
 from ._system import LinearSystem, covariance_rhs, mean_rhs
 from ._validation import Problem, check_problem, default_tolerances, make_problem
@@ -98,7 +100,12 @@ def first_excursion(
     **Arguments:**
 
     - `system`: the `LinearSystem`.
-    - `corridor`: the `Corridor` (walls, switch-on `t_on`, removal times).
+    - `corridor`: the `Corridor` (walls, switch-on `t_on`, removal times); for a
+      two-channel output (`C` of shape `(2, q)`), a region instead: a `fxjax.ConvexPolygon`
+      or `fxjax.PiecewiseRegion`, with the flux hazard `"rice"` through its moving edges,
+      `P(y ∈ F(t_on))` at switch-on and `P(y ∈ F⁻ ∩ F⁺) / P(y ∈ F⁻)` at a jump; both engines
+      and the options above apply (not `mean0` or a drift; the quadrature engine starts
+      from half the scalar engine's panels; `cov_y` is `(times, 2, 2)`; see `docs/regions.md`).
     - `t0`, `t1`: the solve interval; the plant starts at `t0` with `Σ(t0) = cov0`.
     - `ts`: `(times,)` non-decreasing times in `[t0, t1]` at which to report.
     - `cov0`: `(q, q)` initial state covariance (default zero, the paper's examples).
@@ -147,6 +154,12 @@ def first_excursion(
     end on them and gradients include their motion (checked against central differences).
     Works in the dtype of the system's arrays; float64 is recommended on CPU.
     """
+    if isinstance(corridor, AbstractRegion):  # a two-channel output and a polygon
+        return region_first_excursion(
+            system, corridor, t0, t1, ts=ts, cov0=cov0, mean0=mean0, method=method,
+            solver=solver, rtol=rtol, atol=atol, stepsize_controller=stepsize_controller,
+            adjoint=adjoint, max_steps=max_steps, dt0=dt0, throw=throw, engine=engine,
+            num_panels=num_panels, nodes_per_panel=nodes_per_panel)
     problem = make_problem(system, corridor, t0, t1, ts, cov0, mean0)
     hazard = resolve_hazard(method)
     if engine not in ("auto", "quadrature", "joint"):
