@@ -127,9 +127,10 @@ def test_every_registered_method_matches_joint_solve(method):
     # the quadrature converges algebraically there: 1e-6 for those.
     smooth = method in ("paper", "rice")
     tol = 1e-8 if smooth else 1e-6
-    # The accuracy asked of the batch to match `tol` (its error estimate is held to it).
-    sol = batch("example1", num_panels=32, method=method,
-                **({} if smooth else dict(rtol=1e-5, atol=tol / 2)))
+    # The smooth hazards ask for `tol` (the error estimate is held to it); the others on a
+    # fixed grid of 32 panels (48 after the dyadic start), their estimate not enforced.
+    fixed = dict(max_steps=48, throw=False)
+    sol = batch("example1", num_panels=32, method=method, **({} if smooth else fixed))
     np.testing.assert_allclose(sol.p_hit[1], joint("example1", 1, method=method).p_hit,
                                rtol=0, atol=tol)
 

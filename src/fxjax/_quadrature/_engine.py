@@ -204,14 +204,23 @@ def refine(solve, num_panels: int, *, max_panels: int, nodes_per_panel: int, thr
     concrete excess ratio, `≤ 1` within tolerance), with more panels while the estimate
     misses, up to `max_panels`. The number of panels grows by a power of two chosen from the
     excess and the rule's order (the Gauss rule's error falls like `h^{2K}`), at least 2×
-    and at most 16× per step. The last allowed grid enforces the contract (`vouch`)."""
+    and at most 16× per step. The last allowed grid, or the one where refining stopped
+    paying (the estimate fell less than 4×: a hazard not smooth at that resolution),
+    enforces the contract (`vouch`)."""
     order = 2 * nodes_per_panel
+    previous = np.inf
     while True:
         last = num_panels >= max_panels
         solution, excess = solve(num_panels, last)
         excess = float(excess)
         if excess <= 1.0 or last:
             return solution
+        if excess > previous / 4:
+            # Refining did not pay (a smooth integrand's estimate falls like h^{2K}): the
+            # hazard is not smooth at this resolution, and more panels would only cost.
+            # This grid answers, with the contract enforced.
+            return solve(num_panels, True)[0]
+        previous = excess
         factor = min(16.0, max(2.0, 1.25 * excess ** (1.0 / order))) if np.isfinite(
             excess) else 16.0
         num_panels = min(max_panels, num_panels * 2 ** math.ceil(math.log2(factor)))

@@ -116,8 +116,13 @@ def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0,
                                   cov0=start, method=method, **solve_kwargs)
             return sol.log_reliability[-1]
         return jax.vmap(one)(cps, speeds, T), T
+    # The batch on its fixed grid (`num_panels`), its error estimate not enforced: the walls
+    # are cubic Hermite curves through the path's samples, so panels straddle their knots and
+    # the Gauss-Kronrod estimate stays pessimistic (on the notebook's channel: 1.5e-7 at 16,
+    # 32 and 64 panels where the error against 256 panels is 5e-10 to 1.3e-10). The planar
+    # cost's accuracy is tested against the joint solve instead.
     kw = dict(method=method, num_panels=num_panels, nodes_per_panel=nodes_per_panel,
-              **solve_kwargs)
+              **{"throw": False, **solve_kwargs})
     if isinstance(system, LinearSystem):
         # One plant: one shared Σ for every path, solved to the latest arrival (each corridor
         # is removed at its own T_i, so P_hit(t1) = P_hit(T_i)). A current gives each path its
@@ -155,9 +160,11 @@ def path_risk_cost(path: BSplinePath, obstacles: Sequence[AbstractObstacle], sys
     - `path`: a `BSplinePath`; `obstacles`: `Polyline`, `Polygon`, `Disc`.
     - `system`: a `LinearSystem`, or a callable `U -> LinearSystem` for a plant that depends
       on the speed (e.g. `fxjax.examples.speed_dependent_plant`).
-    - `engine`: `"batch"` (default): `first_excursion_batch` with `num_panels` Gauss-Legendre
-      panels of `nodes_per_panel` nodes, split at every wall jump; agrees with a tight joint
-      solve to ~1e-10 in `P_hit` on the notebook's channel. `"joint"`: the adaptive
+    - `engine`: `"batch"` (default): `first_excursion_batch` on a fixed grid of `num_panels`
+      Gauss-Kronrod panels (the `nodes_per_panel`-point Gauss rule and its Kronrod
+      extension), split at every wall jump, its error estimate not enforced (the walls'
+      sample knots keep it pessimistic; `solve_kwargs=dict(throw=True)` enforces it);
+      agrees with a tight joint solve to ~1e-10 in `P_hit` on the notebook's channel. `"joint"`: the adaptive
       `first_excursion` (`solve_kwargs` such as `rtol`, `atol` go to the engine used).
     - `num_samples`, `max_jumps`: as in `corridor_from_path`.
     - `cov0`: the covariance at the start: `None` (from rest), a `(q, q)` array, or
