@@ -95,8 +95,8 @@ def main():
     corridor = planar.corridor_from_path(planar.BSplinePath(STRAIGHT, 1.0), OBSTACLES,
                                          num_samples=NUM_SAMPLES)
     T = corridor.t_off_upper
-    ref = fxjax.first_excursion(SYSTEM, corridor, 0.0, T, ts=T[None], rtol=1e-12, atol=1e-14,
-                                max_steps=100_000)
+    ref = fxjax.first_excursion(SYSTEM, corridor, 0.0, T, ts=T[None], engine="joint",
+                                rtol=1e-12, atol=1e-14, max_steps=100_000)
     p_batch = -jnp.expm1(-(fwd(STRAIGHT) - jnp.log(T)))
     lines += [f"- straight route: P_hit batched {float(p_batch):.10f}, joint (rtol 1e-12) "
               f"{float(ref.p_hit[0]):.10f}, |Δ| = {abs(float(p_batch - ref.p_hit[0])):.1e}; "

@@ -37,7 +37,7 @@ from _timing import alternating, compile_time, machine  # noqa: E402
 EX = fxjax.examples.example1()
 T1 = 40.0
 TS = jnp.linspace(0.0, T1, 41)
-TIGHT = dict(rtol=1e-12, atol=1e-15)
+TIGHT = dict(engine="joint", rtol=1e-12, atol=1e-15)
 
 
 def corridor_of(p):

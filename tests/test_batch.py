@@ -20,7 +20,7 @@ EX1 = fxjax.examples.example1()
 EX2 = fxjax.examples.example2()
 TS1 = EX1.ts(21)
 TS2 = EX2.ts(21)
-TIGHT = dict(rtol=1e-12, atol=1e-15, max_steps=100_000)
+TIGHT = dict(engine="joint", rtol=1e-12, atol=1e-15, max_steps=100_000)
 
 
 def sinusoid_corridor(p):

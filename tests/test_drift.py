@@ -188,7 +188,7 @@ def oscillator_mean(zeta, f, m0, v0):
 
 
 ZETA, F, M0 = 0.3, 0.5, np.array([-0.8, 0.4])
-TIGHT = dict(rtol=1e-10, atol=1e-13)
+TIGHT = dict(engine="joint", rtol=1e-10, atol=1e-13)
 
 
 def _corridor(lower, upper_early, upper_late):
@@ -324,7 +324,7 @@ def _batch_corridor(p):
 BATCH_PARAMS = jnp.array([[-3.0, 3.0, 10.0], [-2.5, 3.2, 8.3]])
 BATCH_TS = jnp.array([0.5, 1.0, 3.0, 6.0, 10.0])
 BATCH_KW = dict(ts=BATCH_TS, cov0=jnp.eye(2), mean0=M0, num_panels=32)
-JOINT_TIGHT = dict(rtol=1e-11, atol=1e-14, max_steps=100_000)
+JOINT_TIGHT = dict(engine="joint", rtol=1e-11, atol=1e-14, max_steps=100_000)
 
 
 def _joint_per_candidate(system, params, drifts=None, **kw):

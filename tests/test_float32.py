@@ -15,7 +15,8 @@ TS32 = jnp.linspace(0.0, 100.0, 5, dtype=jnp.float32)
 
 def reference():
     return fxjax.first_excursion(EX64.system, EX64.corridor, 0.0, 100.0,
-                                 ts=TS32.astype(jnp.float64), rtol=1e-10, atol=1e-13).p_hit
+                                 ts=TS32.astype(jnp.float64), engine="joint", rtol=1e-10,
+                                 atol=1e-13).p_hit
 
 
 def corridor(p):

@@ -15,7 +15,7 @@ import fxjax
 # A well-damped oscillator (ζ = 0.5, ω = 1), stationary Var y = 1, from rest.
 SYSTEM = fxjax.LinearSystem(jnp.array([[0.0, 1.0], [-1.0, -1.0]]),
                             jnp.array([[0.0], [np.sqrt(2.0)]]), jnp.array([1.0, 0.0]))
-TIGHT = dict(rtol=1e-10, atol=1e-13)
+TIGHT = dict(engine="joint", rtol=1e-10, atol=1e-13)
 T_JUMP = 8.0
 
 

@@ -169,7 +169,7 @@ def test_batched_planar_candidates_match_joint_solve():
                                       num_panels=64)
     for i in range(2):
         ref = fxjax.first_excursion(EX1.system, corridor_fn(params[i]), 0.0, T, ts=ts,
-                                    rtol=1e-11, atol=1e-14, max_steps=20_000)
+                                    engine="joint", rtol=1e-11, atol=1e-14, max_steps=20_000)
         # C1 clearance walls with kinks in their second derivative at every knot: the
         # quadrature converges algebraically; 1e-6 (the default-settings contract).
         np.testing.assert_allclose(sol.p_hit[i], ref.p_hit, rtol=0, atol=1e-6)

@@ -48,7 +48,7 @@ def test_batched_cost_with_a_current_equals_the_joint_solve_with_its_drift():
                                  drift=planar.current_drift(path, CURRENT, SYSTEM,
                                                             num_samples=NS))
     T = path.duration(NS)
-    tight = dict(ts=T[None], rtol=1e-11, atol=1e-14, max_steps=100_000)
+    tight = dict(ts=T[None], engine="joint", rtol=1e-11, atol=1e-14, max_steps=100_000)
     joint = fxjax.first_excursion(drifted, corridor, 0.0, T, **tight)
     np.testing.assert_allclose(float(cost), float(jnp.log(T) - joint.log_reliability[-1]),
                                rtol=0, atol=1e-8)

@@ -113,7 +113,8 @@ def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0,
             if fn is not None:
                 plant = with_current(plant, fn((cp, u)))
             sol = first_excursion(plant, corridor_fn((cp, u)), 0.0, t, ts=t[None],
-                                  cov0=start, method=method, **solve_kwargs)
+                                  cov0=start, method=method,
+                                  **{"engine": "joint", **solve_kwargs})
             return sol.log_reliability[-1]
         return jax.vmap(one)(cps, speeds, T), T
     # The batch on its fixed grid (`num_panels`), its error estimate not enforced: the walls
@@ -164,8 +165,9 @@ def path_risk_cost(path: BSplinePath, obstacles: Sequence[AbstractObstacle], sys
       Gauss-Kronrod panels (the `nodes_per_panel`-point Gauss rule and its Kronrod
       extension), split at every wall jump, its error estimate not enforced (the walls'
       sample knots keep it pessimistic; `solve_kwargs=dict(throw=True)` enforces it);
-      agrees with a tight joint solve to ~1e-10 in `P_hit` on the notebook's channel. `"joint"`: the adaptive
-      `first_excursion` (`solve_kwargs` such as `rtol`, `atol` go to the engine used).
+      agrees with a tight joint solve to ~1e-10 in `P_hit` on the notebook's channel.
+      `"joint"`: the adaptive `first_excursion` (`solve_kwargs` such as `rtol`, `atol` go to
+      the engine used).
     - `num_samples`, `max_jumps`: as in `corridor_from_path`.
     - `cov0`: the covariance at the start: `None` (from rest), a `(q, q)` array, or
       `"stationary"`: the plant's stationary covariance `Σ∞` (a vehicle already under way;
