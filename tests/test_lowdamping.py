@@ -447,7 +447,8 @@ def _solve_fn(method, forward=False):
         system = sdof(zeta)
         corridor = fxjax.Corridor(-level, level)
         return fxjax.first_excursion(system, corridor, 0.0, 50.0, ts=TS, method=method,
-                                     rtol=1e-8, atol=1e-12, adjoint=adjoint).p_hit
+                                     engine="joint", rtol=1e-8, atol=1e-12,
+                                     adjoint=adjoint).p_hit
     return fn
 
 
@@ -734,8 +735,11 @@ def _symmetric(k):
 
 @eqx.filter_jit
 def _batch_p(system, levels, T, cov0, method):
+    # A fixed grid of 64 panels (T is traced: no refinement), its error estimate not enforced:
+    # these tests measure the hazards' model error (percent), far above the quadrature's.
     return fxjax.first_excursion_batch(system, _symmetric, levels, 0.0, T, ts=T[None],
-                                       method=method, cov0=cov0, num_panels=64).p_hit[:, -1]
+                                       method=method, cov0=cov0, num_panels=64,
+                                       throw=False).p_hit[:, -1]
 
 
 @pytest.mark.parametrize("row", ["aubeck_b1.2", "stat_z0.02_k3.5"])
@@ -765,7 +769,7 @@ def _unit_batch(levels):
     dtype = levels.dtype
     return fxjax.first_excursion_batch(
         _unit(dtype), _symmetric, levels, 0.0, 50.0, ts=jnp.asarray([20.0, 50.0], dtype),
-        method="depletion", num_panels=32).p_hit
+        method="depletion", num_panels=32, throw=False).p_hit  # a fixed grid (as above)
 
 
 def test_depletion_float32_and_vmap_on_the_batched_engine():
