@@ -1027,8 +1027,9 @@ def test_depletion_steps_to_its_window_kinks_same_probability_fewer_rejections()
     @jax.jit
     def both(system, corridor):
         def solve(controller):
+            tolerances = {} if controller is not None else dict(rtol=1e-8, atol=1e-12)
             sol = fxjax.first_excursion(system, corridor, 0.0, T, ts=jnp.array([T]),
-                                        method="depletion", rtol=1e-8, atol=1e-12,
+                                        method="depletion", engine="joint", **tolerances,
                                         stepsize_controller=controller, max_steps=100_000)
             return sol.p_hit[-1], sol.stats["num_rejected_steps"]
         own = diffrax.ClipStepSizeController(diffrax.PIDController(rtol=1e-8, atol=1e-12))
