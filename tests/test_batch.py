@@ -250,3 +250,36 @@ def test_shared_t_on_outside_horizon_is_rejected():
         fxjax.first_excursion_batch(
             EX1.system, lambda p: fxjax.Corridor(-p[0], 0.6, t_on=50.0), jnp.ones((2, 1)),
             0.0, 40.0, ts=TS1)
+
+
+class _DeclaredRemovedAt(fxjax.CorridorFunction):
+    """`removed_at_corridor` as a `CorridorFunction` that declares its jump times follow `p`."""
+
+    jumps_follow_params = True
+    half_width: float = 0.5
+
+    def __call__(self, p):
+        return fxjax.Corridor(-self.half_width, self.half_width, t_on=p[0], t_off=p[1])
+
+
+class _DeclaredShared(fxjax.CorridorFunction):
+    """`removed_corridor` (a shared removal time) declared as following `p`: the declaration
+    only skips the probe; the shared jump then splits each candidate's own panels."""
+
+    jumps_follow_params = True
+
+    def __call__(self, p):
+        return removed_corridor(p)
+
+
+def test_corridor_function_declaring_jumps_that_follow_params_matches_plain_function():
+    ex, ts, _, params = CASES["example2_jumps"]
+    declared = fxjax.first_excursion_batch(ex.system, _DeclaredRemovedAt(), params, ex.t0,
+                                           ex.t1, ts=ts)
+    plain = batch("example2_jumps")
+    np.testing.assert_allclose(declared.p_hit, plain.p_hit, rtol=0, atol=1e-12)
+    ex, ts, _, params = CASES["example2"]
+    shared = fxjax.first_excursion_batch(ex.system, _DeclaredShared(), params, ex.t0, ex.t1,
+                                         ts=ts)
+    assert max_error("example2", shared) < 1e-6
+    assert not fxjax.CorridorFunction.jumps_follow_params

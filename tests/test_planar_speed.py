@@ -8,6 +8,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import fxjax
@@ -70,3 +71,22 @@ def test_optimise_speed_moves_the_speed_and_clips_it_to_its_bounds():
     assert float(res.cost[res.best_step]) < float(res.cost[0])
     np.testing.assert_allclose(res.duration[res.best_step], float(res.path.duration(N)),
                                rtol=1e-12)
+
+
+def test_optimiser_program_has_no_host_callback_so_the_persistent_cache_can_keep_it():
+    # `eqx.error_if` is a host callback, which JAX's persistent compilation cache refuses;
+    # the optimiser checks its plant and starts on concrete values and its iterates in the
+    # program (rejected steps), and the engine reports failed checks as a result code.
+    from fxjax.planar import _optimise
+
+    system = fxjax.examples.example1().system
+    batch = 2
+    run = functools.partial(
+        _optimise._run, steps=1, fix_ends=True, optimise_speed=False, num_samples=N,
+        cov0=None, method="paper", engine="batch", num_panels=16, nodes_per_panel=8,
+        max_jumps=8, solve_kwargs=(), current_input=None)
+    jaxpr = jax.make_jaxpr(lambda cps: run(
+        cps, jnp.ones(batch), jnp.ones(batch, bool), jnp.full(batch, -1.0),
+        jnp.full(batch, 1.0), tuple(OBSTACLES), system, optax.adam(0.05), None))(
+        jnp.stack([CP, CP]))
+    assert "callback" not in str(jaxpr)

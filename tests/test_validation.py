@@ -172,3 +172,30 @@ def test_option_helpers_name_the_option_and_what_to_pass():
         check_key(jax.random.split(key, 2))
     with pytest.raises(TypeError, match=r"jax\.random\.key\(0\)"):
         check_key(0)
+
+
+def _has_host_callback(fn, *args) -> bool:
+    """Whether the program of `fn(*args)` calls back to Python (`eqx.error_if` does), which
+    JAX's persistent compilation cache refuses to store."""
+    return "callback" in str(jax.make_jaxpr(fn)(*args))
+
+
+@pytest.mark.parametrize("engine", ["quadrature", "batch"])
+def test_throw_false_reports_failed_traced_checks_in_result_without_callbacks(engine):
+    """`throw=False`: a failed value check of traced inputs is `RESULTS.invalid_input`, and
+    the compiled program has no host callback (so the persistent cache can keep it)."""
+    def solve_with(shift, throw):
+        if engine == "batch":
+            return fxjax.first_excursion_batch(
+                EX1.system, lambda p: fxjax.Corridor(-0.5 + p[0], 0.6), shift[None, None],
+                0.0, 10.0, ts=TS, throw=throw)
+        return fxjax.first_excursion(EX1.system, fxjax.Corridor(-0.5 + shift, 0.6), 0.0,
+                                     10.0, ts=TS, throw=throw)
+
+    f = jax.jit(lambda shift: solve_with(shift, False))
+    assert not _has_host_callback(lambda s: solve_with(s, False).p_hit, 0.0)
+    assert _has_host_callback(lambda s: solve_with(s, True).p_hit, 0.0)
+    assert bool(jnp.all(f(0.0).result == fxjax.RESULTS.successful))
+    assert bool(jnp.all(f(1.5).result == fxjax.RESULTS.invalid_input))  # d_L >= d_U
+    with pytest.raises(RuntimeError, match="d_L"):
+        jax.jit(lambda shift: solve_with(shift, True).p_hit)(1.5)

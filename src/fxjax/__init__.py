@@ -8,7 +8,10 @@ Eq. (1) as one jit-compiled, differentiable, batchable diffrax solve.
 import importlib.metadata
 
 from . import examples as examples, planar as planar
-from ._batch import first_excursion_batch as first_excursion_batch
+from ._batch import (
+    CorridorFunction as CorridorFunction,
+    first_excursion_batch as first_excursion_batch,
+)
 from ._corridor import Corridor as Corridor, WallState as WallState
 from ._cost import risk_cost as risk_cost
 from ._first_excursion import first_excursion as first_excursion

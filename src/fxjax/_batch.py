@@ -12,9 +12,10 @@ split that candidate's panels (`fxjax._quadrature._grid.split_at_jumps`).
 
 from __future__ import annotations
 
+import abc
 import functools
 from collections.abc import Callable, Sequence
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import diffrax
 import equinox as eqx
@@ -43,10 +44,11 @@ from ._quadrature._engine import (
     vouch,
 )
 from ._quadrature._grid import constant_base_grid, interpolate, make_grid
-from ._solution import FirstExcursionSolution, make_solution
+from ._solution import FirstExcursionSolution, make_solution, mark_invalid
 from ._system import LinearSystem, as_time_function
 from ._validation import (
     Problem,
+    both_hold,
     check_problem,
     check_samples,
     default_tolerances,
@@ -56,6 +58,25 @@ from ._validation import (
 
 # The covariance ODE's step budget (a time-varying plant); `max_steps` bounds the panels.
 _ODE_MAX_STEPS = 16384
+
+
+class CorridorFunction(eqx.Module):
+    """Base class for a `corridor_fn` of `first_excursion_batch` that declares how its jump
+    times depend on its parameters: `p -> Corridor` (`__call__`), a pytree, so its arrays are
+    leaves of the compiled program rather than constants baked into it.
+
+    `jumps_follow_params`: `True` declares that every jump time of `corridor_fn(p)` (wall
+    breaks, `t_on`, `t_off`) moves with `p`, as a planar path's do. The batch then skips the
+    probe that sorts jump times into shared and per-candidate ones and splits each
+    candidate's panels at all of its own. `False` (the default, and what a plain function
+    gets) probes one candidate.
+    """
+
+    jumps_follow_params: ClassVar[bool] = False
+
+    @abc.abstractmethod
+    def __call__(self, p: PyTree) -> Corridor:
+        """The corridor of candidate parameters `p` (one candidate, no batch axis)."""
 
 
 def _corridor_and_jump_groups(corridor_fn):
@@ -103,7 +124,8 @@ def first_excursion_batch(
 
     - `system`: the shared `LinearSystem`.
     - `corridor_fn`: `p -> Corridor`, one candidate from its parameters. Define it once and
-      reuse it: it is a static argument of the compiled function.
+      reuse it: it is a static argument of the compiled function. A `CorridorFunction`
+      subclass can declare that all its jump times follow the parameters (no probe).
     - `params`: a pytree of arrays with a leading batch axis `(batch, ...)`; candidate `i` is
       `corridor_fn(tree_map(lambda x: x[i], params))`. Differentiable.
     - `t0`, `t1`, `ts`, `cov0`, `method`: as in `first_excursion`.
@@ -144,7 +166,10 @@ def first_excursion_batch(
     - `max_steps`: the most panels the engine may refine to (default 4096).
     - `throw`: where the estimate misses on the final grid (traced inputs cannot be
       refined): `True` raises an error that says what to change, `False` returns
-      `RESULTS.quadrature_tolerance_not_met` in `solution.result`.
+      `RESULTS.quadrature_tolerance_not_met` in `solution.result`. With `False` a failed
+      value check of traced inputs (crossed walls, NaN, `t_on` outside the horizon) is
+      `RESULTS.invalid_input` there too, not a runtime error: the compiled program then
+      has no host callback, so JAX's persistent compilation cache can keep it.
     - `chunk_size`: candidates evaluated together (memory is `O(chunk_size · nodes)`); chunks
       run one after another with `lax.map`. Default: all at once up to 2048, else even
       chunks of at most 2048.
@@ -173,6 +198,22 @@ def first_excursion_batch(
     `(batch, times, 2, 2)`. `mean0`, `drift_fn`, `grading`, `covariance`, `solver` and
     `devices` are not options there.
     """
+    return solve_batch(system, corridor_fn, params, t0, t1, ts=ts, cov0=cov0, mean0=mean0,
+                       drift_fn=drift_fn, method=method, num_panels=num_panels,
+                       nodes_per_panel=nodes_per_panel, grading=grading,
+                       covariance=covariance, solver=solver, rtol=rtol, atol=atol,
+                       max_steps=max_steps, chunk_size=chunk_size, devices=devices,
+                       throw=throw, check_inputs="raise" if throw else "result")
+
+
+def solve_batch(system, corridor_fn, params, t0, t1, *, ts, cov0, mean0, drift_fn, method,
+                num_panels, nodes_per_panel, grading, covariance, solver, rtol, atol,
+                max_steps, chunk_size, devices, throw: bool,
+                check_inputs: Literal["raise", "result"]) -> FirstExcursionSolution:
+    """`first_excursion_batch`, with the failed value checks of traced inputs raising
+    (`check_inputs="raise"`) or reported as `RESULTS.invalid_input` (`"result"`) apart
+    from `throw` (the estimate's miss and the covariance ODE's failures): the planar costs
+    enforce the checks but not the estimate."""
     if isinstance(system, LinearSystem) and system.C.ndim == 2:
         unsupported = {"drift_fn": drift_fn, "grading": grading, "solver": solver,
                        "devices": devices}
@@ -185,7 +226,8 @@ def first_excursion_batch(
             system, corridor_fn, params, t0, t1, ts=ts, cov0=cov0, mean0=mean0, method=method,
             num_panels=num_panels, nodes_per_panel=nodes_per_panel, rtol=rtol, atol=atol,
             max_steps=max_steps, chunk_size=chunk_size, throw=throw)
-    problem = make_problem(system, None, t0, t1, ts, cov0, mean0)
+    problem = make_problem(system, None, t0, t1, ts, cov0, mean0).replace(
+        throw=check_inputs == "raise")
     if drift_fn is not None and not callable(drift_fn):
         raise TypeError(f"`drift_fn` must be a callable `params -> drift`, got {drift_fn!r}")
     if not callable(corridor_fn):
@@ -341,8 +383,9 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
     # Traced apart (`_abstract_probe`), not into this program: under `grad` its operations
     # would be linearised too, and only their structure and the constant groups are used.
     # A `corridor_fn` whose every jump time moves with its parameters says so
-    # (`_jumps_follow_params`, e.g. a planar path's): no probe, no shared jump times.
-    all_traced = bool(getattr(corridor_fn, "_jumps_follow_params", False))
+    # (`CorridorFunction.jumps_follow_params`, e.g. a planar path's): no probe, no shared
+    # jump times.
+    all_traced = isinstance(corridor_fn, CorridorFunction) and corridor_fn.jumps_follow_params
     if all_traced:
         traced_groups, shared_jumps = (), None
     else:
@@ -397,11 +440,13 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
         outs = jax.lax.map(jax.vmap(one), chunks)
     if mesh is not None:
         outs = jax.lax.with_sharding_constraint(outs, spec)
-    log_rel, mean_y, lambda_error = jax.tree.map(
+    log_rel, mean_y, lambda_error, valid = jax.tree.map(
         lambda x: x.reshape((padded,) + x.shape[2:])[:batch], outs)
     estimate, excess = p_hit_error(log_rel, lambda_error, rtol, atol)
     log_rel, result = vouch(log_rel, result, excess, num_panels=grid.nodes.shape[0],
                             max_steps=max_steps, enforce=enforce, throw=throw)
+    result = mark_invalid(result, both_hold(problem.valid,
+                                            None if valid is None else jnp.all(valid)))
     stats = dict(stats, **quadrature_stats(grid), error_estimate=estimate)
     solution = make_solution(system.C, ts, log_rel, interpolate(grid, ts), stats, result,
                              mean_y=mean_y)

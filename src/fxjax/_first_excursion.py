@@ -22,7 +22,12 @@ from ._hazards import AbstractHazard, AbstractKinkedHazard, hazard_rate, resolve
 from ._quadrature._engine import first_excursion_quadrature
 from ._region import AbstractRegion
 from ._region_engine import region_first_excursion
-from ._solution import FirstExcursionSolution, log_reliability_from_parts, make_solution
+from ._solution import (
+    FirstExcursionSolution,
+    log_reliability_from_parts,
+    make_solution,
+    mark_invalid,
+)
 from ._system import LinearSystem, covariance_rhs, mean_rhs
 from ._validation import Problem, check_problem, default_tolerances, make_problem
 
@@ -132,8 +137,9 @@ def first_excursion(
     - `max_steps`: the most steps of the joint solve, or panels of the quadrature engine
       (default 4096).
     - `dt0`: as in `diffrax.diffeqsolve` (joint engine).
-    - `throw`: on a failure (the joint solve's, or a quadrature estimate that misses on the
-      final grid), `True` raises and `False` reports it in `solution.result`.
+    - `throw`: on a failure (the joint solve's, a quadrature estimate that misses on the
+      final grid, or a value check of traced inputs), `True` raises and `False` reports it in
+      `solution.result` (`RESULTS.invalid_input` for a failed check).
     - `engine`: `"auto"`, `"quadrature"` or `"joint"` (above).
     - `num_panels`, `nodes_per_panel`: of the quadrature engine: the starting panels
       (default 16, 24 after the dyadic start from rest, or more where a wall has a short
@@ -146,7 +152,9 @@ def first_excursion(
     (concrete) values: `C G ≠ 0`, NaN/inf in `A` or `G`, `d_L ≥ d_U`, `t1 ≤ t0`, `ts` outside
     `[t0, t1]` or decreasing, `t_on` outside the horizon, a non-symmetric, indefinite or NaN
     `cov0`, an unknown `method`; the same conditions on traced values as an `eqx.error_if`
-    runtime error.
+    runtime error, or with `throw=False` as `RESULTS.invalid_input` in `solution.result`
+    (no runtime error: the compiled program then has no host callback, which JAX's
+    persistent compilation cache needs).
 
     At every jump of the walls (switch-on at `t_on`, a `PiecewiseWall` break, removal) the
     survival probability is multiplied by the truncated-Gaussian jump factor
@@ -160,7 +168,7 @@ def first_excursion(
             solver=solver, rtol=rtol, atol=atol, stepsize_controller=stepsize_controller,
             adjoint=adjoint, max_steps=max_steps, dt0=dt0, throw=throw, engine=engine,
             num_panels=num_panels, nodes_per_panel=nodes_per_panel)
-    problem = make_problem(system, corridor, t0, t1, ts, cov0, mean0)
+    problem = make_problem(system, corridor, t0, t1, ts, cov0, mean0).replace(throw=throw)
     hazard = resolve_hazard(method)
     if engine not in ("auto", "quadrature", "joint"):
         raise ValueError(f"`engine` must be 'auto', 'quadrature' or 'joint', got {engine!r}")
@@ -258,4 +266,5 @@ def _solve(problem: Problem, hazard: AbstractHazard, *, solver: diffrax.Abstract
     walls0 = fluctuation_walls(corridor, t0, "right", mean_y0)
     log_n0 = log_prob_inside_walls(walls0, system.C @ cov0 @ system.C)
     log_rel = log_reliability_from_parts(ts, t0, log_n0, jumps, log_factors, cum_hazard)
-    return make_solution(system.C, ts, log_rel, covs, sol.stats, sol.result, mean_y=mean_y)
+    return make_solution(system.C, ts, log_rel, covs, sol.stats,
+                         mark_invalid(sol.result, problem.valid), mean_y=mean_y)

@@ -17,6 +17,20 @@ class RESULTS(diffrax.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
     quadrature_tolerance_not_met = (
         "the quadrature engine's error estimate of P_hit exceeds `atol + rtol * P_hit`: raise "
         "`num_panels` or `max_steps`, loosen `rtol`/`atol`, or use `engine='joint'`")
+    invalid_input = (
+        "a value check of the inputs failed inside `jit` (e.g. walls with d_L >= d_U, a wall "
+        "or plant entry that is NaN, `t_on` outside [t0, t1], `cov0` not a covariance): the "
+        "numbers are not an answer. Call with `throw=True` for the check's message, or with "
+        "concrete inputs to have it raised before the solve")
+
+
+def mark_invalid(result, valid):
+    """`result`, or `RESULTS.invalid_input` where `valid` (a traced boolean, or `None`: all
+    checked already) is false: how the `throw=False` solves report a failed input check."""
+    result = result if isinstance(result, RESULTS) else RESULTS.promote(result)
+    if valid is None:
+        return result
+    return RESULTS.where(valid, result, RESULTS.invalid_input)
 
 
 class FirstExcursionSolution(eqx.Module):

@@ -42,12 +42,9 @@ def require(x, ok, message: str, *, error: type[Exception] = ValueError):
     return eqx.error_if(x, ~jnp.all(ok), message)
 
 
-def require_all(x, checks):
-    """`require` for a list of `(ok, message)`: concrete failures raise `ValueError` now, in
-    order; the traced ones become one `eqx.branched_error_if` on `x` (returned) that reports
-    the first failing message. One runtime check instead of one per condition: each is a
-    conditional in the compiled program, a synchronisation point that costs about a
-    microsecond even when it passes."""
+def _traced_checks(checks) -> list:
+    """The traced `(ok, message)` of `checks`, each `ok` reduced to a scalar; the concrete
+    ones are done here (a failure raises `ValueError`, in order)."""
     traced = []
     for ok, message in checks:
         if is_concrete(ok):
@@ -55,6 +52,33 @@ def require_all(x, checks):
                 raise ValueError(message)
         else:
             traced.append((jnp.all(ok), message))
+    return traced
+
+
+def all_hold(checks):
+    """`checks` (`(ok, message)` pairs) without a runtime error: concrete failures raise
+    now; the traced conditions come back as one boolean scalar (`None` if there are none),
+    for a result code (`throw=False`: the compiled program then carries no host callback)."""
+    traced = _traced_checks(checks)
+    if not traced:
+        return None
+    return jnp.all(jnp.stack([ok for ok, _ in traced]))
+
+
+def both_hold(a, b):
+    """The conjunction of two optional conditions (`None`: nothing to check)."""
+    if a is None:
+        return b
+    return a if b is None else a & b
+
+
+def require_all(x, checks):
+    """`require` for a list of `(ok, message)`: concrete failures raise `ValueError` now, in
+    order; the traced ones become one `eqx.branched_error_if` on `x` (returned) that reports
+    the first failing message. One runtime check instead of one per condition: each is a
+    conditional in the compiled program, a synchronisation point that costs about a
+    microsecond even when it passes."""
+    traced = _traced_checks(checks)
     if not traced:
         return x
     oks = jnp.stack([ok for ok, _ in traced])
@@ -161,6 +185,10 @@ class Problem(eqx.Module):
     # The groups of value checks `make_problem` already did on concrete values ("times",
     # "cov0", "mean0", "system"): `check_problem` does not repeat them inside jit.
     checked: frozenset[str] = eqx.field(static=True, default=frozenset())
+    # `throw=False`: the traced checks give `valid` (a boolean scalar, for the solution's
+    # result code) instead of runtime errors, so the compiled program has no host callback.
+    throw: bool = eqx.field(static=True, default=True)
+    valid: Array | None = None
 
     @property
     def dtype(self):
@@ -282,9 +310,14 @@ def corridor_checks(corridor: Corridor, samples, t0, t1) -> list:
     return checks
 
 
-def check_corridor(corridor: Corridor, samples, t0, t1, token):
-    """The traced checks of a corridor (one `eqx.branched_error_if`), attached to `token`."""
-    return require_all(token, corridor_checks(corridor, samples, t0, t1))
+def check_corridor(corridor: Corridor, samples, t0, t1, token, *, throw: bool = True):
+    """`(token, valid)`: the traced checks of a corridor, one `eqx.branched_error_if`
+    attached to `token` (`valid` is `None`), or with `throw=False` no runtime error and
+    `valid` the boolean scalar that they hold (`None` if nothing is traced)."""
+    checks = corridor_checks(corridor, samples, t0, t1)
+    if throw:
+        return require_all(token, checks), None
+    return token, all_hold(checks)
 
 
 def check_problem(problem: Problem) -> Problem:
@@ -316,5 +349,7 @@ def check_problem(problem: Problem) -> Problem:
         checks += system_value_checks(problem.system, samples)
     if problem.corridor is not None:
         checks += corridor_checks(problem.corridor, samples, t0, t1)
+    if not problem.throw:
+        return problem.replace(valid=both_hold(problem.valid, all_hold(checks)))
     t1, ts, cov0, mean0 = require_all((t1, ts, cov0, problem.mean0), checks)
     return problem.replace(t1=t1, ts=ts, cov0=cov0, mean0=mean0)

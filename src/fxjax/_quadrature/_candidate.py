@@ -12,7 +12,7 @@ from .._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_i
 from .._hazards import hazard_rate
 from .._solution import log_reliability_from_parts
 from .._system import mean_rhs
-from .._validation import Problem, check_corridor
+from .._validation import Problem, both_hold, check_corridor
 from ._grid import SharedGrid, interpolate, interpolate_panels, report_weights, split_at_jumps
 from ._rule import panel_index
 
@@ -78,8 +78,9 @@ def cumulative_error(breaks, ts, rate, rule):
 
 def candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state,
                grid: SharedGrid, samples, drift=None, mean_options=None):
-    """`(log P_a (times,), m_y (times,) or None, error estimate of Λ (times,))` of one
-    corridor on the shared grid.
+    """`(log P_a (times,), m_y (times,) or None, error estimate of Λ (times,), valid)` of one
+    corridor on the shared grid; `valid`: with `problem.throw` false, whether its traced
+    checks hold (a boolean scalar; `None` when there is nothing to check or they raise).
     `own_jumps (J,)` (or `None`): this candidate's jump times that are not in the shared grid;
     they split its panels, and `Σ` (and a shared mean) at the moved nodes comes from the
     covariance panels' interpolants. `samples`: the check times of `check_corridor` (`None`:
@@ -156,12 +157,17 @@ def candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state,
     else:
         log_factors = jnp.zeros((0,), dtype)
     log_rel = log_reliability_from_parts(ts, t0, log_n0, jumps, log_factors, cum_hazard)
+    valid = None
     if samples is not None:
-        log_rel = check_corridor(corridor, samples, t0, t1, log_rel)
+        log_rel, valid = check_corridor(corridor, samples, t0, t1, log_rel,
+                                        throw=problem.throw)
     if drift is not None:
         assert mean_nodes is not None
-        b_nodes = jax.vmap(drift)(flat_nodes)
-        log_rel = eqx.error_if(log_rel, ~jnp.all(jnp.isfinite(b_nodes)),
-                               "a candidate's drift (`drift_fn(p)(t)`) contains NaN or inf")
+        finite = jnp.all(jnp.isfinite(jax.vmap(drift)(flat_nodes)))
+        if problem.throw:
+            log_rel = eqx.error_if(log_rel, ~finite, "a candidate's drift "
+                                   "(`drift_fn(p)(t)`) contains NaN or inf")
+        else:
+            valid = both_hold(valid, finite)
     mean_y = None if mean_ts is None else mean_ts @ C
-    return log_rel, mean_y, lambda_error
+    return log_rel, mean_y, lambda_error, valid

@@ -26,9 +26,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._hazards import AbstractKinkedHazard
-from .._solution import RESULTS, make_solution
+from .._solution import RESULTS, make_solution, mark_invalid
 from .._validation import (
     Problem,
+    both_hold,
     check_problem,
     check_samples,
     default_tolerances,
@@ -249,12 +250,13 @@ def solve_single(problem: Problem, hazard, *, num_panels, nodes_per_panel, gradi
                                     grading=grading, covariance=covariance, solver=solver,
                                     rtol=cov_rtol, atol=cov_atol, max_steps=4096, throw=throw,
                                     shared_mean=problem.has_mean)
-    log_rel, mean_y, lambda_error = candidate(
+    log_rel, mean_y, lambda_error, valid = candidate(
         corridor, own_jumps=None, problem=problem, hazard=hazard, state=state, grid=grid,
         samples=check_samples(problem))
     estimate, excess = p_hit_error(log_rel, lambda_error, rtol, atol)
     log_rel, result = vouch(log_rel, result, excess, num_panels=grid.nodes.shape[0],
                             max_steps=max_steps, enforce=enforce, throw=throw)
+    result = mark_invalid(result, both_hold(problem.valid, valid))
     stats = dict(stats, **quadrature_stats(grid), error_estimate=estimate)
     stats.setdefault("num_steps", stats["quadrature_panels"])
     solution = make_solution(system.C, ts, log_rel, interpolate(grid, ts), stats, result,

@@ -19,12 +19,13 @@ import numpy as np
 import optax
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
-from .._batch import first_excursion_batch
+from .._batch import CorridorFunction, solve_batch
 from .._first_excursion import first_excursion
 from .._hazards import AbstractHazard
+from .._solution import RESULTS
 from .._spectral import stationary_covariance
 from .._system import LinearSystem
-from .._validation import check_choice
+from .._validation import check_choice, make_problem
 from ._compile import compiler_options
 from ._corridor_from_path import corridor_from_path, path_corridor, path_is_clear
 from ._current import CurrentDrift, check_current, current_direction, with_current
@@ -39,7 +40,7 @@ InitialCovariance = Float[ArrayLike, "q q"] | Literal["stationary"] | None
 Current = Float[ArrayLike, " 2"] | None
 
 
-class _PathCorridor(eqx.Module):
+class _PathCorridor(CorridorFunction):
     """`p -> Corridor` for `first_excursion_batch`: `p = (control_points, speed)`. A Module,
     so the obstacles are pytree leaves and the compiled solve is reused across calls."""
 
@@ -49,7 +50,7 @@ class _PathCorridor(eqx.Module):
     check: bool = eqx.field(static=True, default=True)
     # Every jump time (the walls' breaks, the arrival T) moves with the path: the batched
     # engine needs no probe trace to find constant ones.
-    _jumps_follow_params: ClassVar[bool] = True
+    jumps_follow_params: ClassVar[bool] = True
 
     def __call__(self, p):
         return path_corridor(BSplinePath(*p), self.obstacles, num_samples=self.num_samples,
@@ -93,8 +94,9 @@ def _initial_covariance(plant: LinearSystem, cov0):
 def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0, method,
                            engine, num_panels, nodes_per_panel, max_jumps, check,
                            solve_kwargs, current=None, current_input=None):
-    """`(log P_a(T_i), T_i)` for the paths `cps (B, n, 2)` at speeds `(B,)`; with a `current`
-    `(2,)`, its normal component drives each path's mean (`fxjax.planar.current_drift`)."""
+    """`(log P_a(T_i), T_i, result)` for the paths `cps (B, n, 2)` at speeds `(B,)`; with a
+    `current` `(2,)`, its normal component drives each path's mean
+    (`fxjax.planar.current_drift`). `result`: the engine's `RESULTS` (one, or `(B,)`)."""
     corridor_fn = _PathCorridor(tuple(obstacles), num_samples, max_jumps, check)
     T = jax.vmap(lambda cp, u: BSplinePath(cp, u).duration(num_samples))(cps, speeds)
 
@@ -114,34 +116,42 @@ def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0,
                 plant = with_current(plant, fn((cp, u)))
             sol = first_excursion(plant, corridor_fn((cp, u)), 0.0, t, ts=t[None],
                                   cov0=start, method=method,
-                                  **{"engine": "joint", **solve_kwargs})
-            return sol.log_reliability[-1]
-        return jax.vmap(one)(cps, speeds, T), T
+                                  **{"engine": "joint", "throw": check, **solve_kwargs})
+            return sol.log_reliability[-1], sol.result
+        log_rel, result = jax.vmap(one)(cps, speeds, T)
+        return log_rel, T, result
     # The batch on its fixed grid (`num_panels`), its error estimate not enforced: the walls
     # are cubic Hermite curves through the path's samples, so panels straddle their knots and
     # the Gauss-Kronrod estimate stays pessimistic (on the notebook's channel: 1.5e-7 at 16,
     # 32 and 64 panels where the error against 256 panels is 5e-10 to 1.3e-10). The planar
     # cost's accuracy is tested against the joint solve instead.
-    kw = dict(method=method, num_panels=num_panels, nodes_per_panel=nodes_per_panel,
-              **{"throw": False, **solve_kwargs})
+    # With `check=False` (the optimiser, which checks its iterates and its plant itself) the
+    # engine's value checks become `RESULTS.invalid_input`: no host callback in the program.
+    options = dict(num_panels=num_panels, nodes_per_panel=nodes_per_panel, grading=None,
+                   covariance="auto", solver=None, rtol=None, atol=None, max_steps=4096,
+                   chunk_size=None, devices=None, throw=False)
+    options.update(solve_kwargs)
+    kw = dict(method=method, mean0=None, check_inputs="raise" if check else "result",
+              **options)
     if isinstance(system, LinearSystem):
         # One plant: one shared Σ for every path, solved to the latest arrival (each corridor
         # is removed at its own T_i, so P_hit(t1) = P_hit(T_i)). A current gives each path its
         # own mean (one small ODE each); Σ stays shared.
         t1 = jnp.max(T)
-        sol = first_excursion_batch(system, corridor_fn, (cps, speeds), 0.0, t1, ts=t1[None],
-                                    cov0=_initial_covariance(system, cov0),
-                                    drift_fn=drift_fn(system), **kw)
-        return sol.log_reliability[:, -1], T
+        sol = solve_batch(system, corridor_fn, (cps, speeds), 0.0, t1, ts=t1[None],
+                          cov0=_initial_covariance(system, cov0), drift_fn=drift_fn(system),
+                          **kw)
+        return sol.log_reliability[:, -1], T, sol.result
 
     # A plant that depends on U: Σ differs per path, so one single-candidate solve each.
     def one(cp, u, t):
         plant = system(u)
-        sol = first_excursion_batch(plant, corridor_fn, (cp[None], u[None]), 0.0, t,
-                                    ts=t[None], cov0=_initial_covariance(plant, cov0),
-                                    drift_fn=drift_fn(plant), **kw)
-        return sol.log_reliability[0, -1]
-    return jax.vmap(one)(cps, speeds, T), T
+        sol = solve_batch(plant, corridor_fn, (cp[None], u[None]), 0.0, t, ts=t[None],
+                          cov0=_initial_covariance(plant, cov0), drift_fn=drift_fn(plant),
+                          **kw)
+        return sol.log_reliability[0, -1], sol.result
+    log_rel, result = jax.vmap(one)(cps, speeds, T)
+    return log_rel, T, result
 
 
 def path_risk_cost(path: BSplinePath, obstacles: Sequence[AbstractObstacle], system: Plant, *,
@@ -190,7 +200,7 @@ def path_risk_cost(path: BSplinePath, obstacles: Sequence[AbstractObstacle], sys
     not of shape `(2,)` or a `current_input` not of shape `(q,)`; and what the engine raises
     for its options (`first_excursion_batch`, `first_excursion`).
     """
-    log_rel, T = _batch_log_reliability(
+    log_rel, T, _ = _batch_log_reliability(
         path.control_points[None], jnp.asarray(path.speed)[None], obstacles, system,
         num_samples=num_samples, cov0=cov0, method=method, engine=engine,
         num_panels=num_panels, nodes_per_panel=nodes_per_panel, max_jumps=max_jumps,
@@ -291,11 +301,19 @@ def optimise_paths(paths: BSplinePath, obstacles: Sequence[AbstractObstacle], sy
                   current_input=current_input)
     if current is not None:
         current = check_current(current, cps0.dtype)
+    if isinstance(system, LinearSystem):
+        # The plant's value checks here, on concrete values (the compiled run does none).
+        make_problem(system, None, 0.0, 1.0, np.ones(1), None)
     run = _compiled_run(tuple(sorted(compiler_options().items())))
     out = run(cps_in, speeds_in, jnp.asarray(clear), jnp.log(lo_u), jnp.log(hi_u), obstacles,
               system, opt, current, steps=int(steps), fix_ends=bool(fix_ends),
               optimise_speed=bool(optimise_speed), **config)
-    costs, hits, durations, iter_cps, iter_speeds, rejected = out
+    costs, hits, durations, iter_cps, iter_speeds, rejected, failed = out
+    if bool(failed):
+        # The program checks no values at run time (no host callback: JAX's persistent cache
+        # can keep it); the engine reported a failed check instead.
+        raise ValueError(f"an iterate failed a value check of the solve: "
+                         f"{RESULTS[RESULTS.invalid_input]}")
     costs = jnp.where(jnp.asarray(clear)[:, None], costs, jnp.inf)
     best_step = jnp.argmin(costs, axis=1)
     rows = jnp.arange(batch)
@@ -331,14 +349,15 @@ def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, current, 
 
     def costs(params):
         cps, log_u = params
-        log_rel, T = _batch_log_reliability(
+        log_rel, T, result = _batch_log_reliability(
             cps, jnp.exp(log_u), obstacles, system, num_samples=num_samples, cov0=cov0,
             method=method, engine=engine, num_panels=num_panels,
             nodes_per_panel=nodes_per_panel, max_jumps=max_jumps, check=False,
             solve_kwargs=kwargs, current=current, current_input=current_input)
         log_j = jnp.log(T) - log_rel
         total = jnp.sum(jnp.where(valid, log_j, 0.0))
-        return total, (log_j, -jnp.expm1(log_rel), T)
+        invalid = jnp.any(result == RESULTS.invalid_input)
+        return total, (log_j, -jnp.expm1(log_rel), T, invalid)
 
     def clear(cps, log_u):
         return jax.vmap(lambda cp, u: path_is_clear(BSplinePath(cp, u), obstacles,
@@ -346,8 +365,9 @@ def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, current, 
             cps, jnp.exp(log_u))
 
     def body(carry, _):
-        params, state, rejected = carry
-        (_, (log_j, p_hit, T)), grads = jax.value_and_grad(costs, has_aux=True)(params)
+        params, state, rejected, failed = carry
+        (_, (log_j, p_hit, T, invalid)), grads = jax.value_and_grad(costs, has_aux=True)(
+            params)
         g_cp, g_u = grads
         g_cp = g_cp * mask
         g_u = g_u if optimise_speed else jnp.zeros_like(g_u)
@@ -359,15 +379,15 @@ def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, current, 
         new_cp = jnp.where(ok[:, None, None], new_cp, params[0])
         new_u = jnp.where(ok, new_u, params[1])
         out = (jnp.exp(log_j), p_hit, T, params[0], jnp.exp(params[1]))
-        return ((new_cp, new_u), new_state, rejected + (valid & ~ok)), out
+        return ((new_cp, new_u), new_state, rejected + (valid & ~ok), failed | invalid), out
 
     params = (cps0, jnp.log(speeds0))
     state = opt.init(params)
-    init = (params, state, jnp.zeros(cps0.shape[:1], jnp.int32))
-    (_, _, rejected), outs = jax.lax.scan(body, init, None, length=steps + 1)
+    init = (params, state, jnp.zeros(cps0.shape[:1], jnp.int32), jnp.zeros((), bool))
+    (_, _, rejected, failed), outs = jax.lax.scan(body, init, None, length=steps + 1)
     # The last step's update is never used: its evaluation is iterate `steps`.
     costs_, hits, durations, iter_cps, iter_speeds = (jnp.swapaxes(x, 0, 1) for x in outs)
-    return costs_, hits, durations, iter_cps, iter_speeds, rejected
+    return costs_, hits, durations, iter_cps, iter_speeds, rejected, failed
 
 
 def optimise_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle], system: Plant, *,

@@ -1,0 +1,192 @@
+"""Compile time of a planning program on the notebook's channel, in a fresh process.
+
+Reports, for `planar.path_risk_cost` on the notebook's channel (Example 1's plant, `U = 1`,
+banks at ±2, two rocks and a ledge, 8 control points, 192 samples, float64):
+
+- the size of the program: jaxpr equations of the forward and of `jax.value_and_grad`,
+  counted through every sub-jaxpr (loop bodies, branches, custom rules);
+- the trace + lowering time and the XLA compile time (`jax.jit(f).lower(x)`, `.compile()`)
+  of the value and gradient, with a plain `jax.jit`;
+- the yardstick: a Dopri8 solve of a 16-state linear ODE under `jax.jit(jax.value_and_grad)`
+  compiled in the same process, and the ratio of the two first calls;
+- `--optimise`: the first calls of `optimise_path` (60 steps) and `optimise_paths` (64
+  starts × 60 steps);
+- `--cache DIR`: JAX's persistent compilation cache in `DIR` (run twice: cold, then warm).
+
+Run: `PYTHONPATH=src python benchmarks/compile.py [--count] [--optimise] [--cache DIR]`
+(`--count`: the equation counts only, a few seconds). `--cache-pair` runs
+`--optimise --cache DIR` twice in fresh processes on a new cache directory (cold, then warm)
+and writes `benchmarks/results/compile.md` with both.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+CACHE = None
+if "--cache" in sys.argv:
+    CACHE = sys.argv[sys.argv.index("--cache") + 1]
+    jax.config.update("jax_compilation_cache_dir", CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+import jax.numpy as jnp  # noqa: E402
+
+START = time.perf_counter()
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+import fxjax  # noqa: E402
+from fxjax import planar  # noqa: E402
+
+NUM_SAMPLES = 192
+banks = [planar.Polyline([[-2.0, -2.0], [42.0, -2.0]]),
+         planar.Polyline([[-2.0, 2.0], [42.0, 2.0]])]
+rocks = [planar.Disc([14.0, 0.75], 0.6), planar.Disc([27.0, -0.75], 0.6)]
+ledge = [planar.Polygon([[33.0, -2.0], [37.0, -2.0], [35.0, -1.3]])]
+OBSTACLES = banks + rocks + ledge
+SYSTEM = fxjax.examples.example1().system
+STRAIGHT = jnp.stack([jnp.linspace(0.0, 40.0, 8), jnp.zeros(8)], -1)
+
+
+def cost(cp):
+    return planar.path_risk_cost(planar.BSplinePath(cp, 1.0), OBSTACLES, SYSTEM,
+                                 num_samples=NUM_SAMPLES)
+
+
+def _sub_jaxprs(eqn):
+    for v in eqn.params.values():
+        for x in (v if isinstance(v, (tuple, list)) else (v,)):
+            if isinstance(x, jax.extend.core.ClosedJaxpr):
+                yield x.jaxpr
+            elif isinstance(x, jax.extend.core.Jaxpr):
+                yield x
+
+
+def count_equations(jaxpr) -> int:
+    """Equations of `jaxpr` and of every sub-jaxpr (loop bodies, branches, custom rules)."""
+    total = 0
+    for eqn in jaxpr.eqns:
+        subs = list(_sub_jaxprs(eqn))
+        total += 0 if subs else 1
+        total += sum(count_equations(s) for s in subs)
+    return total
+
+
+def yardstick():
+    """A Dopri8 solve of a 16-state linear ODE: the compile of a typical diffrax program."""
+    import diffrax
+
+    n = 16
+    A = -jnp.eye(n) + 0.1 * jnp.diag(jnp.ones(n - 1), 1) - 0.1 * jnp.diag(jnp.ones(n - 1), -1)
+
+    def loss(y0):
+        sol = diffrax.diffeqsolve(diffrax.ODETerm(lambda t, y, a: a @ y), diffrax.Dopri8(),
+                                  0.0, 5.0, 0.1, y0, args=A,
+                                  stepsize_controller=diffrax.PIDController(rtol=1e-8,
+                                                                            atol=1e-10))
+        assert sol.ys is not None
+        return jnp.sum(sol.ys[-1] ** 2)
+
+    f = jax.jit(jax.value_and_grad(loss))
+    y0 = jnp.ones(n)
+    start = time.perf_counter()
+    jax.block_until_ready(f(y0))
+    return time.perf_counter() - start
+
+
+def equation_counts() -> str:
+    fwd = count_equations(jax.make_jaxpr(cost)(STRAIGHT).jaxpr)
+    vg = count_equations(jax.make_jaxpr(jax.value_and_grad(cost))(STRAIGHT).jaxpr)
+    return f"jaxpr equations (through every sub-jaxpr): forward {fwd}, value and gradient {vg}"
+
+
+def main():
+    lines = []
+    if "--count" in sys.argv:
+        print(equation_counts())
+        return
+
+    f = jax.jit(jax.value_and_grad(cost))
+    t = time.perf_counter()
+    lowered = f.lower(STRAIGHT)
+    t_lower = time.perf_counter() - t
+    t = time.perf_counter()
+    compiled = lowered.compile()
+    t_compile = time.perf_counter() - t
+    t = time.perf_counter()
+    value, _ = compiled(STRAIGHT)
+    jax.block_until_ready(value)
+    t_run = time.perf_counter() - t
+    first = t_lower + t_compile + t_run
+    lines.append(f"value and gradient, plain jax.jit: trace+lower {t_lower:.2f} s, XLA compile "
+                 f"{t_compile:.2f} s, first run {t_run:.3f} s; first call {first:.2f} s "
+                 f"(log J = {float(value):.10f})")
+    lines.append(f"first answer {time.perf_counter() - START:.2f} s after the imports")
+    if "--optimise" in sys.argv:
+        path = planar.BSplinePath(STRAIGHT, 1.0)
+        t = time.perf_counter()
+        one = planar.optimise_path(path, OBSTACLES, SYSTEM, num_samples=NUM_SAMPLES, steps=60)
+        jax.block_until_ready(one.cost)
+        lines.append(f"optimise_path (60 steps) first call {time.perf_counter() - t:.2f} s; "
+                     f"J {float(one.cost[0]):.4f} -> {float(one.cost[one.best_step]):.4f}")
+        starts = planar.diverse_starts([0.0, 0.0], [40.0, 0.0], OBSTACLES, num_starts=64,
+                                       num_control=8, spread=0.7, num_samples=NUM_SAMPLES)
+        t = time.perf_counter()
+        many = planar.optimise_paths(starts, OBSTACLES, SYSTEM, num_samples=NUM_SAMPLES,
+                                     steps=60)
+        jax.block_until_ready(many.cost)
+        lines.append(f"optimise_paths (64 starts x 60 steps) first call "
+                     f"{time.perf_counter() - t:.2f} s; best J {float(jnp.min(many.cost)):.4f}")
+    if "--yardstick" in sys.argv or "--optimise" in sys.argv:
+        y = yardstick()
+        lines.append(f"yardstick (Dopri8, 16 states, jit(value_and_grad)) first call {y:.2f} s; "
+                     f"planning value and gradient / yardstick = {first / y:.2f}")
+    if "--cache" not in sys.argv:
+        lines.append(equation_counts())
+    print("\n".join(lines))
+
+
+def cache_pair():
+    """Two fresh processes on one new cache directory: cold, then warm."""
+    import os
+    import platform
+    import subprocess
+    import tempfile
+
+    env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).parents[1] / "src"))
+    with tempfile.TemporaryDirectory() as cache:
+        runs = []
+        for _ in range(2):
+            out = subprocess.run([sys.executable, __file__, "--optimise", "--cache", cache],
+                                 env=env, capture_output=True, text=True, check=True)
+            runs.append(out.stdout.strip())
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
+    except (OSError, StopIteration):
+        pass
+    text = (f"# Compile time of a planning program\n\nMachine: {cpu}, {os.cpu_count()} "
+            f"cores; jax {jax.__version__}; float64; load average at the end "
+            f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}. Command: "
+            f"`PYTHONPATH=src python benchmarks/compile.py --cache-pair` (two fresh processes "
+            f"sharing a new persistent-cache directory).\n\n## Cold (empty cache)\n\n"
+            + "\n".join(f"- {line}" for line in runs[0].splitlines())
+            + "\n\n## Warm (second process)\n\n"
+            + "\n".join(f"- {line}" for line in runs[1].splitlines()) + "\n")
+    out = pathlib.Path(__file__).parent / "results" / "compile.md"
+    out.write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    if "--cache-pair" in sys.argv:
+        cache_pair()
+    else:
+        main()
