@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
-from typing import ClassVar, Literal, cast
+from typing import Any, ClassVar, Literal, cast
 
 import equinox as eqx
 import jax
@@ -127,12 +127,13 @@ def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0,
     # cost's accuracy is tested against the joint solve instead.
     # With `check=False` (the optimiser, which checks its iterates and its plant itself) the
     # engine's value checks become `RESULTS.invalid_input`: no host callback in the program.
-    options = dict(num_panels=num_panels, nodes_per_panel=nodes_per_panel, grading=None,
-                   covariance="auto", solver=None, rtol=None, atol=None, max_steps=4096,
-                   chunk_size=None, devices=None, throw=False)
+    options: dict[str, Any] = dict(
+        num_panels=num_panels, nodes_per_panel=nodes_per_panel, grading=None,
+        covariance="auto", solver=None, rtol=None, atol=None, max_steps=4096, chunk_size=None,
+        devices=None, throw=False)
     options.update(solve_kwargs)
-    kw = dict(method=method, mean0=None, check_inputs="raise" if check else "result",
-              **options)
+    kw: dict[str, Any] = dict(method=method, mean0=None,
+                              check_inputs="raise" if check else "result", **options)
     if isinstance(system, LinearSystem):
         # One plant: one shared Σ for every path, solved to the latest arrival (each corridor
         # is removed at its own T_i, so P_hit(t1) = P_hit(T_i)). A current gives each path its
