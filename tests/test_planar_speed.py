@@ -83,7 +83,7 @@ def test_optimiser_program_has_no_host_callback_so_the_persistent_cache_can_keep
     batch = 2
     run = functools.partial(
         _optimise._run, steps=1, fix_ends=True, optimise_speed=False, num_samples=N,
-        cov0=None, method="paper", engine="batch", num_panels=16, nodes_per_panel=8,
+        cov0=None, method="paper", engine="batch", num_panels=16, nodes_per_panel=4,
         max_jumps=8, solve_kwargs=(), current_input=None)
     jaxpr = jax.make_jaxpr(lambda cps: run(
         cps, jnp.ones(batch), jnp.ones(batch, bool), jnp.full(batch, -1.0),

@@ -159,7 +159,7 @@ def path_risk_cost(path: BSplinePath, obstacles: Sequence[AbstractObstacle], sys
                    num_samples: int = 256, cov0: InitialCovariance = None,
                    method: str | AbstractHazard = "paper", log: bool = True,
                    engine: Literal["batch", "joint"] = "batch", num_panels: int = 16,
-                   nodes_per_panel: int = 8, max_jumps: int = 8, current: Current = None,
+                   nodes_per_panel: int = 4, max_jumps: int = 8, current: Current = None,
                    current_input: Float[ArrayLike, " q"] | None = None,
                    **solve_kwargs) -> Float[Array, ""]:
     """`J` (or `log J`) of following `path` among `obstacles` with the plant `system`:
@@ -174,9 +174,11 @@ def path_risk_cost(path: BSplinePath, obstacles: Sequence[AbstractObstacle], sys
       on the speed (e.g. `fxjax.examples.speed_dependent_plant`).
     - `engine`: `"batch"` (default): `first_excursion_batch` on a fixed grid of `num_panels`
       Gauss-Kronrod panels (the `nodes_per_panel`-point Gauss rule and its Kronrod
-      extension), split at every wall jump, its error estimate not enforced (the walls'
-      sample knots keep it pessimistic; `solve_kwargs=dict(throw=True)` enforces it);
-      agrees with a tight joint solve to ~1e-10 in `P_hit` on the notebook's channel.
+      extension: 9 nodes a panel at the default 4), split at every wall jump, its error
+      estimate not enforced (the walls' sample knots keep it pessimistic;
+      `solve_kwargs=dict(throw=True)` enforces it); on the notebook's channel `J` agrees
+      with a tight joint solve to 2e-10 (straight route) and 7e-10 (a curved one),
+      relative.
       `"joint"`: the adaptive `first_excursion` (`solve_kwargs` such as `rtol`, `atol` go to
       the engine used).
     - `num_samples`, `max_jumps`: as in `corridor_from_path`.
@@ -247,7 +249,7 @@ def optimise_paths(paths: BSplinePath, obstacles: Sequence[AbstractObstacle], sy
                    speed_bounds: tuple[float, float] | None = None, num_samples: int = 256,
                    cov0: InitialCovariance = None, method: str | AbstractHazard = "paper",
                    engine: Literal["batch", "joint"] = "batch", num_panels: int = 16,
-                   nodes_per_panel: int = 8, max_jumps: int = 8, current: Current = None,
+                   nodes_per_panel: int = 4, max_jumps: int = 8, current: Current = None,
                    current_input: Float[ArrayLike, " q"] | None = None,
                    **solve_kwargs) -> PathOptimisation:
     """Descend `log J` from many starts at once: one compiled step updates every start (the
@@ -398,7 +400,7 @@ def optimise_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle], syst
                   speed_bounds: tuple[float, float] | None = None, num_samples: int = 256,
                   cov0: InitialCovariance = None, method: str | AbstractHazard = "paper",
                   engine: Literal["batch", "joint"] = "batch", num_panels: int = 16,
-                  nodes_per_panel: int = 8, max_jumps: int = 8, current: Current = None,
+                  nodes_per_panel: int = 4, max_jumps: int = 8, current: Current = None,
                   current_input: Float[ArrayLike, " q"] | None = None,
                   **solve_kwargs) -> PathOptimisation:
     """Descend `log J` from one start (`optimise_paths` with one start): the control points
