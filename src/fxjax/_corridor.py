@@ -188,12 +188,12 @@ def fluctuation_walls(corridor: Corridor, t, side: str = "right", mean_y=None,
     """The walls at `t` as seen by the zero-mean fluctuation `y - m_y`: `d - m_y` moving at
     `ḋ - ṁ_y` (a known drift or initial mean; `WallState.shifted`), or the walls themselves
     when `mean_y` is `None` (the paper's zero-mean plant). The one place every ODE engine
-    shifts the walls: the hazard, `log n(t0)` and the jump factors (`_fluctuation`) all go
+    shifts the walls: the hazard, `log n(t0)` and the jump factors (`fluctuation_of`) all go
     through it."""
-    return _fluctuation(corridor.walls_at(t, side), mean_y, mean_y_rate)
+    return fluctuation_of(corridor.walls_at(t, side), mean_y, mean_y_rate)
 
 
-def _fluctuation(walls: WallState, mean_y=None, mean_y_rate=None) -> WallState:
+def fluctuation_of(walls: WallState, mean_y=None, mean_y_rate=None) -> WallState:
     """`walls` as the fluctuation sees them (`fluctuation_walls`, for walls already
     evaluated)."""
     if mean_y is None:
@@ -216,7 +216,13 @@ def log_jump_factor(corridor: Corridor, t, cov_y, mean_y=None):
     `n(max(d_L−, d_L+), min(d_U−, d_U+)) / n(d_L−, d_U−)`. Switch-on is the jump from no
     walls (`n(t_on)`), removal and outward jumps give exactly 0. With an output mean `m_y`
     (continuous at the jump) both sides are the walls of the fluctuation, `d∓ - m_y`."""
-    left, right = (_fluctuation(w, mean_y) for w in corridor.walls_around(t))
+    return log_jump_factor_of_walls(*corridor.walls_around(t), cov_y, mean_y)
+
+
+def log_jump_factor_of_walls(left: WallState, right: WallState, cov_y, mean_y=None):
+    """`log_jump_factor` from the walls just before (`left`) and from (`right`) the jump,
+    already evaluated (`Corridor.walls_around`)."""
+    left, right = fluctuation_of(left, mean_y), fluctuation_of(right, mean_y)
     both = WallState(jnp.maximum(left.lower, right.lower), jnp.minimum(left.upper, right.upper),
                      right.lower_velocity, right.upper_velocity)
     return log_prob_inside_walls(both, cov_y) - log_prob_inside_walls(left, cov_y)

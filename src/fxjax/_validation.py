@@ -295,9 +295,11 @@ def check_samples(problem: Problem) -> Float[Array, " samples"]:
                                          dtype=problem.dtype), problem.ts])
 
 
-def corridor_checks(corridor: Corridor, samples, t0, t1) -> list:
-    """The value checks of a corridor at the sample times, as `(ok, message)` pairs."""
-    walls = jax.vmap(corridor.walls_at)(samples)
+def corridor_checks(corridor: Corridor, samples, t0, t1, walls=None) -> list:
+    """The value checks of a corridor at the sample times, as `(ok, message)` pairs (`walls`:
+    `corridor.walls_at` at the samples, where the caller has them)."""
+    if walls is None:
+        walls = jax.vmap(corridor.walls_at)(samples)
     checks = [
         (~jnp.any(walls.lower >= walls.upper),
          "the corridor needs d_L(t) < d_U(t) while it is on; it fails at some sampled time"),
@@ -310,11 +312,13 @@ def corridor_checks(corridor: Corridor, samples, t0, t1) -> list:
     return checks
 
 
-def check_corridor(corridor: Corridor, samples, t0, t1, token, *, throw: bool = True):
+def check_corridor(corridor: Corridor, samples, t0, t1, token, *, throw: bool = True,
+                   walls=None):
     """`(token, valid)`: the traced checks of a corridor, one `eqx.branched_error_if`
     attached to `token` (`valid` is `None`), or with `throw=False` no runtime error and
-    `valid` the boolean scalar that they hold (`None` if nothing is traced)."""
-    checks = corridor_checks(corridor, samples, t0, t1)
+    `valid` the boolean scalar that they hold (`None` if nothing is traced). `walls`: the
+    walls at the samples, where the caller has them."""
+    checks = corridor_checks(corridor, samples, t0, t1, walls)
     if throw:
         return require_all(token, checks), None
     return token, all_hold(checks)

@@ -8,7 +8,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
+from .._corridor import (
+    Corridor,
+    fluctuation_of,
+    log_jump_factor_of_walls,
+    log_prob_inside_walls,
+)
 from .._hazards import hazard_rate
 from .._solution import log_reliability_from_parts
 from .._system import mean_rhs
@@ -146,21 +151,28 @@ def candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state,
 
     # ---- start and jumps (switch-on, removal, wall jumps): the truncated-Gaussian law, for
     # the fluctuation's walls with a mean (as the joint engine) ----
+    # The walls at the jumps (both sides), at `t0` and at the check samples from one
+    # evaluation site: one copy of the walls' program instead of three (compile time).
+    num_jumps = jumps.shape[0]
+    times = jnp.concatenate([at, t0[None]] + ([] if samples is None else [samples]))
+    left, right = jax.vmap(corridor.walls_around)(times.astype(dtype))
     mean_y0 = None if not with_mean else C @ problem.mean_at_start()
-    walls0 = fluctuation_walls(corridor, t0, "right", mean_y0)
+    walls0 = fluctuation_of(jax.tree.map(lambda x: x[num_jumps], right), mean_y0)
     log_n0 = log_prob_inside_walls(walls0, C @ problem.cov0 @ C)
-    if jumps.shape[0]:
+    if num_jumps:
         cov_y = jnp.einsum("i,jik,k->j", C, interpolate(grid, at), C)
         mean_y_jumps = None if mean_jumps is None else mean_jumps @ C
-        log_factors = jax.vmap(lambda t, v, m: log_jump_factor(corridor, t, v, m))(
-            at, cov_y, mean_y_jumps).astype(dtype)
+        at_jumps = jax.tree.map(lambda x: x[:num_jumps], (left, right))
+        log_factors = jax.vmap(log_jump_factor_of_walls)(
+            *at_jumps, cov_y, mean_y_jumps).astype(dtype)
     else:
         log_factors = jnp.zeros((0,), dtype)
     log_rel = log_reliability_from_parts(ts, t0, log_n0, jumps, log_factors, cum_hazard)
     valid = None
     if samples is not None:
+        at_samples = jax.tree.map(lambda x: x[num_jumps + 1:], right)
         log_rel, valid = check_corridor(corridor, samples, t0, t1, log_rel,
-                                        throw=problem.throw)
+                                        throw=problem.throw, walls=at_samples)
     if drift is not None:
         assert mean_nodes is not None
         finite = jnp.all(jnp.isfinite(jax.vmap(drift)(flat_nodes)))

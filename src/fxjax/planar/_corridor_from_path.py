@@ -117,11 +117,18 @@ def path_is_clear(path: BSplinePath, obstacles, *, num_samples: int = 512):
 
 
 def _corridor_parts(path: BSplinePath, obstacles: tuple, num_samples: int, walls: str,
-                    max_jumps: int):
+                    max_jumps: int, sample_checks: bool = True):
     """The samples, their clearances and crossings, and (`walls="exact"`) the two
-    `RayClearanceWall`s with their switch and tangency counts (`None`, 0 otherwise)."""
-    points, s, d_lower, d_upper = clearances(path, obstacles, num_samples)
-    bad = _crossings(points, obstacles)
+    `RayClearanceWall`s with their switch and tangency counts (`None`, 0 otherwise).
+    `sample_checks=False` (exact walls whose path is not checked here): no clearances or
+    crossings at the samples (`d_lower`, `d_upper`, `bad` then say nothing)."""
+    if sample_checks or walls != "exact":
+        points, s, d_lower, d_upper = clearances(path, obstacles, num_samples)
+        bad = _crossings(points, obstacles)
+    else:
+        points, _, s = path.sample(num_samples)
+        d_lower = d_upper = jnp.zeros_like(s)
+        bad = jnp.zeros(s.shape, bool)
     lower = upper = None
     count = tangencies = jnp.zeros((), jnp.int32)
     if walls == "exact":
@@ -210,7 +217,7 @@ def path_corridor(path: BSplinePath, obstacles: Sequence[AbstractObstacle], *,
             lambda x: jnp.asarray(x) if isinstance(x, (int, float, np.ndarray, np.generic))
             else x, (path, obstacles))
     points, s, d_lower, d_upper, bad, lower, upper, count, tangencies = build(
-        path, tuple(obstacles), num_samples, walls, max_jumps)
+        path, tuple(obstacles), num_samples, walls, max_jumps, check or eager)
     speed = path.speed
     concrete = is_concrete(bad, speed, count)
     slots = 0
