@@ -162,9 +162,9 @@ def candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state,
     if num_jumps:
         cov_y = jnp.einsum("i,jik,k->j", C, interpolate(grid, at), C)
         mean_y_jumps = None if mean_jumps is None else mean_jumps @ C
-        at_jumps = jax.tree.map(lambda x: x[:num_jumps], (left, right))
+        left_j, right_j = (jax.tree.map(lambda x: x[:num_jumps], w) for w in (left, right))
         log_factors = jax.vmap(log_jump_factor_of_walls)(
-            *at_jumps, cov_y, mean_y_jumps).astype(dtype)
+            left_j, right_j, cov_y, mean_y_jumps).astype(dtype)
     else:
         log_factors = jnp.zeros((0,), dtype)
     log_rel = log_reliability_from_parts(ts, t0, log_n0, jumps, log_factors, cum_hazard)
