@@ -41,17 +41,10 @@ import jax.numpy as jnp  # noqa: E402
 START = time.perf_counter()
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-import fxjax  # noqa: E402
 from fxjax import planar  # noqa: E402
+from planning import OBSTACLES, STRAIGHT, SYSTEM  # noqa: E402  (the notebook's channel)
 
 NUM_SAMPLES = 192
-banks = [planar.Polyline([[-2.0, -2.0], [42.0, -2.0]]),
-         planar.Polyline([[-2.0, 2.0], [42.0, 2.0]])]
-rocks = [planar.Disc([14.0, 0.75], 0.6), planar.Disc([27.0, -0.75], 0.6)]
-ledge = [planar.Polygon([[33.0, -2.0], [37.0, -2.0], [35.0, -1.3]])]
-OBSTACLES = banks + rocks + ledge
-SYSTEM = fxjax.examples.example1().system
-STRAIGHT = jnp.stack([jnp.linspace(0.0, 40.0, 8), jnp.zeros(8)], -1)
 
 
 def cost(cp):
