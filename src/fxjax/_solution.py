@@ -27,7 +27,7 @@ class RESULTS(diffrax.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
 def mark_invalid(result, valid):
     """`result`, or `RESULTS.invalid_input` where `valid` (a traced boolean, or `None`: all
     checked already) is false: how the `throw=False` solves report a failed input check."""
-    result = result if isinstance(result, RESULTS) else RESULTS.promote(result)
+    result = _promote(result)
     if valid is None:
         return result
     return RESULTS.where(valid, result, RESULTS.invalid_input)
