@@ -11,7 +11,11 @@ banks at ±2, two rocks and a ledge, 8 control points, 192 samples, float64):
   compiled in the same process, and the ratio of the two first calls;
 - `--optimise`: the first calls of `optimise_path` (60 steps) and `optimise_paths` (64
   starts × 60 steps);
-- `--cache DIR`: JAX's persistent compilation cache in `DIR` (run twice: cold, then warm).
+- `--cache DIR`: JAX's persistent compilation cache in `DIR` (run twice: cold, then warm);
+- `--joint`: the joint engine's program (Example 1 with the paper's and the look-back hazard,
+  and Example 2's time-varying plant) compiled with XLA's defaults and with the options that
+  `first_excursion` applies on CPU (`fxjax._compile.LOOP_OPTIONS`), compile and run time in
+  the same process; writes `benchmarks/results/compile_joint.md`.
 
 Run: `PYTHONPATH=src python benchmarks/compile.py [--count] [--optimise] [--cache DIR]`
 (`--count`: the equation counts only, a few seconds). `--cache-pair` runs
@@ -148,7 +152,6 @@ def main():
 def cache_pair():
     """Two fresh processes on one new cache directory: cold, then warm."""
     import os
-    import platform
     import subprocess
     import tempfile
 
@@ -159,12 +162,7 @@ def cache_pair():
             out = subprocess.run([sys.executable, __file__, "--optimise", "--cache", cache],
                                  env=env, capture_output=True, text=True, check=True)
             runs.append(out.stdout.strip())
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
-    except (OSError, StopIteration):
-        pass
+    cpu = _cpu_name()
     text = (f"# Compile time of a planning program\n\nMachine: {cpu}, {os.cpu_count()} "
             f"cores; jax {jax.__version__}; float64; load average at the end "
             f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}. Command: "
@@ -178,8 +176,83 @@ def cache_pair():
     print(text)
 
 
+def _best_run(fn, x, repeats=5) -> float:
+    jax.block_until_ready(fn(x))
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(x))
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def joint_programs():
+    """The joint engine compiled with XLA's defaults and with `LOOP_OPTIONS`, same process."""
+    import os
+
+    import numpy as np
+
+    import fxjax
+    from fxjax._compile import LOOP_OPTIONS
+
+    ex1, ex2 = fxjax.examples.example1(), fxjax.examples.example2()
+    a1, g1, c1 = (np.asarray(m) for m in (ex1.system.A(0.0), ex1.system.G(0.0), ex1.system.C))
+
+    def example1(method):
+        def p_hit(scale):
+            system = fxjax.LinearSystem(a1, g1 * scale, c1)
+            return fxjax.first_excursion(system, ex1.corridor, ex1.t0, ex1.t1, ts=ex1.ts(21),
+                                         method=method, engine="joint").p_hit
+        return p_hit
+
+    def example2(scale):  # the default engine of a time-varying plant is the joint solve
+        t1 = ex2.t1 * scale
+        return fxjax.first_excursion(ex2.system, ex2.corridor, ex2.t0, t1,
+                                     ts=jnp.linspace(ex2.t0, t1, 11)).p_hit
+
+    rows = []
+    for name, fn in [("Example 1, paper hazard", example1("paper")),
+                     ("Example 1, look-back hazard", example1("lookback")),
+                     ("Example 2 (time-varying plant)", example2)]:
+        lowered = jax.jit(fn).lower(1.0)
+        row = [name]
+        for options in ({}, dict(LOOP_OPTIONS)):
+            t = time.perf_counter()
+            compiled = lowered.compile(options)
+            row += [time.perf_counter() - t, _best_run(compiled, 1.0)]
+        rows.append(row)
+        print(row, flush=True)
+    cpu = _cpu_name()
+    lines = [f"# Compile time of the joint engine\n\nMachine: {cpu}, {os.cpu_count()} cores; "
+             f"jax {jax.__version__}; float64; load average at the end "
+             f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}. Command: "
+             f"`PYTHONPATH=src python benchmarks/compile.py --joint`. One lowered program, "
+             f"compiled twice in the same process: with XLA's defaults, and with the options "
+             f"an eager `first_excursion` applies on CPU ({dict(LOOP_OPTIONS)}). Run time: the "
+             f"best of 5 calls.\n",
+             "| program | compile, XLA defaults | run | compile, fxjax's options | run |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {n} | {c0:.2f} s | {r0 * 1e3:.2f} ms | {c1:.2f} s | {r1 * 1e3:.2f} ms |"
+              for n, c0, r0, c1, r1 in rows]
+    text = "\n".join(lines) + "\n"
+    (pathlib.Path(__file__).parent / "results" / "compile_joint.md").write_text(text)
+    print(text)
+
+
+def _cpu_name() -> str:
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
 if __name__ == "__main__":
     if "--cache-pair" in sys.argv:
         cache_pair()
+    elif "--joint" in sys.argv:
+        joint_programs()
     else:
         main()

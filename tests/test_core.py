@@ -364,7 +364,7 @@ def test_new_values_of_the_same_shapes_reuse_the_compiled_solve():
         fxjax.first_excursion(EX1.system, corridor, 0.0, t1,
                               ts=jnp.linspace(0.0, t1, num_ts), cov0=cov_scale * jnp.eye(4))
         # The default engine (quadrature) and the joint solve: whichever ran, no retrace.
-        return _solve._cached._cache_size() + solve_single._cached._cache_size()
+        return _solve.cache_size() + solve_single._cached._cache_size()
 
     first = run(0.01, 40.0, 1.0, 1e-4)
     assert run(0.02, 39.0, 2.0, 2e-4) == first

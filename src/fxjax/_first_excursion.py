@@ -12,11 +12,11 @@ from __future__ import annotations
 from typing import Literal, cast
 
 import diffrax
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from ._compile import LOOP_OPTIONS, filter_jit_on_cpu
 from ._corridor import Corridor, fluctuation_walls, log_jump_factor, log_prob_inside_walls
 from ._hazards import AbstractHazard, AbstractKinkedHazard, hazard_rate, resolve_hazard
 from ._quadrature._engine import first_excursion_quadrature
@@ -201,7 +201,7 @@ def first_excursion(
                   max_steps=max_steps, dt0=dt0, throw=throw)
 
 
-@eqx.filter_jit
+@filter_jit_on_cpu(LOOP_OPTIONS)
 def _solve(problem: Problem, hazard: AbstractHazard, *, solver: diffrax.AbstractSolver,
            rtol: float, atol: float,
            stepsize_controller: diffrax.AbstractStepSizeController | None,

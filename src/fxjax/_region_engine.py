@@ -12,11 +12,11 @@ from __future__ import annotations
 from typing import cast
 
 import diffrax
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._compile import LOOP_OPTIONS, filter_jit_on_cpu
 from ._hazards import AbstractHazard
 from ._region import AbstractRegion, region_checks
 from ._region_hazard import (
@@ -133,7 +133,7 @@ def _vector_field(t, y, args):
     return dcov, (rate / HAZARD_SCALE).astype(cov.dtype)
 
 
-@eqx.filter_jit
+@filter_jit_on_cpu(LOOP_OPTIONS)
 def _solve_joint(problem: Problem, region: AbstractRegion, hazard: RegionHazard, *,
                  solver, rtol, atol, stepsize_controller, adjoint, max_steps, dt0, throw
                  ) -> FirstExcursionSolution:
