@@ -10,7 +10,7 @@ import numpy as np
 
 import fxjax
 from fxjax import planar
-from fxjax.planar import _geometry as planar_geometry
+from fxjax.planar import _switches
 
 EX1 = fxjax.examples.example1()
 BANKS = [planar.Polyline([[-2.0, -2.0], [22.0, -2.0]]),
@@ -186,7 +186,7 @@ def test_every_disc_edge_gets_its_tangent_ladder_however_the_bracket_rounds():
         path = planar.BSplinePath(cp, U)
         corridor = planar.corridor_from_path(path, obstacles, num_samples=192)
         T = corridor.t_off_upper
-        count = [jnp.sum(w.soft_breaks < T) / (1 + planar_geometry.TANGENT_LAYERS)
+        count = [jnp.sum(w.soft_breaks < T) / (1 + _switches.TANGENT_LAYERS)
                  for w in (corridor.lower, corridor.upper)]
         cost = planar.path_risk_cost(path, obstacles, EX1.system, num_samples=192)
         return jnp.stack(count), cost

@@ -26,6 +26,12 @@ def is_concrete(*xs) -> bool:
     return not any(isinstance(x, (Tracer, jax.ShapeDtypeStruct)) for x in xs)
 
 
+def cross_2d(a, b):
+    """`a × b = a_x b_y - a_y b_x` of 2-vectors on the last axis (NumPy or JAX arrays,
+    broadcast)."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
 def array_namespace(*xs) -> Any:
     """`numpy` when every `x` is a NumPy array or scalar, else `jax.numpy`. The closed-form
     covariance of a constant plant is written once against this namespace: evaluated with

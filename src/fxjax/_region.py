@@ -21,6 +21,7 @@ import numpy as np
 from jax.core import Tracer
 from jaxtyping import Array, ArrayLike, Float
 
+from ._linalg import cross_2d
 from ._system import AbstractTimeFunction, Constant, as_time_function
 from ._walls import _float_array, value_and_time_derivative
 
@@ -40,10 +41,6 @@ def _optional_time(x, name):
     return x
 
 
-def _cross(a, b):
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
 def polygon_checks(vertices, *, origin: bool = False) -> list:
     """`(ok, message)` pairs for `(k, 2)` vertices (NumPy or JAX, concrete or traced): finite,
     distinct consecutive vertices, convex and counter-clockwise (every turn to the left and
@@ -57,7 +54,7 @@ def polygon_checks(vertices, *, origin: bool = False) -> list:
     finite = xp.all(xp.isfinite(v))
     distinct = xp.all(length > 1e3 * eps * scale)
     e_next = xp.roll(e, -1, axis=0)
-    turn = _cross(e, e_next)
+    turn = cross_2d(e, e_next)
     left_turns = xp.all(turn >= -1e3 * eps * scale * scale)
     # The turning angles add up to 2π exactly once for a simple convex polygon (a pentagram
     # turns left everywhere and twice around).
@@ -68,7 +65,7 @@ def polygon_checks(vertices, *, origin: bool = False) -> list:
               (left_turns & once, "the region's vertices must form a convex polygon listed "
                                   "counter-clockwise (got a clockwise or non-convex one)")]
     if origin:
-        inside = xp.all(_cross(v, xp.roll(v, -1, axis=0)) > 0)
+        inside = xp.all(cross_2d(v, xp.roll(v, -1, axis=0)) > 0)
         checks.append((inside, "the region must contain the origin (the output's mean) "
                                "strictly inside when it switches on, at `t_on`"))
     return checks
@@ -279,7 +276,7 @@ def region_checks(region: AbstractRegion, samples, t0) -> list:
             messages = [m for _, m in polygon_checks(v_samples[0])]
             checks += [(jnp.all(oks[:, j]), messages[j]) for j in range(len(messages))]
         # The piece on at t_on (padding repeats vertices, so only the origin test applies).
-        checks.append((jnp.all(_cross(v_on, jnp.roll(v_on, -1, axis=0)) >= 0)
+        checks.append((jnp.all(cross_2d(v_on, jnp.roll(v_on, -1, axis=0)) >= 0)
                        & (_polygon_area(v_on) > 0),
                        polygon_checks(v_on, origin=True)[-1][1]))
         checks.append((jnp.all(jnp.diff(region.breaks) > 0),
@@ -288,7 +285,7 @@ def region_checks(region: AbstractRegion, samples, t0) -> list:
 
 
 def _polygon_area(v):
-    return 0.5 * jnp.sum(_cross(v, jnp.roll(v, -1, axis=0)))
+    return 0.5 * jnp.sum(cross_2d(v, jnp.roll(v, -1, axis=0)))
 
 
 # --------------------------------------------------------------------------------------

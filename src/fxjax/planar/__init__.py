@@ -12,7 +12,6 @@ from ._current import (
     CurrentDrift as CurrentDrift,
     current_drift as current_drift,
 )
-from ._geometry import RayClearanceWall as RayClearanceWall
 from ._obstacles import (
     AbstractObstacle as AbstractObstacle,
     Disc as Disc,
@@ -28,3 +27,4 @@ from ._optimise import (
     path_risk_cost as path_risk_cost,
 )
 from ._path import BSplinePath as BSplinePath
+from ._ray_wall import RayClearanceWall as RayClearanceWall

@@ -17,11 +17,12 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .._corridor import Corridor
-from .._linalg import is_concrete
+from .._linalg import cross_2d, is_concrete
 from .._walls import AbstractSmoothWall
-from ._geometry import RayClearanceWall, ray_clearance_walls, tangent_slots
-from ._obstacles import AbstractObstacle, _cross
+from ._obstacles import AbstractObstacle
 from ._path import BSplinePath
+from ._ray_wall import RayClearanceWall, ray_clearance_walls
+from ._switches import tangent_slots
 
 
 class ClearanceWall(AbstractSmoothWall):
@@ -98,7 +99,7 @@ def _crossings(points, obstacles):
         b0, b1 = segs
 
         def orient(p, q, r):
-            return jnp.sign(_cross(q - p, r - p))
+            return jnp.sign(cross_2d(q - p, r - p))
 
         p0, p1 = a0[:, None], a1[:, None]
         q0, q1 = b0[None], b1[None]

@@ -26,8 +26,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._system import AbstractTimeFunction, LinearSystem
-from ._geometry import PathGeometry, path_geometry
 from ._path import BSplinePath
+from ._path_geometry import PathGeometry, path_geometry
 
 
 class CurrentDrift(AbstractTimeFunction):

@@ -13,12 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from .._linalg import is_concrete
+from .._linalg import cross_2d, is_concrete
 from .._walls import _float_array
-
-
-def _cross(a, b):
-    return a[..., 0] * b[...,1] - a[..., 1] * b[...,0]
 
 
 def ray_segment_distance(
@@ -41,11 +37,11 @@ def ray_segment_distance(
     n = directions[:, None, :]
     e = (ends - starts)[None, :, :]
     ap = starts[None, :, :] - p
-    denom = _cross(n, e)
+    denom = cross_2d(n, e)
     parallel = jnp.abs(denom) <= 1e3 * jnp.finfo(denom.dtype).eps * jnp.linalg.norm(e, axis=-1)
     denom_safe = jnp.where(parallel, 1.0, denom)
-    lam = _cross(ap, e) / denom_safe  # along the ray
-    mu = _cross(ap, n) / denom_safe  # along the segment
+    lam = cross_2d(ap, e) / denom_safe  # along the ray
+    mu = cross_2d(ap, n) / denom_safe  # along the segment
     hit = ~parallel & (lam > 0) & (mu >= 0) & (mu <= 1)
     return jnp.where(hit, lam, jnp.inf)
 
@@ -53,7 +49,7 @@ def ray_segment_distance(
 def _segments_intersect(a0, a1, b0, b1) -> np.ndarray:
     """Proper or touching intersection of segment pairs (numpy, broadcast)."""
     def orient(p, q, r):
-        return np.sign(_cross(q - p, r - p))
+        return np.sign(cross_2d(q - p, r - p))
 
     o1, o2 = orient(a0, a1, b0), orient(a0, a1, b1)
     o3, o4 = orient(b0, b1, a0), orient(b0, b1, a1)

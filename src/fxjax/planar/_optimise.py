@@ -29,9 +29,9 @@ from .._validation import check_choice, make_problem
 from ._compile import compiler_options
 from ._corridor_from_path import corridor_from_path, path_corridor, path_is_clear
 from ._current import CurrentDrift, check_current, current_direction, with_current
-from ._geometry import path_geometry
 from ._obstacles import AbstractObstacle
 from ._path import BSplinePath
+from ._path_geometry import path_geometry
 
 # A plant, or a function `U -> LinearSystem` of the speed; the start's covariance: `None`
 # (from rest), a `(q, q)` array or `"stationary"`; a uniform current `(c_x, c_y)`.

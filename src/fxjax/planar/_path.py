@@ -12,52 +12,13 @@ from jaxtyping import Array, Float
 
 from .._linalg import is_concrete
 from .._walls import _float_array
-
-DEGREE = 3
-
-
-def _basis_np(num_control: int, u: np.ndarray):
-    """`(B, dB)`: `(len(u), num_control)` values and parameter-derivatives of the clamped cubic
-    B-spline basis at `u` (Cox-de Boor in numpy: constant matrices, built once)."""
-    k = DEGREE
-    inner = np.linspace(0.0, 1.0, num_control - k + 1)
-    knots = np.concatenate([np.zeros(k), inner, np.ones(k)])
-
-    def basis(degree, knots, u):
-        # Degree-0 basis, right-closed at the last non-empty span so u = 1 is covered.
-        n = len(knots) - 1
-        b = np.zeros((u.shape[0], n))
-        last = np.max(np.nonzero(knots[1:] > knots[:-1])[0])
-        for i in range(n):
-            if knots[i + 1] > knots[i]:
-                b[:, i] = (u >= knots[i]) & ((u < knots[i + 1]) | ((i == last) & (u == 1.0)))
-        for d in range(1, degree + 1):
-            nb = np.zeros((u.shape[0], n - d))
-            for i in range(n - d):
-                left = knots[i + d] - knots[i]
-                right = knots[i + d + 1] - knots[i + 1]
-                if left > 0:
-                    nb[:, i] += (u - knots[i]) / left * b[:, i]
-                if right > 0:
-                    nb[:, i] += (knots[i + d + 1] - u) / right * b[:, i + 1]
-            b = nb
-        return b
-
-    B = basis(k, knots, u)
-    # d/du of a degree-k spline: degree-(k-1) basis on the inner knots, times scaled differences.
-    Bk1 = basis(k - 1, knots[1:-1], u)
-    scale = k / (knots[k + 1:k + num_control] - knots[1:num_control])
-    D = np.zeros((num_control - 1, num_control))
-    idx = np.arange(num_control - 1)
-    D[idx, idx + 1] = scale
-    D[idx, idx] = -scale
-    return B, Bk1 @ D
+from ._spline import DEGREE, bspline_basis
 
 
 @functools.cache
 def _design_matrices(num_control: int, num_samples: int):
     """`(B, dB)` at `u = linspace(0, 1, num_samples)` (hand-written: no runtime scipy)."""
-    return _basis_np(num_control, np.linspace(0.0, 1.0, num_samples))
+    return bspline_basis(num_control, np.linspace(0.0, 1.0, num_samples))
 
 
 ARCLENGTH_NODES = 4
@@ -72,7 +33,7 @@ def _arclength_matrices(num_control: int, num_samples: int):
     du = 1.0 / (num_samples - 1)
     starts = np.linspace(0.0, 1.0, num_samples)[:-1]
     u = (starts[:, None] + 0.5 * du * (x + 1.0)).reshape(-1)
-    _, dB = _basis_np(num_control, u)
+    _, dB = bspline_basis(num_control, u)
     return dB, 0.5 * du * w
 
 

@@ -1,0 +1,151 @@
+"""Where a clearance wall jumps: the times at which the first obstacle primitive a path's
+normal ray meets changes, located with their gradients, and the extra panel ends beside a
+disc tangency.
+
+The switches are found at the path samples (the index of the first primitive hit changes
+between samples `i` and `i + 1`) and located in that interval by bisection on the index, then
+one Newton step on a continuous condition (the two distances equal, or the ray tangent to a
+disc / through a segment's end) with the bisection point held fixed: the Newton step carries
+the implicit-function-theorem gradient `dτ/dθ = -∂_θ g / ∂_t g` of the switch time `τ` with
+respect to the control points and `U`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ._path_geometry import PathGeometry
+from ._rays import TANGENT_Q, Primitives
+
+BISECTION_STEPS = 44  # interval / 2^44: below float64 resolution of t for any sane path
+
+# Fixed panels meet the near-singular `sqrt(t - τ)` beside a disc tangency `τ` with a geometric
+# ladder of extra panel ends (soft breaks: no jump there): the window edge, then
+# `TANGENT_LAYERS` ends growing geometrically to `TANGENT_REACH` sample intervals from `τ`.
+TANGENT_LAYERS = 4
+TANGENT_REACH = 4.0
+
+
+def locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
+    """`(breaks (J,), pieces (J+1,), count, tau (J,), prim (J,), tangent (J,), kind (J,))`
+    of one side: `count` switches at `breaks` (located at `tau`); `tangent` marks the slots
+    where disc `prim` appears (`kind` 2) or vanishes (`kind` 1); `kind` 0 is a crossing."""
+    knots = geometry.knots
+    N = knots.shape[0]
+    none = geometry.prims.size
+    frozen = jax.lax.stop_gradient(geometry)
+
+    def first_of(strict):
+        # Ties: the first index; nothing hit: the last ('none'), not argmin's 0.
+        return jnp.where(jnp.isfinite(jnp.min(strict)), jnp.argmin(strict), none)
+
+    def first_hit(g, t, interval):
+        return first_of(g.ray(t, sign, interval)[0])
+
+    strict_at_knots = jax.vmap(lambda t: frozen.ray(t, sign)[0])(jax.lax.stop_gradient(knots))
+    hits = jax.vmap(first_of)(strict_at_knots)
+    switch = hits[:-1] != hits[1:]
+    count = jnp.sum(switch)
+    (idx,) = jnp.nonzero(switch, size=max_jumps, fill_value=N - 2)
+    used = jnp.arange(max_jumps) < count
+    a = hits[idx]
+    b = jnp.where(used, hits[idx + 1], hits[-1])
+    lo0 = jax.lax.stop_gradient(knots)[idx]
+    hi0 = jax.lax.stop_gradient(knots)[idx + 1]
+
+    def bisect(lo, hi, a, interval):
+        # Inside sample interval `interval` throughout: no search for it in the loop.
+        def body(_, bracket):
+            lo, hi = bracket
+            mid = 0.5 * (lo + hi)
+            still = first_hit(frozen, mid, interval) == a
+            return jnp.where(still, mid, lo), jnp.where(still, hi, mid)
+        return jax.lax.fori_loop(0, BISECTION_STEPS, body, (lo, hi))
+
+    lo, hi = jax.vmap(bisect)(lo0, hi0, a, idx)
+
+    def refine(lo, hi, a, b, strict_lo, strict_hi):
+        # Classify the switch at the samples on either side (the evaluations that found it,
+        # so consistent with `hits`: at the bisection's bracket a ray tangent to a disc meets
+        # it or not by rounding, and a vanishing disc could pass for a crossing), then one
+        # Newton step on its condition g(t) = 0 from the (constant) bisection point: exact
+        # gradient by the implicit function theorem.
+        a_at_hi = jnp.isfinite(strict_hi[a])
+        b_at_lo = jnp.isfinite(strict_lo[b])
+        crossing = a_at_hi & b_at_lo
+        vanish = ~crossing & (a != none) & ~a_at_hi
+
+        def g(t):
+            _, exist, smooth = geometry.ray(t, sign)
+            diff = smooth[a] - smooth[b]
+            diff = jnp.where(jnp.isfinite(diff), diff, 0.0)
+            return jnp.where(crossing, diff, jnp.where(vanish, exist[a], exist[b]))
+
+        t_star = 0.5 * (lo + hi)
+        value, slope = jax.jvp(g, (t_star,), (jnp.ones_like(t_star),))
+        ok = jnp.isfinite(slope) & (jnp.abs(slope) > 0) & jnp.isfinite(value)
+        step = jnp.where(ok, value / jnp.where(ok, slope, 1.0), 0.0)
+        # The bracket is already at solver precision: keep the step inside it.
+        width = hi - lo
+        step = jnp.clip(step, -width, width)
+        kind = jnp.where(crossing, 0, jnp.where(vanish, 1, 2))
+        return t_star - step, kind
+
+    tau, kind = jax.vmap(refine)(lo, hi, a, b, strict_at_knots[idx], strict_at_knots[idx + 1])
+    T = knots[-1]
+    breaks = jnp.where(used, tau, T)
+    pieces = jnp.concatenate([hits[:1], b])
+    # Tangent ladders only where a disc appears or vanishes: the switches of that kind are
+    # gathered into `tangent_slots(...)` slots (two per disc), so the unused ladders that
+    # would otherwise become empty quadrature panels (five per switch slot) are not built.
+    prim = jnp.where(kind == 1, a, b)
+    num_segments = geometry.prims.starts.shape[0]
+    tangent = used & (kind > 0) & (prim >= num_segments) & (prim < none)
+    return breaks, pieces, count, tau, prim, tangent, kind
+
+
+def tangent_slots(prims: Primitives, max_jumps: int) -> int:
+    """Tangent-ladder slots of a path, both walls together (static): two per disc (passing
+    a disc, a ray meets its edge where it appears and where it vanishes, on the side the
+    disc is on), at most `max_jumps` per wall. Even: the ladders are shared out equally
+    between the two walls' `soft_breaks` (panel ends; which wall holds one is immaterial)."""
+    return min(2 * max_jumps, 2 * prims.centres.shape[0])
+
+
+def tangent_ladder(geometry: PathGeometry, knots, sign, tau, prim, kind, used):
+    """Soft breaks beside a switch at `tau` (`(1 + TANGENT_LAYERS,)`): where a disc `prim`
+    appears (`kind == 2`, after `tau`) or vanishes (`kind == 1`, before), the window edge
+    `q = TANGENT_Q` and a geometric ladder beyond it; all at `T` (harmless) otherwise.
+    Only that disc's `q` is evaluated (`PathGeometry.disc_q`), not every primitive's ray."""
+    prims = geometry.prims
+    num_segments = prims.starts.shape[0]
+    is_disc = used & (kind > 0) & (prim >= num_segments) & (prim < prims.size)
+    side = jnp.where(kind == 1, -1.0, 1.0)
+    T = knots[-1]
+    disc = jnp.clip(prim - num_segments, 0, max(prims.centres.shape[0] - 1, 0))
+
+    def newton(g, t):
+        value, d = jax.jvp(lambda s: g.disc_q(s, sign, disc) - TANGENT_Q, (t,),
+                           (jnp.ones_like(t),))
+        good = jnp.isfinite(d) & (jnp.abs(d) > 0) & jnp.isfinite(value)
+        return t - jnp.where(good, value / jnp.where(good, d, 1.0), 0.0), jnp.abs(d)
+
+    # At the tangency q(τ) = 0, so Newton's first step from τ is the linear guess
+    # τ ± TANGENT_Q / |q'(τ)|, kept within one sample interval on the right side; one more
+    # step on the frozen geometry, then one on the live geometry from that (constant) point,
+    # which carries the implicit-function gradient of the edge (the quadrature's panel ends
+    # move with the path, so its gradient is that of the computed value).
+    frozen = jax.lax.stop_gradient(geometry)
+    t_frozen = jax.lax.stop_gradient(tau)
+    h = knots[1] - knots[0]
+    _, slope = newton(frozen, t_frozen)
+    guess = jnp.clip(TANGENT_Q / jnp.where(slope > 0, slope, 1.0), 0.0, h)
+    edge, _ = newton(frozen, t_frozen + side * guess)
+    edge, _ = newton(geometry, jax.lax.stop_gradient(edge))
+    width = jnp.clip(side * (edge - tau), 1e-3 * guess, h)
+    width = jnp.where(is_disc & (width > 0), width, h)
+    ratio = (TANGENT_REACH * h / width) ** (1.0 / TANGENT_LAYERS)
+    ladder = tau + side * width * ratio ** jnp.arange(TANGENT_LAYERS + 1, dtype=tau.dtype)
+    return jnp.where(is_disc, ladder, T)
+
