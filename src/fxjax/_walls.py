@@ -167,6 +167,16 @@ class SinusoidWall(AbstractSmoothWall):
         return jnp.abs(self.period) / (2 * np.pi)
 
 
+def cubic_hermite(s, h, y0, m0, y1, m1):
+    """The cubic Hermite interpolant on an interval of length `h` at `s ∈ [0, 1]` of it, from
+    the values `y0`, `y1` and slopes `m0`, `m1` at its ends (shapes broadcast)."""
+    h00 = (1 + 2 * s) * (1 - s) ** 2
+    h10 = s * (1 - s) ** 2
+    h01 = s**2 * (3 - 2 * s)
+    h11 = s**2 * (s - 1)
+    return h00 * y0 + h10 * h * m0 + h01 * y1 + h11 * h * m1
+
+
 class InterpolatedWall(AbstractSmoothWall):
     """A C¹ cubic Hermite (Catmull-Rom) curve through samples `(knots[i], values[i])`.
 
@@ -223,11 +233,7 @@ class InterpolatedWall(AbstractSmoothWall):
         before = t < k[0]
         after = t > k[-1]
         s = jnp.clip((t - k[i]) / h, 0.0, 1.0)
-        h00 = (1 + 2 * s) * (1 - s) ** 2
-        h10 = s * (1 - s) ** 2
-        h01 = s**2 * (3 - 2 * s)
-        h11 = s**2 * (s - 1)
-        inside = h00 * y[i] + h10 * h * m[i] + h01 * y[i + 1] + h11 * h * m[i + 1]
+        inside = cubic_hermite(s, h, y[i], m[i], y[i + 1], m[i + 1])
         return jnp.where(
             before, y[0] + m[0] * (t - k[0]), jnp.where(after, y[-1] + m[-1] * (t - k[-1]), inside)
         )

@@ -18,7 +18,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .._corridor import Corridor
 from .._linalg import cross_2d, is_concrete
-from .._walls import AbstractSmoothWall
+from .._walls import AbstractSmoothWall, cubic_hermite
 from ._obstacles import AbstractObstacle
 from ._path import BSplinePath
 from ._ray_wall import RayClearanceWall, ray_clearance_walls
@@ -63,11 +63,7 @@ class ClearanceWall(AbstractSmoothWall):
         i = jnp.clip(jnp.searchsorted(k, t, side="right") - 1, 0, k.shape[0] - 2)
         h = k[i + 1] - k[i]
         s = jnp.clip((t - k[i]) / jnp.where(h > 0, h, 1.0), 0.0, 1.0)
-        h00 = (1 + 2 * s) * (1 - s) ** 2
-        h10 = s * (1 - s) ** 2
-        h01 = s**2 * (3 - 2 * s)
-        h11 = s**2 * (s - 1)
-        value = h00 * y[i] + h10 * h * m[i] + h01 * y[i + 1] + h11 * h * m[i + 1]
+        value = cubic_hermite(s, h, y[i], m[i], y[i + 1], m[i + 1])
         ok = finite[i] & finite[i + 1]
         return jnp.where(ok, value, self.sign * jnp.inf)
 
