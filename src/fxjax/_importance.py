@@ -42,13 +42,14 @@ from jaxtyping import Array, ArrayLike, Float, Int, PRNGKeyArray
 
 from ._corridor import Corridor
 from ._montecarlo import simulation_grid
+from ._solution import AbstractSampledSolution
 from ._system import LinearSystem
 from ._validation import check_int, check_key, make_problem
 
 __all__ = ["ImportanceSamplingSolution", "importance_sampling"]
 
 
-class ImportanceSamplingSolution(eqx.Module):
+class ImportanceSamplingSolution(AbstractSampledSolution):
     """The result of `importance_sampling`.
 
     **Fields:**
@@ -81,11 +82,6 @@ class ImportanceSamplingSolution(eqx.Module):
         """`stderr / p_hit` (0 where `p_hit = 0`)."""
         ok = self.p_hit > 0
         return jnp.where(ok, self.stderr / jnp.where(ok, self.p_hit, 1.0), 0.0)
-
-    @property
-    def reliability(self) -> Float[Array, " times"]:
-        """`1 - p_hit`."""
-        return 1.0 - self.p_hit
 
 
 # --------------------------------------------------------------------------------------

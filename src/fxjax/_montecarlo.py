@@ -44,6 +44,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 from ._corridor import Corridor, fluctuation_walls
 from ._linalg import is_concrete, psd_factor
 from ._region import AbstractRegion
+from ._solution import AbstractSampledSolution
 from ._system import LinearSystem, covariance_rhs, mean_rhs, van_loan
 from ._validation import (
     Problem,
@@ -57,7 +58,7 @@ from ._validation import (
 __all__ = ["MonteCarloSolution", "monte_carlo"]
 
 
-class MonteCarloSolution(eqx.Module):
+class MonteCarloSolution(AbstractSampledSolution):
     """The result of `monte_carlo`.
 
     **Fields:**
@@ -89,11 +90,6 @@ class MonteCarloSolution(eqx.Module):
     sample_ts: Float[Array, " grid"] | None = None
     sample_y: Float[Array, "trajectories grid"] | None = None
     sample_hit: Bool[Array, " trajectories"] | None = None
-
-    @property
-    def reliability(self) -> Float[Array, " times"]:
-        """The fraction of paths still inside, `1 - p_hit`."""
-        return 1.0 - self.p_hit
 
 
 # --------------------------------------------------------------------------------------

@@ -80,6 +80,26 @@ class FirstExcursionSolution(eqx.Module):
         return jnp.sqrt(jnp.maximum(self.cov_y, 0.0))
 
 
+
+class AbstractSampledSolution(eqx.Module):
+    """What a sampling estimate of `P_hit` reports (`MonteCarloSolution`,
+    `ImportanceSamplingSolution`): the estimate at the report times `ts`, `(times,)` each, its
+    standard error, and the simulation's size (samples, grid steps, the largest step `dt`)."""
+
+    ts: eqx.AbstractVar[Float[Array, " times"]]
+    p_hit: eqx.AbstractVar[Float[Array, " times"]]
+    stderr: eqx.AbstractVar[Float[Array, " times"]]
+    num_paths: eqx.AbstractVar[int]
+    num_steps: eqx.AbstractVar[int]
+    dt: eqx.AbstractVar[float]
+
+    @property
+    def reliability(self) -> Float[Array, " times"]:
+        """`1 - p_hit`: the estimated probability of no excursion so far (for `monte_carlo`,
+        the fraction of paths still inside)."""
+        return 1.0 - self.p_hit
+
+
 def log_reliability_from_parts(ts, t0, log_n0, jump_times, log_jump_factors, cum_hazard):
     """`log P_a(ts) = log n(t0) + Σ_{t0 < t_j ≤ t} log(jump factor_j) − Λ(t)`, clamped at 0
     (paper, Eq. 1 and Remark 1; switch-on, removal and wall jumps are all jumps).
