@@ -3,7 +3,9 @@
 state, its gradient in `U` against central differences, and
 `optimise_path(..., optimise_speed=True)` descending in `U` within its bounds."""
 
+import dataclasses
 import functools
+import inspect
 
 import jax
 import jax.numpy as jnp
@@ -81,12 +83,32 @@ def test_optimiser_program_has_no_host_callback_so_the_persistent_cache_can_keep
 
     system = fxjax.examples.example1().system
     batch = 2
-    run = functools.partial(
-        _optimise._run, steps=1, fix_ends=True, optimise_speed=False, num_samples=N,
-        cov0=None, method="paper", engine="batch", num_panels=16, nodes_per_panel=4,
-        max_jumps=8, solve_kwargs=(), current_input=None)
+    options = _optimise._CostOptions(
+        num_samples=N, cov0=None, method="paper", engine="batch", num_panels=16,
+        nodes_per_panel=4, max_jumps=8, current=None, current_input=None, solve_kwargs=())
+    run = functools.partial(_optimise._run, steps=1, fix_ends=True, optimise_speed=False)
     jaxpr = jax.make_jaxpr(lambda cps: run(
         cps, jnp.ones(batch), jnp.ones(batch, bool), jnp.full(batch, -1.0),
-        jnp.full(batch, 1.0), tuple(OBSTACLES), system, optax.adam(0.05), None))(
+        jnp.full(batch, 1.0), tuple(OBSTACLES), system, optax.adam(0.05), options))(
         jnp.stack([CP, CP]))
     assert "callback" not in str(jaxpr)
+
+
+def test_optimise_path_and_paths_take_the_same_options_as_the_cost():
+    # One home for the options: both optimisers gather their keywords into one options
+    # object, so their keyword-only parameters and defaults must agree with each other, and
+    # the cost's options with `path_risk_cost`'s.
+    from fxjax.planar import _optimise
+
+    def keywords(fn):
+        return {name: p.default for name, p in inspect.signature(fn).parameters.items()
+                if p.kind in (p.KEYWORD_ONLY, p.VAR_KEYWORD)}
+
+    one, many = keywords(planar.optimise_path), keywords(planar.optimise_paths)
+    assert one == many
+    cost = keywords(planar.path_risk_cost)
+    shared = {f.name for f in dataclasses.fields(_optimise._CostOptions)}
+    assert shared <= set(cost) and shared <= set(one)
+    assert all(cost[name] == one[name] for name in shared)
+    descent = {f.name for f in dataclasses.fields(_optimise._DescentOptions)} - {"cost"}
+    assert descent <= set(one) and not descent & set(cost)

@@ -8,6 +8,7 @@ panels split at them converge as fast as on smooth walls, and all starts share o
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Sequence
 from typing import Any, ClassVar, Literal, cast
@@ -38,6 +39,48 @@ from ._path_geometry import path_geometry
 Plant = LinearSystem | Callable[[Array], LinearSystem]
 InitialCovariance = Float[ArrayLike, "q q"] | Literal["stationary"] | None
 Current = Float[ArrayLike, " 2"] | None
+
+
+class _CostOptions(eqx.Module):
+    """How the planar cost is computed: `path_risk_cost`'s options, which `optimise_path` and
+    `optimise_paths` take too and pass on (`solve_kwargs` as sorted `(name, value)` pairs)."""
+
+    num_samples: int
+    cov0: InitialCovariance
+    method: str | AbstractHazard
+    engine: Literal["batch", "joint"]
+    num_panels: int
+    nodes_per_panel: int
+    max_jumps: int
+    current: Current
+    current_input: Float[ArrayLike, " q"] | None
+    solve_kwargs: tuple[tuple[str, Any], ...]
+
+    @classmethod
+    def of(cls, arguments: dict[str, Any]) -> _CostOptions:
+        """The options among a public function's arguments (its `locals()` on entry)."""
+        names = [f.name for f in dataclasses.fields(cls) if f.name != "solve_kwargs"]
+        return cls(**{name: arguments[name] for name in names},
+                   solve_kwargs=tuple(sorted(arguments["solve_kwargs"].items())))
+
+
+class _DescentOptions(eqx.Module):
+    """The options of `optimise_path` and `optimise_paths`: the descent's and the cost's."""
+
+    steps: int
+    learning_rate: float
+    optimiser: optax.GradientTransformation | None
+    fix_ends: bool
+    optimise_speed: bool
+    speed_bounds: tuple[float, float] | None
+    cost: _CostOptions
+
+    @classmethod
+    def of(cls, arguments: dict[str, Any]) -> _DescentOptions:
+        """The options among a public function's arguments (its `locals()` on entry)."""
+        names = [f.name for f in dataclasses.fields(cls) if f.name != "cost"]
+        return cls(**{name: arguments[name] for name in names},
+                   cost=_CostOptions.of(arguments))
 
 
 class _PathCorridor(CorridorFunction):
@@ -91,13 +134,15 @@ def _initial_covariance(plant: LinearSystem, cov0):
     return stationary_covariance(A, G)
 
 
-def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0, method,
-                           engine, num_panels, nodes_per_panel, max_jumps, check,
-                           solve_kwargs, current=None, current_input=None):
+def _batch_log_reliability(cps, speeds, obstacles, system, options: _CostOptions, *, check):
     """`(log P_a(T_i), T_i, result)` for the paths `cps (B, n, 2)` at speeds `(B,)`; with a
     `current` `(2,)`, its normal component drives each path's mean
     (`fxjax.planar.current_drift`). `result`: the engine's `RESULTS` (one, or `(B,)`)."""
-    corridor_fn = _PathCorridor(tuple(obstacles), num_samples, max_jumps, check)
+    num_samples, cov0, method, engine = (options.num_samples, options.cov0, options.method,
+                                         options.engine)
+    current, current_input = options.current, options.current_input
+    solve_kwargs = dict(options.solve_kwargs)
+    corridor_fn = _PathCorridor(tuple(obstacles), num_samples, options.max_jumps, check)
     T = jax.vmap(lambda cp, u: BSplinePath(cp, u).duration(num_samples))(cps, speeds)
 
     def drift_fn(plant):
@@ -127,13 +172,13 @@ def _batch_log_reliability(cps, speeds, obstacles, system, *, num_samples, cov0,
     # cost's accuracy is tested against the joint solve instead.
     # With `check=False` (the optimiser, which checks its iterates and its plant itself) the
     # engine's value checks become `RESULTS.invalid_input`: no host callback in the program.
-    options: dict[str, Any] = dict(
-        num_panels=num_panels, nodes_per_panel=nodes_per_panel, grading=None,
+    settings: dict[str, Any] = dict(
+        num_panels=options.num_panels, nodes_per_panel=options.nodes_per_panel, grading=None,
         covariance="auto", solver=None, rtol=None, atol=None, max_steps=4096, chunk_size=None,
         devices=None, throw=False)
-    options.update(solve_kwargs)
+    settings.update(solve_kwargs)
     kw: dict[str, Any] = dict(method=method, mean0=None,
-                              check_inputs="raise" if check else "result", **options)
+                              check_inputs="raise" if check else "result", **settings)
     if isinstance(system, LinearSystem):
         # One plant: one shared Σ for every path, solved to the latest arrival (each corridor
         # is removed at its own T_i, so P_hit(t1) = P_hit(T_i)). A current gives each path its
@@ -203,11 +248,10 @@ def path_risk_cost(path: BSplinePath, obstacles: Sequence[AbstractObstacle], sys
     not of shape `(2,)` or a `current_input` not of shape `(q,)`; and what the engine raises
     for its options (`first_excursion_batch`, `first_excursion`).
     """
+    options = _CostOptions.of(locals())
     log_rel, T, _ = _batch_log_reliability(
-        path.control_points[None], jnp.asarray(path.speed)[None], obstacles, system,
-        num_samples=num_samples, cov0=cov0, method=method, engine=engine,
-        num_panels=num_panels, nodes_per_panel=nodes_per_panel, max_jumps=max_jumps,
-        check=True, solve_kwargs=solve_kwargs, current=current, current_input=current_input)
+        path.control_points[None], jnp.asarray(path.speed)[None], obstacles, system, options,
+        check=True)
     log_j = jnp.log(T[0]) - log_rel[0]
     return log_j if log else jnp.exp(log_j)
 
@@ -276,16 +320,25 @@ def optimise_paths(paths: BSplinePath, obstacles: Sequence[AbstractObstacle], sy
     **Raises:** `ValueError` for control points not of shape `(B, n, 2)`, a negative `steps`,
     or when every start enters or crosses an obstacle; otherwise as `path_risk_cost`.
     """
+    options = _DescentOptions.of(locals())
     cps0 = jnp.asarray(paths.control_points)
     if cps0.ndim != 3:
         raise ValueError(f"`optimise_paths` needs control points of shape (B, n, 2), got "
                          f"{cps0.shape}; use `optimise_path` for one start")
+    return _optimise(paths, obstacles, system, options)
+
+
+def _optimise(paths: BSplinePath, obstacles: Sequence[AbstractObstacle], system: Plant,
+              options: _DescentOptions) -> PathOptimisation:
+    """`optimise_paths` for control points `(B, n, 2)`, its keywords gathered in `options`."""
+    steps, speed_bounds, cost = options.steps, options.speed_bounds, options.cost
     if not isinstance(steps, (int, np.integer)) or steps < 0:
         raise ValueError(f"`steps` must be a non-negative integer, got {steps!r}")
+    cps0 = jnp.asarray(paths.control_points)
     batch = cps0.shape[0]
     speeds0 = jnp.broadcast_to(jnp.asarray(paths.speed, cps0.dtype), (batch,))
     obstacles = tuple(obstacles)
-    clear = np.asarray(_paths_clear(cps0, speeds0, obstacles, int(num_samples)))
+    clear = np.asarray(_paths_clear(cps0, speeds0, obstacles, int(cost.num_samples)))
     if not clear.any():
         raise ValueError("every start enters or crosses an obstacle")
     # Dropped starts ride along as copies of a clear one (their values are discarded).
@@ -297,20 +350,19 @@ def optimise_paths(paths: BSplinePath, obstacles: Sequence[AbstractObstacle], sy
     else:
         lo_u = jnp.full((batch,), speed_bounds[0], cps0.dtype)
         hi_u = jnp.full((batch,), speed_bounds[1], cps0.dtype)
-    opt = _adam(learning_rate) if optimiser is None else optimiser
-    config = dict(num_samples=int(num_samples), cov0=cov0, method=method, engine=engine,
-                  num_panels=int(num_panels), nodes_per_panel=int(nodes_per_panel),
-                  max_jumps=int(max_jumps), solve_kwargs=tuple(sorted(solve_kwargs.items())),
-                  current_input=current_input)
-    if current is not None:
-        current = check_current(current, cps0.dtype)
+    opt = _adam(options.learning_rate) if options.optimiser is None else options.optimiser
+    # The compiled run's static options as Python ints, the current as an array (a leaf).
+    cost = dataclasses.replace(
+        cost, num_samples=int(cost.num_samples), num_panels=int(cost.num_panels),
+        nodes_per_panel=int(cost.nodes_per_panel), max_jumps=int(cost.max_jumps),
+        current=None if cost.current is None else check_current(cost.current, cps0.dtype))
     if isinstance(system, LinearSystem):
         # The plant's value checks here, on concrete values (the compiled run does none).
         make_problem(system, None, 0.0, 1.0, np.ones(1), None)
     run = _compiled_run(tuple(sorted(compiler_options().items())))
     out = run(cps_in, speeds_in, jnp.asarray(clear), jnp.log(lo_u), jnp.log(hi_u), obstacles,
-              system, opt, current, steps=int(steps), fix_ends=bool(fix_ends),
-              optimise_speed=bool(optimise_speed), **config)
+              system, opt, cost, steps=int(steps), fix_ends=bool(options.fix_ends),
+              optimise_speed=bool(options.optimise_speed))
     costs, hits, durations, iter_cps, iter_speeds, rejected, failed = out
     if bool(failed):
         # The program checks no values at run time (no host callback: JAX's persistent cache
@@ -341,22 +393,18 @@ def _compiled_run(options: tuple):
     return eqx.filter_jit(_run, compiler_options=dict(options))  # pyright: ignore[reportCallIssue]
 
 
-def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, current, *, steps,
-         fix_ends, optimise_speed, num_samples, cov0, method, engine, num_panels,
-         nodes_per_panel, max_jumps, solve_kwargs, current_input):
+def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, options: _CostOptions,
+         *, steps, fix_ends, optimise_speed):
     n = cps0.shape[1]
     mask = jnp.ones((n, 1), cps0.dtype)
     if fix_ends:
         mask = mask.at[0].set(0.0).at[-1].set(0.0)
-    kwargs = dict(solve_kwargs)
+    num_samples = options.num_samples
 
     def costs(params):
         cps, log_u = params
-        log_rel, T, result = _batch_log_reliability(
-            cps, jnp.exp(log_u), obstacles, system, num_samples=num_samples, cov0=cov0,
-            method=method, engine=engine, num_panels=num_panels,
-            nodes_per_panel=nodes_per_panel, max_jumps=max_jumps, check=False,
-            solve_kwargs=kwargs, current=current, current_input=current_input)
+        log_rel, T, result = _batch_log_reliability(cps, jnp.exp(log_u), obstacles, system,
+                                                    options, check=False)
         log_j = jnp.log(T) - log_rel
         total = jnp.sum(jnp.where(valid, log_j, 0.0))
         invalid = jnp.any(result == RESULTS.invalid_input)
@@ -415,6 +463,7 @@ def optimise_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle], syst
     enters or crosses an obstacle (with `corridor_from_path`'s message); otherwise as
     `optimise_paths`.
     """
+    options = _DescentOptions.of(locals())
     cp = jnp.asarray(path.control_points)
     if cp.ndim != 2:
         raise ValueError(f"`optimise_path` takes one path (control points (n, 2)), got "
@@ -424,14 +473,8 @@ def optimise_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle], syst
         # The same message as corridor_from_path, for concrete inputs.
         corridor_from_path(path, obstacles, num_samples=num_samples)
         raise ValueError("the initial path enters or crosses an obstacle")
-    res = optimise_paths(BSplinePath(cp[None], jnp.asarray(path.speed)[None]), obstacles,
-                         system, steps=steps, learning_rate=learning_rate,
-                         optimiser=optimiser, fix_ends=fix_ends,
-                         optimise_speed=optimise_speed, speed_bounds=speed_bounds,
-                         num_samples=num_samples, cov0=cov0, method=method, engine=engine,
-                         num_panels=num_panels, nodes_per_panel=nodes_per_panel,
-                         max_jumps=max_jumps, current=current, current_input=current_input,
-                         **solve_kwargs)
+    res = _optimise(BSplinePath(cp[None], jnp.asarray(path.speed)[None]), obstacles, system,
+                    options)
     best = res.best
     return PathOptimisation(best, res.cost[0], res.p_hit[0], res.duration[0],
                             res.best_step[0], best, res.best_start, res.dropped[0],
