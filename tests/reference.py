@@ -93,14 +93,26 @@ def reference_p_hit(A_fn, G_fn, C, walls_fn, t0, t1, ts, cov0=None, t_on=None, r
     return out
 
 
-def central_difference(f, x, h):
-    """`∂f/∂x_i ≈ (f(x + h_i e_i) - f(x - h_i e_i)) / (2 h_i)` for a scalar `f` of a 1-D `x`;
-    `h` is one step or one per entry. `(len(x),)` numpy array."""
+def central_difference(f, x, h, entries=None):
+    """`∂f/∂x_i ≈ (f(x + h_i e_i) - f(x - h_i e_i)) / (2 h_i)` for a scalar `f` of an array `x`,
+    at each index `i` of `entries` (default: every entry of a 1-D `x`); `h` is one step or one
+    per entry of `x`. `(len(entries),)` numpy array."""
     x = np.asarray(x, dtype=np.float64)
     steps = np.broadcast_to(np.asarray(h, dtype=np.float64), x.shape)
     out = []
-    for i in range(x.shape[0]):
+    for i in range(x.shape[0]) if entries is None else entries:
         e = np.zeros_like(x)
         e[i] = steps[i]
         out.append((float(f(x + e)) - float(f(x - e))) / (2 * steps[i]))
     return np.asarray(out)
+
+
+def path_central_differences(cost, control_points, speed, entries, h):
+    """Central differences, step `h`, of a planar path's cost `cost(control_points, speed)` in
+    the control-point coordinates `entries` (`(point, axis)` pairs) and in the speed `U`:
+    `((len(entries),) numpy array, float)`. (`speed ± h` keeps the speed's type: a jitted
+    `cost` is not traced again.)"""
+    fd_points = central_difference(lambda cp: cost(cp, speed), control_points, h, entries)
+    fd_speed = (float(cost(control_points, speed + h))
+                - float(cost(control_points, speed - h))) / (2 * h)
+    return fd_points, fd_speed

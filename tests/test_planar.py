@@ -10,6 +10,7 @@ import pytest
 
 import fxjax
 from fxjax import planar
+from reference import path_central_differences
 
 EX1 = fxjax.examples.example1()
 STRAIGHT = jnp.stack([jnp.linspace(0.0, 10.0, 5), jnp.zeros(5)], -1)
@@ -130,12 +131,9 @@ def test_risk_cost_gradient_matches_central_difference():
     U = jnp.asarray(0.4)
     g_cp, g_u = grad(BENT, U)
     assert np.all(np.isfinite(g_cp)) and np.isfinite(g_u)
-    h = 1e-5
-    for idx in [(1, 1), (2, 1), (2, 0), (3, 1)]:
-        e = jnp.zeros_like(BENT).at[idx].set(h)
-        fd = (cost(BENT + e, U) - cost(BENT - e, U)) / (2 * h)
-        np.testing.assert_allclose(g_cp[idx], fd, rtol=1e-5, atol=1e-9)
-    fd_u = (cost(BENT, U + h) - cost(BENT, U - h)) / (2 * h)
+    entries = [(1, 1), (2, 1), (2, 0), (3, 1)]
+    fd_cp, fd_u = path_central_differences(cost, BENT, U, entries, h=1e-5)
+    np.testing.assert_allclose([g_cp[i] for i in entries], fd_cp, rtol=1e-5, atol=1e-9)
     np.testing.assert_allclose(g_u, fd_u, rtol=1e-5, atol=1e-9)
 
 

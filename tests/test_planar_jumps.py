@@ -11,6 +11,7 @@ import numpy as np
 import fxjax
 from fxjax import planar
 from fxjax.planar import _switches
+from reference import path_central_differences
 
 EX1 = fxjax.examples.example1()
 BANKS = [planar.Polyline([[-2.0, -2.0], [22.0, -2.0]]),
@@ -140,12 +141,10 @@ def test_gradient_matches_central_differences_in_points_and_speed():
     cost = _cost("batch")
     g_cp, g_u = jax.jit(jax.grad(_cost_fn("batch"), argnums=(0, 1)),
                         compiler_options=planar.compiler_options())(cp, U)
-    h = 1e-5  # truncation ~h², roundoff ~1e-16/h: ~1e-10
-    for idx in [(1, 1), (2, 1), (3, 0), (4, 1)]:
-        e = jnp.zeros_like(cp).at[idx].set(h)
-        fd = (cost(cp + e, U) - cost(cp - e, U)) / (2 * h)
-        np.testing.assert_allclose(g_cp[idx], fd, rtol=1e-5, atol=1e-8)
-    fd_u = (cost(cp, U + h) - cost(cp, U - h)) / (2 * h)
+    # h = 1e-5: truncation ~h², roundoff ~1e-16/h: ~1e-10
+    entries = [(1, 1), (2, 1), (3, 0), (4, 1)]
+    fd_cp, fd_u = path_central_differences(cost, cp, U, entries, h=1e-5)
+    np.testing.assert_allclose([g_cp[i] for i in entries], fd_cp, rtol=1e-5, atol=1e-8)
     np.testing.assert_allclose(g_u, fd_u, rtol=1e-5, atol=1e-8)
 
 
