@@ -17,11 +17,12 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .._corridor import Corridor
-from .._linalg import is_concrete
-from .._walls import AbstractSmoothWall
-from ._geometry import RayClearanceWall, ray_clearance_walls, tangent_slots
-from ._obstacles import AbstractObstacle, _cross
+from .._linalg import cross_2d, is_concrete
+from .._walls import AbstractSmoothWall, cubic_hermite
+from ._obstacles import AbstractObstacle
 from ._path import BSplinePath
+from ._ray_wall import RayClearanceWall, ray_clearance_walls
+from ._switches import tangent_slots
 
 
 class ClearanceWall(AbstractSmoothWall):
@@ -62,11 +63,7 @@ class ClearanceWall(AbstractSmoothWall):
         i = jnp.clip(jnp.searchsorted(k, t, side="right") - 1, 0, k.shape[0] - 2)
         h = k[i + 1] - k[i]
         s = jnp.clip((t - k[i]) / jnp.where(h > 0, h, 1.0), 0.0, 1.0)
-        h00 = (1 + 2 * s) * (1 - s) ** 2
-        h10 = s * (1 - s) ** 2
-        h01 = s**2 * (3 - 2 * s)
-        h11 = s**2 * (s - 1)
-        value = h00 * y[i] + h10 * h * m[i] + h01 * y[i + 1] + h11 * h * m[i + 1]
+        value = cubic_hermite(s, h, y[i], m[i], y[i + 1], m[i + 1])
         ok = finite[i] & finite[i + 1]
         return jnp.where(ok, value, self.sign * jnp.inf)
 
@@ -98,7 +95,7 @@ def _crossings(points, obstacles):
         b0, b1 = segs
 
         def orient(p, q, r):
-            return jnp.sign(_cross(q - p, r - p))
+            return jnp.sign(cross_2d(q - p, r - p))
 
         p0, p1 = a0[:, None], a1[:, None]
         q0, q1 = b0[None], b1[None]
