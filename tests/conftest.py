@@ -10,8 +10,16 @@ mappings; the next use of a shared compiled function recompiles it)."""
 import gc
 import os
 
-import jax
-import pytest
+# The suite compiles with XLA's classic CPU emitters: the same results to rounding
+# (`tests/test_compile_options.py` compares a default process), in about 40 % less time over
+# compile-bound tests. Set before any backend starts; subprocesses (the notebooks, the
+# benchmark smoke test, the stress test) inherit it. An XLA_FLAGS that chooses already wins.
+SUITE_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {SUITE_XLA_FLAG}".strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

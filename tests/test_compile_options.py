@@ -1,0 +1,87 @@
+"""Compiler options change how fast a program compiles, never what it computes.
+
+Two choices of XLA's CPU emitters meet here: the suite's own (the classic emitters,
+`tests/conftest.py`) and the one `first_excursion`'s joint engine makes for itself when
+called from Python (`fxjax._compile.LOOP_OPTIONS`), which must give way to the caller's
+program under `jit`, `vmap` and `grad`."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fxjax
+from fxjax._compile import LOOP_OPTIONS, cpu_compiler_options
+
+EX1 = fxjax.examples.example1()
+TS = EX1.ts(5)
+
+# Example 1 three ways: the default engine, the joint engine, and a batch of two corridors,
+# each P_hit at t1; and d P_hit / d(wall offset) of the joint engine.
+PROGRAMS = textwrap.dedent("""
+    import json, sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import fxjax
+    ex = fxjax.examples.example1()
+    ts = ex.ts(5)
+    def joint(a):
+        return fxjax.first_excursion(ex.system, fxjax.Corridor(-a, a), ex.t0, ex.t1, ts=ts,
+                                     engine="joint").p_hit[-1]
+    out = dict(
+        default=float(fxjax.first_excursion(ex.system, ex.corridor, ex.t0, ex.t1,
+                                            ts=ts).p_hit[-1]),
+        joint=float(joint(0.6)),
+        batch=[float(p) for p in fxjax.first_excursion_batch(
+            ex.system, lambda a: fxjax.Corridor(-a, a), jnp.array([0.5, 0.6]), ex.t0, ex.t1,
+            ts=ts).p_hit[:, -1]],
+        grad=float(jax.grad(joint)(0.6)))
+    print(json.dumps(out))
+""")
+
+
+def _run_programs(xla_flags: str) -> dict:
+    env = dict(os.environ, XLA_FLAGS=xla_flags)
+    out = subprocess.run([sys.executable, "-c", PROGRAMS], env=env, capture_output=True,
+                         text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.timeout(300)
+def test_xla_defaults_and_the_suites_classic_emitters_agree_to_rounding():
+    defaults = _run_programs("")  # XLA's own emitters, as a user's process has them
+    classic = _run_programs("--xla_cpu_use_fusion_emitters=false")
+    for name in ("default", "joint", "grad"):
+        np.testing.assert_allclose(classic[name], defaults[name], rtol=1e-12)
+    np.testing.assert_allclose(classic["batch"], defaults["batch"], rtol=1e-12)
+
+
+def test_joint_engine_options_give_way_under_transformations():
+    # On CPU the eager call compiles with the loop options; under the caller's jit, vmap and
+    # grad the same solve is part of the caller's program: the same numbers either way.
+    assert cpu_compiler_options(LOOP_OPTIONS) == dict(LOOP_OPTIONS)
+
+    def p_hit(a):
+        return fxjax.first_excursion(EX1.system, fxjax.Corridor(-a, a), EX1.t0, EX1.t1,
+                                     ts=TS, engine="joint").p_hit[-1]
+
+    eager = jnp.stack([p_hit(0.5), p_hit(0.6)])
+    np.testing.assert_allclose(jax.jit(jax.vmap(p_hit))(jnp.array([0.5, 0.6])), eager,
+                               rtol=1e-13)
+    np.testing.assert_allclose(jax.grad(p_hit)(0.6), jax.jit(jax.grad(p_hit))(0.6),
+                               rtol=1e-13)
+
+    def closing_over(a):  # a traced offset that reaches the solve only inside a wall function
+        corridor = fxjax.Corridor(lambda t: -a + 0.0 * t, 0.6)
+        return fxjax.first_excursion(EX1.system, corridor, EX1.t0, EX1.t1, ts=TS,
+                                     engine="joint").p_hit[-1]
+
+    np.testing.assert_allclose(jax.jit(closing_over)(0.6), eager[1], rtol=1e-13)
