@@ -103,8 +103,9 @@ def test_quadrature_matches_tight_joint_solve_to_1e8(case, method):
     assert max_error(solve(case, method, **TIGHT_QUAD), solve(case, method, **TIGHT_JOINT)) < 1e-8
 
 
-# ("lookback", "auto" until round 6; "auto" is now "depletion", whose window bends every
-# half period, so panels straddling the bends converge only algebraically: not tested here.)
+# ("depletion", and "auto" which is "depletion" here: its window bends every half period, so
+# panels straddling the bends converge only algebraically; tested against the joint engine
+# in tests/test_batch.py.)
 @pytest.mark.parametrize("method", ["vanmarcke", "envelope", "lookback"])
 @pytest.mark.parametrize("case", ["example1", "switch_on_and_upper_removal", "one_sided"])
 def test_low_damping_methods_match_tight_joint_solve(case, method):
