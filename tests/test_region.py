@@ -124,11 +124,17 @@ def _prob_dblquad(vertices, S):
                                    epsabs=1e-14, epsrel=1e-12)[0]
 
 
-@pytest.mark.parametrize("shift", [(0.2, -0.1), (1.4, 0.3)])
-def test_prob_in_a_correlated_hexagon_matches_adaptive_quadrature(shift):
-    """Origin inside and, shifted, outside the hexagon (the signed triangle decomposition)."""
+@pytest.mark.parametrize("shape", [(1.5, 1.0, 0.2, -0.1, 0.0), (1.5, 1.0, 1.4, 0.3, 0.0),
+                                   (30.0, 1.0, 0.0, 0.0, 0.0), (30.0, 1.0, 0.0, 0.0, 0.4)])
+def test_prob_in_a_correlated_hexagon_matches_adaptive_quadrature(shape):
+    """Origin inside and, shifted, outside the hexagon (the signed triangle decomposition);
+    and long thin hexagons, whose tip edges lie on lines close to the origin but wholly
+    beyond the window `|u| ≤ 9` along them (their mass is the closed-form arctangent)."""
+    a, b, dx, dy, angle = shape
     theta = np.linspace(0, 2 * np.pi, 7)[:-1]
-    vertices = np.stack([1.5 * np.cos(theta) + shift[0], np.sin(theta) + shift[1]], -1)
+    vertices = np.stack([a * np.cos(theta), b * np.sin(theta)], -1)
+    c, s = np.cos(angle), np.sin(angle)
+    vertices = vertices @ np.array([[c, s], [-s, c]]) + np.array([dx, dy])
     S = np.array([[1.0, 0.3], [0.3, 0.5]])
     p = float(jnp.exp(log_prob_in_region(jnp.asarray(vertices), jnp.asarray(S))))
     np.testing.assert_allclose(p, _prob_dblquad(vertices, S), rtol=1e-11)

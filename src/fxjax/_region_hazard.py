@@ -178,10 +178,15 @@ def _log_prob(edges: _Edges, dtype):
     rho = d[:, None] ** 2 + u * u
     inner = d * jnp.sum(w * _g(rho), axis=-1)
     U = EDGE_CUTOFF
-    # Outer parts in closed form: ∫ d/(d² + u²) du = −atan(d/u) on |u| ≥ U.
-    ub = jnp.where(edges.u_b > U, edges.u_b, U)
-    ua = jnp.where(edges.u_a < -U, edges.u_a, -U)
-    outer = (jnp.arctan(d / U) - jnp.arctan(d / ub)) + (jnp.arctan(d / U) + jnp.arctan(d / ua))
+    # Outer parts in closed form: ∫_a^b d/(d² + u²) du = atan(d/a) − atan(d/b) for a, b on
+    # one side of 0, over the parts of [u_a, u_b] beyond U and below −U (an edge far along
+    # its line, e.g. the tip of a long thin polygon, lies wholly in one of them).
+    hi_a = jnp.maximum(edges.u_a, U)
+    hi_b = jnp.maximum(edges.u_b, U)
+    lo_a = jnp.minimum(edges.u_a, -U)
+    lo_b = jnp.minimum(edges.u_b, -U)
+    outer = (jnp.arctan(d / hi_a) - jnp.arctan(d / hi_b)) + (jnp.arctan(d / lo_a)
+                                                            - jnp.arctan(d / lo_b))
     p_edge = jnp.where(edges.ok, (inner + outer) / (2 * np.pi), 0.0)
     p = jnp.sum(p_edge)
     # Q for the origin inside: direct where d ≥ 4 (the poles of 1/(d² + u²) at ±i d are then
