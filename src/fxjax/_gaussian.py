@@ -76,13 +76,25 @@ def expected_positive_part(mean, var):
 
 def expected_positive_part_and_cdf(mean, var):
     """`(E[u⁺], P(u > 0))` for `u ~ N(mean, var)`, sharing one `erfc` call."""
+    return _positive_part(mean, var, 1.0, 0.0)
+
+
+def weighted_expected_positive_part(mean, var, weight, log_weight):
+    """`E[u⁺] · weight` for `u ~ N(mean, var)` and `weight = e^{log_weight} ≥ 0` (given both
+    ways): the density term `s φ(mean/s) · weight` is the one exponential
+    `exp(log_weight − mean²/2var)`, so a Gaussian weight (a region's edge density) costs no
+    second `exp`."""
+    return _positive_part(mean, var, weight, log_weight)[0]
+
+
+def _positive_part(mean, var, weight, log_weight):
     dtype = jnp.result_type(mean, var)
     degenerate = var <= variance_floor(dtype)
     var_safe = jnp.where(degenerate, 1.0, var)
     s = jnp.sqrt(var_safe)
     z = mean / s
     cdf = _std_normal_cdf(z)
-    smooth = s * jnp.exp(-0.5 * z * z) * _INV_SQRT_2PI + mean * cdf
-    positive = jnp.where(degenerate, jnp.maximum(mean, 0.0), smooth)
+    smooth = s * jnp.exp(log_weight - 0.5 * z * z) * _INV_SQRT_2PI + mean * cdf * weight
+    positive = jnp.where(degenerate, jnp.maximum(mean, 0.0) * weight, smooth)
     prob = jnp.where(degenerate, (mean > 0).astype(dtype), cdf)
     return positive, prob

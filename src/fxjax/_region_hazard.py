@@ -10,7 +10,8 @@ The survivors are `N(0, S)` truncated to `F` (the paper's Remark 2, in two chann
 with its vertices). `(y, ẏ)` are jointly Gaussian (`ẏ = C A x` because `C G = 0`):
 `S = C Σ Cᵀ`, `R = Cov(ẏ, y) = C A Σ Cᵀ`, `V = Var(ẏ) = C A Σ Aᵀ Cᵀ`, so
 `n·ẏ | y ~ N(nᵀ R S⁻¹ y, nᵀ (V − R S⁻¹ Rᵀ) n)` and `E[(Z − v)⁺]` is
-`s φ(m/s) + m Φ(m/s)`, `m = μ − v` (`fxjax._gaussian.expected_positive_part`).
+`s φ(m/s) + m Φ(m/s)`, `m = μ − v` (`fxjax._gaussian.expected_positive_part`;
+along an edge `weighted_expected_positive_part`, with the Gaussian's weight).
 
 Everything is computed in whitened coordinates `z = L⁻¹ y`, `S = L Lᵀ` (a 2×2 Cholesky
 factor written out), where the polygon stays convex and `yᵀ S⁻¹ y = |z|²`. On an edge
@@ -29,12 +30,15 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._gaussian import expected_positive_part, max_exponent, variance_floor
+from ._gaussian import max_exponent, variance_floor, weighted_expected_positive_part
 from ._region import intersect_polygons
 
 # Half-width, in whitened units along an edge, beyond which the Gaussian is dropped.
 EDGE_CUTOFF = 9.0
 _LOG_2PI = float(np.log(2 * np.pi))
+# `log(f_y ds / du)` is clipped here (a finite scale where `S` is barely regular and `P`
+# underflows at once; any real case is far below it).
+_MAX_LOG_SCALE = 700.0
 
 
 class RegionHazard(eqx.Module):
@@ -121,16 +125,20 @@ class _Whitened(eqx.Module):
 
 
 class _Edges(eqx.Module):
-    """Each edge in whitened coordinates and its quadrature nodes."""
+    """Each edge in whitened coordinates and its quadrature nodes. A point of the edge's line
+    is `z = d n + u t` (`t` the unit tangent, `n` the outward unit normal), so `|z|² = d² + u²`
+    and the Gaussian factors into `e^{−d²/2}` per edge and `e^{−u²/2}` per node."""
 
     ok: Array  # (k,) a real edge (not a repeated vertex)
     d: Array  # (k,) signed distance of the origin from the edge's line (> 0 inside)
     u_a: Array  # (k,) the along-edge coordinates of its ends
     u_b: Array
     length: Array  # (k,) |z_b − z_a|
+    normal: Array  # (k, 2) n
+    tangent: Array  # (k, 2) t
     u: Array  # (k, nodes) node coordinates in the window [u_a, u_b] ∩ [−U, U]
     w: Array  # (k, nodes) their weights (in u)
-    lam: Array  # (k, nodes) the edge parameter of each node, in [0, 1]
+    gauss: Array  # (k, nodes) e^{−u²/2} at the nodes
     far: Array  # (k,) d² so large that the edge carries no probability
 
 
@@ -152,16 +160,24 @@ def _edges(z, hazard: RegionHazard) -> _Edges:
     x, w = hazard.rule(dtype)
     u = lo[:, None] + (hi - lo)[:, None] * x[None, :]
     w = (hi - lo)[:, None] * w[None, :]
-    lam = (u - u_a[:, None]) / length[:, None]
-    return _Edges(ok, d, u_a, u_b, length, u, w, lam, far)
+    return _Edges(ok, d, u_a, u_b, length, n, t, u, w, jnp.exp(-0.5 * u * u), far)
 
 
-def _g(rho):
-    """`(1 − e^{−ρ/2}) / ρ`, entire in `ρ` (`½ − ρ/8 + …` near 0)."""
-    small = rho < 1e-4
-    rho_safe = jnp.where(small, 1.0, rho)
-    series = 0.5 - rho / 8 + rho * rho / 48
-    return jnp.where(small, series, -jnp.expm1(-0.5 * rho_safe) / rho_safe)
+# `g(ρ) = (1 − e^{−ρ/2})/ρ = Σ_j (−ρ/2)^j / (2 (j+1)!)` below `_G_SERIES_BELOW`, where
+# `1 − e^{−ρ/2}` would lose digits: eight terms leave a relative error below 1e-16 there.
+_G_SERIES_BELOW = 0.05
+_G_SERIES = tuple((-0.5) ** j / (2.0 * float(np.prod(np.arange(1, j + 2)))) for j in range(8))
+
+
+def _g(rho, e):
+    """`(g(ρ), 1/ρ)` from `ρ` and `e = e^{−ρ/2}`: `g = (1 − e)/ρ`, entire in `ρ` (`½ − ρ/8 + …`
+    near 0, by its series), and `1/ρ` (1 where `ρ` is small: only used where it is not)."""
+    small = rho < _G_SERIES_BELOW
+    inv_rho = 1.0 / jnp.where(small, 1.0, rho)
+    series = _G_SERIES[-1]
+    for c in reversed(_G_SERIES[:-1]):
+        series = series * rho + c
+    return jnp.where(small, series, (1.0 - e) * inv_rho), inv_rho
 
 
 def _log_prob(edges: _Edges, dtype):
@@ -176,7 +192,9 @@ def _log_prob(edges: _Edges, dtype):
     relative accuracy (an edge at `d < 4` contributes `Δθ/2π − P_edge` to `Q`)."""
     d, u, w = edges.d, edges.u, edges.w
     rho = d[:, None] ** 2 + u * u
-    inner = d * jnp.sum(w * _g(rho), axis=-1)
+    gauss = jnp.exp(-0.5 * d * d)[:, None] * edges.gauss  # e^{−ρ/2}
+    g, inv_rho = _g(rho, gauss)
+    inner = d * jnp.sum(w * g, axis=-1)
     U = EDGE_CUTOFF
     # Outer parts in closed form: ∫_a^b d/(d² + u²) du = atan(d/a) − atan(d/b) for a, b on
     # one side of 0, over the parts of [u_a, u_b] beyond U and below −U (an edge far along
@@ -193,9 +211,7 @@ def _log_prob(edges: _Edges, dtype):
     # far enough from the window for the rule; below, Q_edge ≥ ~1e-4 and the difference is
     # exact to rounding).
     direct = d >= 4
-    d_q = jnp.where(direct, d, 1.0)
-    rho_q = d_q[:, None] ** 2 + u * u
-    q_direct = d_q * jnp.sum(w * jnp.exp(-0.5 * rho_q) / rho_q, axis=-1) / (2 * np.pi)
+    q_direct = d * jnp.sum(w * gauss * inv_rho, axis=-1) / (2 * np.pi)
     # The angle subtended: atan of the edge's ends seen from the origin (d > 0 inside).
     d_pos = jnp.where(d > 0, d, 1.0)
     angle = jnp.arctan(edges.u_b / d_pos) - jnp.arctan(edges.u_a / d_pos)
@@ -250,19 +266,21 @@ def region_hazard(hazard: RegionHazard, vertices: Float[Array, "k 2"],
     # with r_n = L⁻¹ Rᵀ n (so that nᵀ R S⁻¹ y = r_n · L⁻¹ y).
     r_n = white.solve(n @ R)  # (k, 2): (Rᵀ n) = n @ R per row
     var_c = jnp.maximum(jnp.einsum("ki,ij,kj->k", n, V, n) - jnp.sum(r_n * r_n, -1), 0.0)
-    z_a = z
-    dz = jnp.roll(z, -1, axis=0) - z
-    lam = edges.lam
-    z_nodes = z_a[:, None, :] + lam[..., None] * dz[:, None, :]  # (k, nodes, 2)
-    mu = jnp.sum(r_n[:, None, :] * z_nodes, axis=-1)
+    # Along the edge both the conditional mean (at z = d n_z + u t_z) and the normal speed
+    # (moving with the two vertices) are linear in u, so m = μ − v_n = m0 + m1 u.
     v_a = jnp.sum(n * velocities, axis=-1)
     v_b = jnp.sum(n * jnp.roll(velocities, -1, axis=0), axis=-1)
-    v_n = v_a[:, None] + lam * (v_b - v_a)[:, None]
-    flux = expected_positive_part(mu - v_n, var_c[:, None])
-    d = jnp.where(edges.far, 0.0, edges.d)
-    log_density = -0.5 * (d[:, None] ** 2 + edges.u ** 2) - _LOG_2PI - white.log_det - log_p
-    density = jnp.exp(log_density)
-    per_edge = jnp.sum(edges.w * density * flux, axis=-1) * ell / edges.length
+    dv = (v_b - v_a) / edges.length
+    m1 = jnp.sum(r_n * edges.tangent, axis=-1) - dv
+    m0 = edges.d * jnp.sum(r_n * edges.normal, axis=-1) - v_a + edges.u_a * dv
+    m = m0[:, None] + m1[:, None] * edges.u
+    # E[(n·ẏ − v_n)⁺ | y] e^{−u²/2}: the density term's φ(m/s) e^{−u²/2} is one exponential.
+    flux = weighted_expected_positive_part(m, var_c[:, None], edges.gauss,
+                                           -0.5 * edges.u ** 2)
+    # f_y ds = e^{−d²/2} e^{−u²/2} / (2π det L) · (ℓ / ℓ_z) du, normalised by P(y ∈ F).
+    log_scale = -0.5 * edges.d ** 2 - _LOG_2PI - white.log_det - log_p
+    scale = jnp.exp(jnp.where(edges.far, 0.0, jnp.minimum(log_scale, _MAX_LOG_SCALE)))
+    per_edge = jnp.sum(edges.w * flux, axis=-1) * scale * ell / edges.length
     per_edge = jnp.where(ok & ~edges.far, per_edge, 0.0)
     return jnp.where(white.degenerate, 0.0, jnp.sum(per_edge))
 
