@@ -125,9 +125,10 @@ class _Whitened(eqx.Module):
 
 
 class _Edges(eqx.Module):
-    """Each edge in whitened coordinates and its quadrature nodes. A point of the edge's line
-    is `z = d n + u t` (`t` the unit tangent, `n` the outward unit normal), so `|z|² = d² + u²`
-    and the Gaussian factors into `e^{−d²/2}` per edge and `e^{−u²/2}` per node."""
+    """Each edge in whitened coordinates and its quadrature window. A point of the edge's
+    line is `z = d n + u t` (`t` the unit tangent, `n` the outward unit normal), so
+    `|z|² = d² + u²` and the Gaussian factors into `e^{−d²/2}` per edge and `e^{−u²/2}` per
+    node; the nodes are `lo + width · x` for the rule's `x` on `[0, 1]`."""
 
     ok: Array  # (k,) a real edge (not a repeated vertex)
     d: Array  # (k,) signed distance of the origin from the edge's line (> 0 inside)
@@ -136,13 +137,12 @@ class _Edges(eqx.Module):
     length: Array  # (k,) |z_b − z_a|
     normal: Array  # (k, 2) n
     tangent: Array  # (k, 2) t
-    u: Array  # (k, nodes) node coordinates in the window [u_a, u_b] ∩ [−U, U]
-    w: Array  # (k, nodes) their weights (in u)
-    gauss: Array  # (k, nodes) e^{−u²/2} at the nodes
+    lo: Array  # (k,) the window [u_a, u_b] ∩ [−U, U]: its start and width
+    width: Array
     far: Array  # (k,) d² so large that the edge carries no probability
 
 
-def _edges(z, hazard: RegionHazard) -> _Edges:
+def _edges(z) -> _Edges:
     dtype = z.dtype
     e = jnp.roll(z, -1, axis=0) - z
     length2 = jnp.sum(e * e, axis=-1)
@@ -157,10 +157,30 @@ def _edges(z, hazard: RegionHazard) -> _Edges:
     u_b = u_a + length
     lo = jnp.clip(u_a, -EDGE_CUTOFF, EDGE_CUTOFF)
     hi = jnp.clip(u_b, -EDGE_CUTOFF, EDGE_CUTOFF)
-    x, w = hazard.rule(dtype)
-    u = lo[:, None] + (hi - lo)[:, None] * x[None, :]
-    w = (hi - lo)[:, None] * w[None, :]
-    return _Edges(ok, d, u_a, u_b, length, n, t, u, w, jnp.exp(-0.5 * u * u), far)
+    return _Edges(ok, d, u_a, u_b, length, n, t, lo, hi - lo, far)
+
+
+# Where the origin is at least this far from an edge's line, the edge's probability is taken
+# from its complement `Q_edge` (see `_log_prob`).
+_Q_DIRECT_FROM = 4.0
+
+
+def _edge_integrals(edges: _Edges, hazard: RegionHazard, flux=None):
+    """Per edge `(k,)`, over its window: `∫ e^{−ρ/2}/ρ du` (`ρ = d² + u²`) where
+    `d ≥ _Q_DIRECT_FROM`, `∫ g(ρ) du` elsewhere (the one integral `_log_prob` needs of each
+    edge), and, given `flux(u, e^{−u²/2}) (k, nodes)`, `∫ flux du`."""
+    dtype = edges.d.dtype
+    x, wx = hazard.rule(dtype)
+    d = edges.d[:, None]
+    u = edges.lo[:, None] + edges.width[:, None] * x
+    gauss_u = jnp.exp(-0.5 * u * u)
+    rho = d * d + u * u
+    gauss = jnp.exp(-0.5 * d * d) * gauss_u  # e^{−ρ/2}
+    g, inv_rho = _g(rho, gauss)
+    parts = [jnp.where(d >= _Q_DIRECT_FROM, gauss * inv_rho, g)]
+    if flux is not None:
+        parts.append(flux(u, gauss_u))
+    return tuple(edges.width * (part @ wx) for part in parts)
 
 
 # `g(ρ) = (1 − e^{−ρ/2})/ρ = Σ_j (−ρ/2)^j / (2 (j+1)!)` below `_G_SERIES_BELOW`, where
@@ -180,8 +200,9 @@ def _g(rho, e):
     return jnp.where(small, series, (1.0 - e) * inv_rho), inv_rho
 
 
-def _log_prob(edges: _Edges, dtype):
-    """`log P(z ∈ F)` for `z ~ N(0, I)` from the whitened edges.
+def _log_prob(edges: _Edges, integral, dtype):
+    """`log P(z ∈ F)` for `z ~ N(0, I)` from the whitened edges and their integrals
+    (`_edge_integrals`).
 
     Each edge adds the (signed) mass of the triangle `(0, z_a, z_b)`: in polar coordinates
     `(1/2π) ∫ (1 − e^{−r²/2}) dθ` over the angle it subtends, and with `dθ = d du/(d² + u²)`,
@@ -189,12 +210,12 @@ def _log_prob(edges: _Edges, dtype):
     bounded by ½: no peak when the origin nears the edge). Beyond `|u| = U`, `g = 1/ρ` to
     rounding and the integral is an arctangent. Where the origin is inside and `P > ½`,
     `log P = log1p(−Q)` with `Q = Σ (1/2π) ∫ e^{−r²/2} dθ`, so tiny `1 − P` keep their
-    relative accuracy (an edge at `d < 4` contributes `Δθ/2π − P_edge` to `Q`)."""
-    d, u, w = edges.d, edges.u, edges.w
-    rho = d[:, None] ** 2 + u * u
-    gauss = jnp.exp(-0.5 * d * d)[:, None] * edges.gauss  # e^{−ρ/2}
-    g, inv_rho = _g(rho, gauss)
-    inner = d * jnp.sum(w * g, axis=-1)
+    relative accuracy. Each edge needs one of the two integrals: `Q_edge` directly where
+    `d ≥ 4` (the poles of `1/(d² + u²)` at `±i d` are then far enough from the window for the
+    rule), and `P_edge = Δθ/2π − Q_edge` from it; below, `P_edge` by `g` and
+    `Q_edge = Δθ/2π − P_edge` (`Q_edge ≥ ~1e-4`, so the difference is exact to rounding)."""
+    d = edges.d
+    direct = d >= _Q_DIRECT_FROM
     U = EDGE_CUTOFF
     # Outer parts in closed form: ∫_a^b d/(d² + u²) du = atan(d/a) − atan(d/b) for a, b on
     # one side of 0, over the parts of [u_a, u_b] beyond U and below −U (an edge far along
@@ -205,16 +226,14 @@ def _log_prob(edges: _Edges, dtype):
     lo_b = jnp.minimum(edges.u_b, -U)
     outer = (jnp.arctan(d / hi_a) - jnp.arctan(d / hi_b)) + (jnp.arctan(d / lo_a)
                                                             - jnp.arctan(d / lo_b))
-    p_edge = jnp.where(edges.ok, (inner + outer) / (2 * np.pi), 0.0)
-    p = jnp.sum(p_edge)
-    # Q for the origin inside: direct where d ≥ 4 (the poles of 1/(d² + u²) at ±i d are then
-    # far enough from the window for the rule; below, Q_edge ≥ ~1e-4 and the difference is
-    # exact to rounding).
-    direct = d >= 4
-    q_direct = d * jnp.sum(w * gauss * inv_rho, axis=-1) / (2 * np.pi)
     # The angle subtended: atan of the edge's ends seen from the origin (d > 0 inside).
     d_pos = jnp.where(d > 0, d, 1.0)
     angle = jnp.arctan(edges.u_b / d_pos) - jnp.arctan(edges.u_a / d_pos)
+    q_direct = d * integral / (2 * np.pi)
+    p_edge = jnp.where(direct, angle / (2 * np.pi) - q_direct,
+                       (d * integral + outer) / (2 * np.pi))
+    p_edge = jnp.where(edges.ok, p_edge, 0.0)
+    p = jnp.sum(p_edge)
     q_edge = jnp.where(direct, q_direct, angle / (2 * np.pi) - p_edge)
     q = jnp.sum(jnp.where(edges.ok, q_edge, 0.0))
     inside = jnp.all(~edges.ok | (d > 0))
@@ -236,8 +255,8 @@ def log_prob_in_region(vertices: Float[Array, "k 2"], S: Float[Array, "2 2"],
     dtype = S.dtype
     vertices = vertices.astype(dtype)
     white = _Whitened.of(S)
-    edges = _edges(white.solve(vertices), hazard)
-    log_p = _log_prob(edges, dtype)
+    edges = _edges(white.solve(vertices))
+    log_p = _log_prob(edges, *_edge_integrals(edges, hazard), dtype)
     cross = vertices[:, 0] * jnp.roll(vertices[:, 1], -1) - vertices[:, 1] * jnp.roll(
         vertices[:, 0], -1)
     inside = jnp.all(cross >= 0) & jnp.any(cross > 0)
@@ -254,8 +273,7 @@ def region_hazard(hazard: RegionHazard, vertices: Float[Array, "k 2"],
     dtype = S.dtype
     white = _Whitened.of(S)
     z = white.solve(vertices)
-    edges = _edges(z, hazard)
-    log_p = _log_prob(edges, dtype)
+    edges = _edges(z)
     # y-space edge geometry: outward normal n and length ℓ; ds = (ℓ / ℓ_z) du.
     e = jnp.roll(vertices, -1, axis=0) - vertices
     ell2 = jnp.sum(e * e, axis=-1)
@@ -273,14 +291,19 @@ def region_hazard(hazard: RegionHazard, vertices: Float[Array, "k 2"],
     dv = (v_b - v_a) / edges.length
     m1 = jnp.sum(r_n * edges.tangent, axis=-1) - dv
     m0 = edges.d * jnp.sum(r_n * edges.normal, axis=-1) - v_a + edges.u_a * dv
-    m = m0[:, None] + m1[:, None] * edges.u
-    # E[(n·ẏ − v_n)⁺ | y] e^{−u²/2}: the density term's φ(m/s) e^{−u²/2} is one exponential.
-    flux = weighted_expected_positive_part(m, var_c[:, None], edges.gauss,
-                                           -0.5 * edges.u ** 2)
+
+    def flux(u, gauss_u):
+        # E[(n·ẏ − v_n)⁺ | y] e^{−u²/2}: the density term's φ(m/s) e^{−u²/2} is one
+        # exponential.
+        return weighted_expected_positive_part(m0[:, None] + m1[:, None] * u,
+                                               var_c[:, None], gauss_u, -0.5 * u * u)
+
+    integral, int_flux = _edge_integrals(edges, hazard, flux)
+    log_p = _log_prob(edges, integral, dtype)
     # f_y ds = e^{−d²/2} e^{−u²/2} / (2π det L) · (ℓ / ℓ_z) du, normalised by P(y ∈ F).
     log_scale = -0.5 * edges.d ** 2 - _LOG_2PI - white.log_det - log_p
     scale = jnp.exp(jnp.where(edges.far, 0.0, jnp.minimum(log_scale, _MAX_LOG_SCALE)))
-    per_edge = jnp.sum(edges.w * flux, axis=-1) * scale * ell / edges.length
+    per_edge = int_flux * scale * ell / edges.length
     per_edge = jnp.where(ok & ~edges.far, per_edge, 0.0)
     return jnp.where(white.degenerate, 0.0, jnp.sum(per_edge))
 
