@@ -217,18 +217,20 @@ def _log_prob(edges: _Edges, integral, dtype):
     d = edges.d
     direct = d >= _Q_DIRECT_FROM
     U = EDGE_CUTOFF
-    # Outer parts in closed form: ∫_a^b d/(d² + u²) du = atan(d/a) − atan(d/b) for a, b on
-    # one side of 0, over the parts of [u_a, u_b] beyond U and below −U (an edge far along
-    # its line, e.g. the tip of a long thin polygon, lies wholly in one of them).
+    # Outer parts in closed form: ∫_a^b d/(d² + u²) du = atan(d/a) − atan(d/b)
+    # = atan(d (b − a) / (a b + d²)) for a, b on one side of 0 (then a b > 0: no wrap), over
+    # the parts of [u_a, u_b] beyond U and below −U (an edge far along its line, e.g. the tip
+    # of a long thin polygon, lies wholly in one of them).
     hi_a = jnp.maximum(edges.u_a, U)
     hi_b = jnp.maximum(edges.u_b, U)
     lo_a = jnp.minimum(edges.u_a, -U)
     lo_b = jnp.minimum(edges.u_b, -U)
-    outer = (jnp.arctan(d / hi_a) - jnp.arctan(d / hi_b)) + (jnp.arctan(d / lo_a)
-                                                            - jnp.arctan(d / lo_b))
-    # The angle subtended: atan of the edge's ends seen from the origin (d > 0 inside).
+    outer = (jnp.arctan(d * (hi_b - hi_a) / (hi_a * hi_b + d * d))
+             + jnp.arctan(d * (lo_b - lo_a) / (lo_a * lo_b + d * d)))
+    # The angle the edge subtends, atan(u_b/d) − atan(u_a/d) ∈ (0, π) for d > 0 (only used
+    # with the origin inside).
     d_pos = jnp.where(d > 0, d, 1.0)
-    angle = jnp.arctan(edges.u_b / d_pos) - jnp.arctan(edges.u_a / d_pos)
+    angle = jnp.arctan2(d_pos * edges.length, d_pos * d_pos + edges.u_a * edges.u_b)
     q_direct = d * integral / (2 * np.pi)
     p_edge = jnp.where(direct, angle / (2 * np.pi) - q_direct,
                        (d * integral + outer) / (2 * np.pi))
@@ -282,8 +284,12 @@ def region_hazard(hazard: RegionHazard, vertices: Float[Array, "k 2"],
     n = jnp.stack([e[:, 1], -e[:, 0]], axis=-1) / ell[:, None]
     # Conditional law of n·ẏ given y on the edge: mean r_n · z, variance nᵀVn − |r_n|²,
     # with r_n = L⁻¹ Rᵀ n (so that nᵀ R S⁻¹ y = r_n · L⁻¹ y).
-    r_n = white.solve(n @ R)  # (k, 2): (Rᵀ n) = n @ R per row
-    var_c = jnp.maximum(jnp.einsum("ki,ij,kj->k", n, V, n) - jnp.sum(r_n * r_n, -1), 0.0)
+    # (2×2 products written out: batched over the nodes, a `dot` costs more than its flops.)
+    n1, n2 = n[:, 0], n[:, 1]
+    r_n = white.solve(jnp.stack([n1 * R[0, 0] + n2 * R[1, 0], n1 * R[0, 1] + n2 * R[1, 1]],
+                                axis=-1))  # L⁻¹ Rᵀ n
+    n_V_n = n1 * n1 * V[0, 0] + n1 * n2 * (V[0, 1] + V[1, 0]) + n2 * n2 * V[1, 1]
+    var_c = jnp.maximum(n_V_n - jnp.sum(r_n * r_n, -1), 0.0)
     # Along the edge both the conditional mean (at z = d n_z + u t_z) and the normal speed
     # (moving with the two vertices) are linear in u, so m = μ − v_n = m0 + m1 u.
     v_a = jnp.sum(n * velocities, axis=-1)
