@@ -194,9 +194,10 @@ def first_excursion_batch(
     **Regions:** for a two-channel output (`C` of shape `(2, q)`), `corridor_fn` returns a
     region (`fxjax.ConvexPolygon`, `fxjax.PiecewiseRegion`) and every candidate gets the
     flux hazard of `first_excursion(system, region, ...)` on the shared grid, with the same
-    error control (from half the scalar engine's panels; `chunk_size` default 32); `cov_y` is then
-    `(batch, times, 2, 2)`. `mean0`, `drift_fn`, `grading`, `covariance`, `solver` and
-    `devices` are not options there.
+    error control (from half the scalar engine's panels; `chunk_size` by default as many
+    candidates as keep a chunk's edge-node arrays within a core's cache on a CPU, 32
+    elsewhere); `cov_y` is then `(batch, times, 2, 2)`. `mean0`, `drift_fn`, `grading`,
+    `covariance`, `solver` and `devices` are not options there.
     """
     return solve_batch(system, corridor_fn, params, t0, t1, ts=ts, cov0=cov0, mean0=mean0,
                        drift_fn=drift_fn, method=method, num_panels=num_panels,

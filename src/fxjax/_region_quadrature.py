@@ -54,7 +54,24 @@ from ._validation import Problem, check_problem, default_tolerances, is_concrete
 # hazard costs ~100 scalar ones (edges × edge nodes), and on the cases of
 # tests/region_cases.py 8 panels meet the default tolerance with an estimate below 2e-11 (the
 # error against a tight joint solve below 3e-13); concrete inputs refine where they do not.
+
+# Candidates per chunk of `first_excursion_batch` (`lax.map` over the chunks). On a CPU a
+# chunk's node-size arrays (candidates × time nodes × edges × edge nodes) are kept within
+# about 256 KiB, a core's cache: the work is memory-bound beyond it (1000 hexagons on a
+# 2-core CPU: one candidate per chunk 0.71 s, 4 per chunk 0.80 s, 32 per chunk 0.86 s).
+# Other backends take `REGION_CHUNK_SIZE`.
 REGION_CHUNK_SIZE = 32
+_REGION_CHUNK_ELEMENTS = 2**15
+
+
+def region_chunk_size(batch: int, *, num_panels: int, nodes_per_panel: int,
+                      hazard: RegionHazard, num_vertices: int) -> int:
+    """The default `chunk_size` of a batch of regions."""
+    if jax.default_backend() != "cpu":
+        return min(batch, REGION_CHUNK_SIZE)
+    per_candidate = (num_panels * (2 * nodes_per_panel + 1) * num_vertices
+                     * hazard.num_panels * hazard.nodes_per_panel)
+    return max(1, min(batch, _REGION_CHUNK_ELEMENTS // per_candidate))
 
 
 def region_num_panels(problem: Problem, rtol, atol, nodes_per_panel, max_panels) -> int:
@@ -191,19 +208,20 @@ def region_first_excursion_batch(system, region_fn, params, t0, t1, *, ts, cov0,
     max_panels = panel_limit(max_steps, grading)
     covariance = "closed_form" if closed_form else "ode"
     rtol, atol = default_tolerances(problem.dtype, rtol, atol, kind="p_hit")
-    if chunk_size is None:
-        # Small chunks (lax.map over them): a region's per-node work is (edges × edge nodes)
-        # wide, and 1000 candidates at once are memory-bound (1000 hexagons: 2.6 s at once,
-        # 1.7-1.8 s in chunks of 8 to 128 on a 2-core CPU).
-        chunk_size = min(batch, REGION_CHUNK_SIZE)
-    if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
-        raise ValueError(f"`chunk_size` must be a positive integer, got {chunk_size!r}")
     first = jax.tree.map(lambda x: jnp.asarray(x)[0], params)
     probe = eqx.filter_eval_shape(region_fn, first)
     _check_is_region(probe)
     if num_panels is None:
         num_panels = region_num_panels(problem, rtol, atol, nodes_per_panel, max_panels)
     num_panels = min(num_panels, max_panels)
+    if chunk_size is None:
+        chunk_size = region_chunk_size(batch, num_panels=num_panels,
+                                       nodes_per_panel=nodes_per_panel, hazard=hazard,
+                                       num_vertices=jax.eval_shape(
+                                           lambda p: region_fn(p).vertices_at(problem.t0)[0],
+                                           first).shape[0])
+    if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+        raise ValueError(f"`chunk_size` must be a positive integer, got {chunk_size!r}")
 
     def solve(panels, enforce):
         base = constant_base_grid(problem, covariance=covariance, num_panels=panels,
