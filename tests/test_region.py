@@ -12,7 +12,7 @@ import scipy.stats
 
 import fxjax
 from fxjax._region import intersect_polygons
-from fxjax._region_hazard import log_prob_in_region
+from fxjax._region_hazard import RegionHazard, log_prob_in_region, region_hazard
 from fxjax._region_montecarlo import grid_bias
 from region_cases import CASES, NarrowingHexagon
 
@@ -168,6 +168,77 @@ def test_intersection_of_two_convex_polygons():
     np.testing.assert_allclose(float(area), inside_hex.mean() * 4.0, rtol=3e-3)
     empty = jax.jit(intersect_polygons)(square, hexagon + 10.0)
     assert float(log_prob_in_region(empty, jnp.eye(2))) < -700
+
+
+def _hazard_quad(vertices, velocities, S, R, V):
+    """The flux hazard by scipy's adaptive quadrature along each edge in the output's own
+    coordinates (no whitening): `Σ_edges ∫ f_y E[(n·ẏ − v_n)⁺ | y] ds / P(y ∈ F)`, with
+    `n·ẏ | y ~ N(nᵀ R S⁻¹ y, nᵀ (V − R S⁻¹ Rᵀ) n)` (the reference)."""
+    S_inv = np.linalg.inv(S)
+    c = 1 / (2 * np.pi * np.sqrt(np.linalg.det(S)))
+    k = len(vertices)
+    total = 0.0
+    for i in range(k):
+        a, b = vertices[i], vertices[(i + 1) % k]
+        va, vb = velocities[i], velocities[(i + 1) % k]
+        ell = np.linalg.norm(b - a)
+        n = np.array([b[1] - a[1], a[0] - b[0]]) / ell
+        s = np.sqrt(n @ (V - R @ S_inv @ R.T) @ n)
+
+        def f(lam, a=a, b=b, va=va, vb=vb, n=n, s=s):
+            y = a + lam * (b - a)
+            m = n @ R @ S_inv @ y - n @ (va + lam * (vb - va))
+            flux = s * scipy.stats.norm.pdf(m / s) + m * scipy.stats.norm.cdf(m / s)
+            return c * np.exp(-0.5 * y @ S_inv @ y) * flux * ell
+
+        total += scipy.integrate.quad(f, 0.0, 1.0, epsabs=0.0, epsrel=1e-13, limit=200)[0]
+    return total / _prob_slices(vertices, S)
+
+
+def _prob_slices(vertices, S):
+    """`P(y ∈ F)` as one adaptive quadrature over `y₁` of the conditional law of `y₂` on each
+    vertical slice, `∫ f(y₁) [Φ(b(y₁)) − Φ(a(y₁))] dy₁`, with the vertices as breakpoints."""
+    sd1 = np.sqrt(S[0, 0])
+    slope, sd2 = S[0, 1] / S[0, 0], np.sqrt(S[1, 1] - S[0, 1] ** 2 / S[0, 0])
+    k = len(vertices)
+
+    def f(x):
+        ys = []
+        for i in range(k):
+            a, b = vertices[i], vertices[(i + 1) % k]
+            if (a[0] - x) * (b[0] - x) <= 0 and a[0] != b[0]:
+                ys.append(a[1] + (x - a[0]) / (b[0] - a[0]) * (b[1] - a[1]))
+        lo, hi = (np.array([min(ys), max(ys)]) - slope * x) / sd2
+        inside = (scipy.stats.norm.sf(lo) - scipy.stats.norm.sf(hi) if lo > 0 else
+                  scipy.stats.norm.cdf(hi) - scipy.stats.norm.cdf(lo))
+        return scipy.stats.norm.pdf(x / sd1) / sd1 * inside
+
+    xs = np.sort(vertices[:, 0])
+    return sum(scipy.integrate.quad(f, a, b, epsabs=0.0, epsrel=1e-13, limit=200)[0]
+               for a, b in zip(xs[:-1], xs[1:]))
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_hazard_of_random_moving_polygons_matches_adaptive_quadrature(seed):
+    """The edge quadrature of the flux and of `P(y ∈ F)` (whitened edges, the conditional
+    mean linear along each edge, one Gaussian per node) on random problems: a random joint
+    law of `(y, ẏ)`, a random hexagon (stretched up to 8:1, turned, shifted off the mean,
+    from 1σ to 5σ across) moving at random vertex velocities."""
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(4, 4))
+    W = X @ X.T + 0.1 * np.eye(4)  # Var((y, ẏ))
+    S, R, V = W[:2, :2], W[2:, :2], W[2:, 2:]
+    theta = rng.uniform(0, 2 * np.pi) + np.linspace(0, 2 * np.pi, 7)[:-1]
+    size = rng.uniform(1.0, 5.0) * np.sqrt(np.trace(S) / 2)
+    stretch = rng.uniform(1.0, 8.0)
+    vertices = np.stack([stretch * np.cos(theta), np.sin(theta)], -1) * size / stretch ** 0.5
+    turn = rng.uniform(0, np.pi)
+    rot = np.array([[np.cos(turn), np.sin(turn)], [-np.sin(turn), np.cos(turn)]])
+    vertices = vertices @ rot + rng.uniform(-0.3, 0.3, 2) * size
+    velocities = rng.normal(size=(6, 2))
+    h = region_hazard(RegionHazard(), *map(jnp.asarray, (vertices, velocities, S, R, V)))
+    np.testing.assert_allclose(float(h), _hazard_quad(vertices, velocities, S, R, V),
+                               rtol=1e-12)
 
 
 def _normals(v):
