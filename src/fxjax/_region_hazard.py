@@ -10,7 +10,8 @@ The survivors are `N(0, S)` truncated to `F` (the paper's Remark 2, in two chann
 with its vertices). `(y, ẏ)` are jointly Gaussian (`ẏ = C A x` because `C G = 0`):
 `S = C Σ Cᵀ`, `R = Cov(ẏ, y) = C A Σ Cᵀ`, `V = Var(ẏ) = C A Σ Aᵀ Cᵀ`, so
 `n·ẏ | y ~ N(nᵀ R S⁻¹ y, nᵀ (V − R S⁻¹ Rᵀ) n)` and `E[(Z − v)⁺]` is
-`s φ(m/s) + m Φ(m/s)`, `m = μ − v` (`fxjax._gaussian.expected_positive_part`).
+`s φ(m/s) + m Φ(m/s)`, `m = μ − v` (`fxjax._gaussian.expected_positive_part`;
+along an edge `weighted_expected_positive_part`, with the Gaussian's weight).
 
 Everything is computed in whitened coordinates `z = L⁻¹ y`, `S = L Lᵀ` (a 2×2 Cholesky
 factor written out), where the polygon stays convex and `yᵀ S⁻¹ y = |z|²`. On an edge
@@ -29,12 +30,15 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._gaussian import expected_positive_part, max_exponent, variance_floor
+from ._gaussian import max_exponent, variance_floor, weighted_expected_positive_part
 from ._region import intersect_polygons
 
 # Half-width, in whitened units along an edge, beyond which the Gaussian is dropped.
 EDGE_CUTOFF = 9.0
 _LOG_2PI = float(np.log(2 * np.pi))
+# `log(f_y ds / du)` is clipped here (a finite scale where `S` is barely regular and `P`
+# underflows at once; any real case is far below it).
+_MAX_LOG_SCALE = 700.0
 
 
 class RegionHazard(eqx.Module):
@@ -121,20 +125,24 @@ class _Whitened(eqx.Module):
 
 
 class _Edges(eqx.Module):
-    """Each edge in whitened coordinates and its quadrature nodes."""
+    """Each edge in whitened coordinates and its quadrature window. A point of the edge's
+    line is `z = d n + u t` (`t` the unit tangent, `n` the outward unit normal), so
+    `|z|² = d² + u²` and the Gaussian factors into `e^{−d²/2}` per edge and `e^{−u²/2}` per
+    node; the nodes are `lo + width · x` for the rule's `x` on `[0, 1]`."""
 
     ok: Array  # (k,) a real edge (not a repeated vertex)
     d: Array  # (k,) signed distance of the origin from the edge's line (> 0 inside)
     u_a: Array  # (k,) the along-edge coordinates of its ends
     u_b: Array
     length: Array  # (k,) |z_b − z_a|
-    u: Array  # (k, nodes) node coordinates in the window [u_a, u_b] ∩ [−U, U]
-    w: Array  # (k, nodes) their weights (in u)
-    lam: Array  # (k, nodes) the edge parameter of each node, in [0, 1]
+    normal: Array  # (k, 2) n
+    tangent: Array  # (k, 2) t
+    lo: Array  # (k,) the window [u_a, u_b] ∩ [−U, U]: its start and width
+    width: Array
     far: Array  # (k,) d² so large that the edge carries no probability
 
 
-def _edges(z, hazard: RegionHazard) -> _Edges:
+def _edges(z) -> _Edges:
     dtype = z.dtype
     e = jnp.roll(z, -1, axis=0) - z
     length2 = jnp.sum(e * e, axis=-1)
@@ -149,23 +157,52 @@ def _edges(z, hazard: RegionHazard) -> _Edges:
     u_b = u_a + length
     lo = jnp.clip(u_a, -EDGE_CUTOFF, EDGE_CUTOFF)
     hi = jnp.clip(u_b, -EDGE_CUTOFF, EDGE_CUTOFF)
-    x, w = hazard.rule(dtype)
-    u = lo[:, None] + (hi - lo)[:, None] * x[None, :]
-    w = (hi - lo)[:, None] * w[None, :]
-    lam = (u - u_a[:, None]) / length[:, None]
-    return _Edges(ok, d, u_a, u_b, length, u, w, lam, far)
+    return _Edges(ok, d, u_a, u_b, length, n, t, lo, hi - lo, far)
 
 
-def _g(rho):
-    """`(1 − e^{−ρ/2}) / ρ`, entire in `ρ` (`½ − ρ/8 + …` near 0)."""
-    small = rho < 1e-4
-    rho_safe = jnp.where(small, 1.0, rho)
-    series = 0.5 - rho / 8 + rho * rho / 48
-    return jnp.where(small, series, -jnp.expm1(-0.5 * rho_safe) / rho_safe)
+# Where the origin is at least this far from an edge's line, the edge's probability is taken
+# from its complement `Q_edge` (see `_log_prob`).
+_Q_DIRECT_FROM = 4.0
 
 
-def _log_prob(edges: _Edges, dtype):
-    """`log P(z ∈ F)` for `z ~ N(0, I)` from the whitened edges.
+def _edge_integrals(edges: _Edges, hazard: RegionHazard, flux=None):
+    """Per edge `(k,)`, over its window: `∫ e^{−ρ/2}/ρ du` (`ρ = d² + u²`) where
+    `d ≥ _Q_DIRECT_FROM`, `∫ g(ρ) du` elsewhere (the one integral `_log_prob` needs of each
+    edge), and, given `flux(u, e^{−u²/2}) (k, nodes)`, `∫ flux du`."""
+    dtype = edges.d.dtype
+    x, wx = hazard.rule(dtype)
+    d = edges.d[:, None]
+    u = edges.lo[:, None] + edges.width[:, None] * x
+    gauss_u = jnp.exp(-0.5 * u * u)
+    rho = d * d + u * u
+    gauss = jnp.exp(-0.5 * d * d) * gauss_u  # e^{−ρ/2}
+    g, inv_rho = _g(rho, gauss)
+    parts = [jnp.where(d >= _Q_DIRECT_FROM, gauss * inv_rho, g)]
+    if flux is not None:
+        parts.append(flux(u, gauss_u))
+    return tuple(edges.width * (part @ wx) for part in parts)
+
+
+# `g(ρ) = (1 − e^{−ρ/2})/ρ = Σ_j (−ρ/2)^j / (2 (j+1)!)` below `_G_SERIES_BELOW`, where
+# `1 − e^{−ρ/2}` would lose digits: eight terms leave a relative error below 1e-16 there.
+_G_SERIES_BELOW = 0.05
+_G_SERIES = tuple((-0.5) ** j / (2.0 * float(np.prod(np.arange(1, j + 2)))) for j in range(8))
+
+
+def _g(rho, e):
+    """`(g(ρ), 1/ρ)` from `ρ` and `e = e^{−ρ/2}`: `g = (1 − e)/ρ`, entire in `ρ` (`½ − ρ/8 + …`
+    near 0, by its series), and `1/ρ` (1 where `ρ` is small: only used where it is not)."""
+    small = rho < _G_SERIES_BELOW
+    inv_rho = 1.0 / jnp.where(small, 1.0, rho)
+    series = _G_SERIES[-1]
+    for c in reversed(_G_SERIES[:-1]):
+        series = series * rho + c
+    return jnp.where(small, series, (1.0 - e) * inv_rho), inv_rho
+
+
+def _log_prob(edges: _Edges, integral, dtype):
+    """`log P(z ∈ F)` for `z ~ N(0, I)` from the whitened edges and their integrals
+    (`_edge_integrals`).
 
     Each edge adds the (signed) mass of the triangle `(0, z_a, z_b)`: in polar coordinates
     `(1/2π) ∫ (1 − e^{−r²/2}) dθ` over the angle it subtends, and with `dθ = d du/(d² + u²)`,
@@ -173,27 +210,32 @@ def _log_prob(edges: _Edges, dtype):
     bounded by ½: no peak when the origin nears the edge). Beyond `|u| = U`, `g = 1/ρ` to
     rounding and the integral is an arctangent. Where the origin is inside and `P > ½`,
     `log P = log1p(−Q)` with `Q = Σ (1/2π) ∫ e^{−r²/2} dθ`, so tiny `1 − P` keep their
-    relative accuracy (an edge at `d < 4` contributes `Δθ/2π − P_edge` to `Q`)."""
-    d, u, w = edges.d, edges.u, edges.w
-    rho = d[:, None] ** 2 + u * u
-    inner = d * jnp.sum(w * _g(rho), axis=-1)
+    relative accuracy. Each edge needs one of the two integrals: `Q_edge` directly where
+    `d ≥ 4` (the poles of `1/(d² + u²)` at `±i d` are then far enough from the window for the
+    rule), and `P_edge = Δθ/2π − Q_edge` from it; below, `P_edge` by `g` and
+    `Q_edge = Δθ/2π − P_edge` (`Q_edge ≥ ~1e-4`, so the difference is exact to rounding)."""
+    d = edges.d
+    direct = d >= _Q_DIRECT_FROM
     U = EDGE_CUTOFF
-    # Outer parts in closed form: ∫ d/(d² + u²) du = −atan(d/u) on |u| ≥ U.
-    ub = jnp.where(edges.u_b > U, edges.u_b, U)
-    ua = jnp.where(edges.u_a < -U, edges.u_a, -U)
-    outer = (jnp.arctan(d / U) - jnp.arctan(d / ub)) + (jnp.arctan(d / U) + jnp.arctan(d / ua))
-    p_edge = jnp.where(edges.ok, (inner + outer) / (2 * np.pi), 0.0)
-    p = jnp.sum(p_edge)
-    # Q for the origin inside: direct where d ≥ 4 (the poles of 1/(d² + u²) at ±i d are then
-    # far enough from the window for the rule; below, Q_edge ≥ ~1e-4 and the difference is
-    # exact to rounding).
-    direct = d >= 4
-    d_q = jnp.where(direct, d, 1.0)
-    rho_q = d_q[:, None] ** 2 + u * u
-    q_direct = d_q * jnp.sum(w * jnp.exp(-0.5 * rho_q) / rho_q, axis=-1) / (2 * np.pi)
-    # The angle subtended: atan of the edge's ends seen from the origin (d > 0 inside).
+    # Outer parts in closed form: ∫_a^b d/(d² + u²) du = atan(d/a) − atan(d/b)
+    # = atan(d (b − a) / (a b + d²)) for a, b on one side of 0 (then a b > 0: no wrap), over
+    # the parts of [u_a, u_b] beyond U and below −U (an edge far along its line, e.g. the tip
+    # of a long thin polygon, lies wholly in one of them).
+    hi_a = jnp.maximum(edges.u_a, U)
+    hi_b = jnp.maximum(edges.u_b, U)
+    lo_a = jnp.minimum(edges.u_a, -U)
+    lo_b = jnp.minimum(edges.u_b, -U)
+    outer = (jnp.arctan(d * (hi_b - hi_a) / (hi_a * hi_b + d * d))
+             + jnp.arctan(d * (lo_b - lo_a) / (lo_a * lo_b + d * d)))
+    # The angle the edge subtends, atan(u_b/d) − atan(u_a/d) ∈ (0, π) for d > 0 (only used
+    # with the origin inside).
     d_pos = jnp.where(d > 0, d, 1.0)
-    angle = jnp.arctan(edges.u_b / d_pos) - jnp.arctan(edges.u_a / d_pos)
+    angle = jnp.arctan2(d_pos * edges.length, d_pos * d_pos + edges.u_a * edges.u_b)
+    q_direct = d * integral / (2 * np.pi)
+    p_edge = jnp.where(direct, angle / (2 * np.pi) - q_direct,
+                       (d * integral + outer) / (2 * np.pi))
+    p_edge = jnp.where(edges.ok, p_edge, 0.0)
+    p = jnp.sum(p_edge)
     q_edge = jnp.where(direct, q_direct, angle / (2 * np.pi) - p_edge)
     q = jnp.sum(jnp.where(edges.ok, q_edge, 0.0))
     inside = jnp.all(~edges.ok | (d > 0))
@@ -215,8 +257,8 @@ def log_prob_in_region(vertices: Float[Array, "k 2"], S: Float[Array, "2 2"],
     dtype = S.dtype
     vertices = vertices.astype(dtype)
     white = _Whitened.of(S)
-    edges = _edges(white.solve(vertices), hazard)
-    log_p = _log_prob(edges, dtype)
+    edges = _edges(white.solve(vertices))
+    log_p = _log_prob(edges, *_edge_integrals(edges, hazard), dtype)
     cross = vertices[:, 0] * jnp.roll(vertices[:, 1], -1) - vertices[:, 1] * jnp.roll(
         vertices[:, 0], -1)
     inside = jnp.all(cross >= 0) & jnp.any(cross > 0)
@@ -233,8 +275,7 @@ def region_hazard(hazard: RegionHazard, vertices: Float[Array, "k 2"],
     dtype = S.dtype
     white = _Whitened.of(S)
     z = white.solve(vertices)
-    edges = _edges(z, hazard)
-    log_p = _log_prob(edges, dtype)
+    edges = _edges(z)
     # y-space edge geometry: outward normal n and length ℓ; ds = (ℓ / ℓ_z) du.
     e = jnp.roll(vertices, -1, axis=0) - vertices
     ell2 = jnp.sum(e * e, axis=-1)
@@ -243,21 +284,32 @@ def region_hazard(hazard: RegionHazard, vertices: Float[Array, "k 2"],
     n = jnp.stack([e[:, 1], -e[:, 0]], axis=-1) / ell[:, None]
     # Conditional law of n·ẏ given y on the edge: mean r_n · z, variance nᵀVn − |r_n|²,
     # with r_n = L⁻¹ Rᵀ n (so that nᵀ R S⁻¹ y = r_n · L⁻¹ y).
-    r_n = white.solve(n @ R)  # (k, 2): (Rᵀ n) = n @ R per row
-    var_c = jnp.maximum(jnp.einsum("ki,ij,kj->k", n, V, n) - jnp.sum(r_n * r_n, -1), 0.0)
-    z_a = z
-    dz = jnp.roll(z, -1, axis=0) - z
-    lam = edges.lam
-    z_nodes = z_a[:, None, :] + lam[..., None] * dz[:, None, :]  # (k, nodes, 2)
-    mu = jnp.sum(r_n[:, None, :] * z_nodes, axis=-1)
+    # (2×2 products written out: batched over the nodes, a `dot` costs more than its flops.)
+    n1, n2 = n[:, 0], n[:, 1]
+    r_n = white.solve(jnp.stack([n1 * R[0, 0] + n2 * R[1, 0], n1 * R[0, 1] + n2 * R[1, 1]],
+                                axis=-1))  # L⁻¹ Rᵀ n
+    n_V_n = n1 * n1 * V[0, 0] + n1 * n2 * (V[0, 1] + V[1, 0]) + n2 * n2 * V[1, 1]
+    var_c = jnp.maximum(n_V_n - jnp.sum(r_n * r_n, -1), 0.0)
+    # Along the edge both the conditional mean (at z = d n_z + u t_z) and the normal speed
+    # (moving with the two vertices) are linear in u, so m = μ − v_n = m0 + m1 u.
     v_a = jnp.sum(n * velocities, axis=-1)
     v_b = jnp.sum(n * jnp.roll(velocities, -1, axis=0), axis=-1)
-    v_n = v_a[:, None] + lam * (v_b - v_a)[:, None]
-    flux = expected_positive_part(mu - v_n, var_c[:, None])
-    d = jnp.where(edges.far, 0.0, edges.d)
-    log_density = -0.5 * (d[:, None] ** 2 + edges.u ** 2) - _LOG_2PI - white.log_det - log_p
-    density = jnp.exp(log_density)
-    per_edge = jnp.sum(edges.w * density * flux, axis=-1) * ell / edges.length
+    dv = (v_b - v_a) / edges.length
+    m1 = jnp.sum(r_n * edges.tangent, axis=-1) - dv
+    m0 = edges.d * jnp.sum(r_n * edges.normal, axis=-1) - v_a + edges.u_a * dv
+
+    def flux(u, gauss_u):
+        # E[(n·ẏ − v_n)⁺ | y] e^{−u²/2}: the density term's φ(m/s) e^{−u²/2} is one
+        # exponential.
+        return weighted_expected_positive_part(m0[:, None] + m1[:, None] * u,
+                                               var_c[:, None], gauss_u, -0.5 * u * u)
+
+    integral, int_flux = _edge_integrals(edges, hazard, flux)
+    log_p = _log_prob(edges, integral, dtype)
+    # f_y ds = e^{−d²/2} e^{−u²/2} / (2π det L) · (ℓ / ℓ_z) du, normalised by P(y ∈ F).
+    log_scale = -0.5 * edges.d ** 2 - _LOG_2PI - white.log_det - log_p
+    scale = jnp.exp(jnp.where(edges.far, 0.0, jnp.minimum(log_scale, _MAX_LOG_SCALE)))
+    per_edge = int_flux * scale * ell / edges.length
     per_edge = jnp.where(ok & ~edges.far, per_edge, 0.0)
     return jnp.where(white.degenerate, 0.0, jnp.sum(per_edge))
 
