@@ -258,7 +258,7 @@ def log_prob_in_region(vertices: Float[Array, "k 2"], S: Float[Array, "2 2"],
     vertices = vertices.astype(dtype)
     white = _Whitened.of(S)
     edges = _edges(white.solve(vertices))
-    log_p = _log_prob(edges, *_edge_integrals(edges, hazard), dtype)
+    log_p = _log_prob(edges, _edge_integrals(edges, hazard)[0], dtype)
     cross = vertices[:, 0] * jnp.roll(vertices[:, 1], -1) - vertices[:, 1] * jnp.roll(
         vertices[:, 0], -1)
     inside = jnp.all(cross >= 0) & jnp.any(cross > 0)

@@ -11,6 +11,8 @@ many regions (`fxjax._region_batch`).
 
 from __future__ import annotations
 
+from typing import cast
+
 import diffrax
 import equinox as eqx
 import jax
@@ -215,11 +217,12 @@ def region_first_excursion_batch(system, region_fn, params, t0, t1, *, ts, cov0,
         num_panels = region_num_panels(problem, rtol, atol, nodes_per_panel, max_panels)
     num_panels = min(num_panels, max_panels)
     if chunk_size is None:
+        num_vertices = jax.eval_shape(
+            lambda p: cast(AbstractRegion, region_fn(p)).vertices_at(problem.t0)[0],
+            first).shape[0]
         chunk_size = region_chunk_size(batch, num_panels=num_panels,
                                        nodes_per_panel=nodes_per_panel, hazard=hazard,
-                                       num_vertices=jax.eval_shape(
-                                           lambda p: region_fn(p).vertices_at(problem.t0)[0],
-                                           first).shape[0])
+                                       num_vertices=num_vertices)
     if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
         raise ValueError(f"`chunk_size` must be a positive integer, got {chunk_size!r}")
 
