@@ -14,13 +14,16 @@ with its vertices). `(y, ẏ)` are jointly Gaussian (`ẏ = C A x` because `C G 
 along an edge `weighted_expected_positive_part`, with the Gaussian's weight).
 
 Everything is computed in whitened coordinates `z = L⁻¹ y`, `S = L Lᵀ` (a 2×2 Cholesky
-factor written out), where the polygon stays convex and `yᵀ S⁻¹ y = |z|²`. On an edge
-`z = z_a + λ (z_b − z_a)`, with `d` the signed distance of the origin from the edge's line
-(positive inside) and `u` the coordinate along it from the foot of the perpendicular,
-`|z|² = d² + u²`. Both the flux and the probability are then integrals in `u` of a Gaussian
-`e^{−u²/2}` times a smooth function: each edge's is taken by Gauss-Legendre on
-`[u_a, u_b] ∩ [−U, U]` (`U = 9`: beyond it `e^{−u²/2} < 3·10⁻¹⁸`), split into equal panels,
-and the part of `P` beyond `U` in closed form.
+factor written out), where the polygon stays convex and `yᵀ S⁻¹ y = |z|²`. On an edge's line
+`z = d n + u t`, with `d` the signed distance of the origin from the line (positive inside)
+and `u` the coordinate along it from the foot of the perpendicular, so `|z|² = d² + u²`.
+Both the flux and the probability are then integrals in `u` of a Gaussian `e^{−u²/2}` times a
+smooth function: each edge's is taken by Gauss-Legendre on `[u_a, u_b] ∩ [−U, U]` (`U = 9`:
+beyond it `e^{−u²/2} < 3·10⁻¹⁸`), split into equal panels, and the part of `P` beyond `U` in
+closed form. These node sums are the whole cost of a solve (edges × edge nodes at every time
+node), so each node costs one `e^{−u²/2}`, shared by both integrals, the flux's `erfc` and
+one more exponential, and one division: the conditional mean and the normal speed are linear
+in `u`, and each edge needs only one of the two integrals of `P` (`_log_prob`).
 """
 
 from __future__ import annotations

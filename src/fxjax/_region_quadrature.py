@@ -49,17 +49,11 @@ from ._region_engine import (
 from ._region_hazard import RegionHazard, hazard_at, resolve_region_hazard
 from ._validation import Problem, check_problem, default_tolerances, is_concrete
 
-# The starting panels for a region: half the scalar engine's (16, the dyadic start from rest
-# adds 8; more for a long horizon against the plant's period or a tight tolerance). A region's
-# hazard costs ~100 scalar ones (edges × edge nodes), and on the cases of
-# tests/region_cases.py 8 panels meet the default tolerance with an estimate below 2e-11 (the
-# error against a tight joint solve below 3e-13); concrete inputs refine where they do not.
-
 # Candidates per chunk of `first_excursion_batch` (`lax.map` over the chunks). On a CPU a
 # chunk's node-size arrays (candidates × time nodes × edges × edge nodes) are kept within
 # about 256 KiB, a core's cache: the work is memory-bound beyond it (1000 hexagons on a
-# 2-core CPU: one candidate per chunk 0.71 s, 4 per chunk 0.80 s, 32 per chunk 0.86 s).
-# Other backends take `REGION_CHUNK_SIZE`.
+# 2-core CPU at load 4.5: one candidate per chunk 0.71 s, 4 per chunk 0.80 s, 32 per chunk
+# 0.86 s). Other backends take `REGION_CHUNK_SIZE`.
 REGION_CHUNK_SIZE = 32
 _REGION_CHUNK_ELEMENTS = 2**15
 
@@ -74,6 +68,11 @@ def region_chunk_size(batch: int, *, num_panels: int, nodes_per_panel: int,
     return max(1, min(batch, _REGION_CHUNK_ELEMENTS // per_candidate))
 
 
+# The starting panels for a region: half the scalar engine's (16, the dyadic start from rest
+# adds 8; more for a long horizon against the plant's period or a tight tolerance). A region's
+# hazard costs ~100 scalar ones (edges × edge nodes), and on the cases of
+# tests/region_cases.py 8 panels meet the default tolerance with an estimate below 2e-11 (the
+# error against a tight joint solve below 3e-13); concrete inputs refine where they do not.
 def region_num_panels(problem: Problem, rtol, atol, nodes_per_panel, max_panels) -> int:
     """Half of the scalar engine's starting panels for this plant, horizon and tolerance."""
     scalar = initial_num_panels(problem, None, max_panels=max_panels)
