@@ -101,19 +101,23 @@ def test_a_jumping_rectangle_is_the_product_of_1d_piecewise_walls():
                                atol=1e-9)
 
 
+def _slice_bounds(vertices, x):
+    """`(y₂ low, y₂ high)` of the convex polygon's vertical slice at `y₁ = x`."""
+    ys = []
+    vertices = np.asarray(vertices)
+    for a, b in zip(vertices, np.roll(vertices, -1, axis=0)):
+        if (a[0] - x) * (b[0] - x) <= 0 and a[0] != b[0]:
+            ys.append(a[1] + (x - a[0]) / (b[0] - a[0]) * (b[1] - a[1]))
+    return min(ys), max(ys)
+
+
 def _prob_dblquad(vertices, S):
     """`P(y ∈ F)` by scipy's adaptive 2-D quadrature over vertical slices (the reference)."""
     Sinv = np.linalg.inv(S)
     c = 1 / (2 * np.pi * np.sqrt(np.linalg.det(S)))
-    k = len(vertices)
 
     def bounds(x):
-        ys = []
-        for i in range(k):
-            a, b = vertices[i], vertices[(i + 1) % k]
-            if (a[0] - x) * (b[0] - x) <= 0 and a[0] != b[0]:
-                ys.append(a[1] + (x - a[0]) / (b[0] - a[0]) * (b[1] - a[1]))
-        return min(ys), max(ys)
+        return _slice_bounds(vertices, x)
 
     def f(y, x):
         v = np.array([x, y])
@@ -200,15 +204,9 @@ def _prob_slices(vertices, S):
     vertical slice, `∫ f(y₁) [Φ(b(y₁)) − Φ(a(y₁))] dy₁`, with the vertices as breakpoints."""
     sd1 = np.sqrt(S[0, 0])
     slope, sd2 = S[0, 1] / S[0, 0], np.sqrt(S[1, 1] - S[0, 1] ** 2 / S[0, 0])
-    k = len(vertices)
 
     def f(x):
-        ys = []
-        for i in range(k):
-            a, b = vertices[i], vertices[(i + 1) % k]
-            if (a[0] - x) * (b[0] - x) <= 0 and a[0] != b[0]:
-                ys.append(a[1] + (x - a[0]) / (b[0] - a[0]) * (b[1] - a[1]))
-        lo, hi = (np.array([min(ys), max(ys)]) - slope * x) / sd2
+        lo, hi = (np.array(_slice_bounds(vertices, x)) - slope * x) / sd2
         inside = (scipy.stats.norm.sf(lo) - scipy.stats.norm.sf(hi) if lo > 0 else
                   scipy.stats.norm.cdf(hi) - scipy.stats.norm.cdf(lo))
         return scipy.stats.norm.pdf(x / sd1) / sd1 * inside
