@@ -45,6 +45,7 @@ import jax.numpy as jnp  # noqa: E402
 START = time.perf_counter()
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from _timing import compile_time, machine  # noqa: E402
 from fxjax import planar  # noqa: E402
 from planning import OBSTACLES, STRAIGHT, SYSTEM  # noqa: E402  (the notebook's channel)
 
@@ -162,7 +163,7 @@ def cache_pair():
             out = subprocess.run([sys.executable, __file__, "--optimise", "--cache", cache],
                                  env=env, capture_output=True, text=True, check=True)
             runs.append(out.stdout.strip())
-    cpu = _cpu_name()
+    cpu = machine()["cpu"]
     text = (f"# Compile time of a planning program\n\nMachine: {cpu}, {os.cpu_count()} "
             f"cores; jax {jax.__version__}; float64; load average at the end "
             f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}. Command: "
@@ -177,13 +178,9 @@ def cache_pair():
 
 
 def _best_run(fn, x, repeats=5) -> float:
+    """Best of `repeats` calls of a compiled `fn(x)`, after one warm-up call."""
     jax.block_until_ready(fn(x))
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(x))
-        best = min(best, time.perf_counter() - t)
-    return best
+    return min(compile_time(lambda: fn(x)) for _ in range(repeats))
 
 
 def joint_programs():
@@ -222,7 +219,7 @@ def joint_programs():
             row += [time.perf_counter() - t, _best_run(compiled, 1.0)]
         rows.append(row)
         print(row, flush=True)
-    cpu = _cpu_name()
+    cpu = machine()["cpu"]
     lines = [f"# Compile time of the joint engine\n\nMachine: {cpu}, {os.cpu_count()} cores; "
              f"jax {jax.__version__}; float64; load average at the end "
              f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}. Command: "
@@ -237,16 +234,6 @@ def joint_programs():
     text = "\n".join(lines) + "\n"
     (pathlib.Path(__file__).parent / "results" / "compile_joint.md").write_text(text)
     print(text)
-
-
-def _cpu_name() -> str:
-    import platform
-
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
 
 
 if __name__ == "__main__":
