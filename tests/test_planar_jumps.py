@@ -215,3 +215,50 @@ def test_a_path_passing_a_disc_twice_raises_for_exact_walls():
     # On the way out the left ray meets the disc abreast of it, at most 1.5 m away (the
     # spline rises a little from y = -1 towards the turn).
     assert 1.0 < float(corridor.upper(8.0)) <= 1.5
+
+
+def _walls_raise(path, obstacles, max_jumps):
+    try:
+        planar.corridor_from_path(path, obstacles, num_samples=N, max_jumps=max_jumps)
+    except ValueError as error:
+        assert "max_jumps" in str(error) or "two per disc" in str(error), error
+        return True
+    return False
+
+
+def test_walls_supported_agrees_with_the_concrete_check_on_random_paths():
+    # The optimiser's solves check no values, so it asks `exact_walls_supported` (rays at the
+    # samples only) whether a path's exact walls represent it. It must agree with what
+    # `corridor_from_path` refuses concretely: the lower ray over the ledge switches three
+    # times (bank -> edge -> edge -> bank), the upper ray twice over the rock, and the
+    # U-turn round a disc grazes it more than twice.
+    from fxjax.planar._ray_wall import exact_walls_supported
+
+    supported = jax.jit(exact_walls_supported, static_argnums=(2, 3))
+    rng = np.random.default_rng(3)
+    seen = set()
+    for _ in range(6):
+        cp = STRAIGHT.at[1:-1, 1].add(jnp.asarray(rng.uniform(-0.5, 0.5, 4)))
+        path = planar.BSplinePath(cp, 0.5)
+        for max_jumps in (2, 3):
+            ok = bool(supported(path, tuple(OBSTACLES), N, max_jumps))
+            assert ok == (not _walls_raise(path, OBSTACLES, max_jumps))
+            seen.add(ok)
+    turn = planar.BSplinePath(jnp.array([[0.0, -1.0], [6.0, -1.0], [12.0, -1.0], [15.0, 1.0],
+                                         [12.0, 3.0], [6.0, 3.0], [0.0, 3.0]]), 1.0)
+    disc = (planar.Disc([8.0, 1.0], 0.5),)
+    assert not bool(supported(turn, disc, N, 8)) and _walls_raise(turn, disc, 8)
+    assert seen == {True, False}
+
+
+def test_the_optimiser_refuses_starts_its_exact_walls_cannot_represent():
+    # With `max_jumps=2` the lower wall's three switches over the ledge do not fit: a
+    # descent from such a start would report the cost of wrong walls, so it is refused with
+    # corridor_from_path's message (one start) or dropped (many starts).
+    path = planar.BSplinePath(STRAIGHT, 0.5)
+    kw = dict(steps=1, num_samples=N, max_jumps=2)
+    with np.testing.assert_raises_regex(ValueError, "switches obstacle 3 times"):
+        planar.optimise_path(path, OBSTACLES, EX1.system, **kw)
+    starts = planar.BSplinePath(jnp.stack([STRAIGHT, STRAIGHT.at[2:4, 1].add(0.2)]), 0.5)
+    with np.testing.assert_raises_regex(ValueError, "every start"):
+        planar.optimise_paths(starts, OBSTACLES, EX1.system, **kw)

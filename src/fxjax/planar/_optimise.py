@@ -33,6 +33,7 @@ from ._current import CurrentDrift, check_current, current_direction, with_curre
 from ._obstacles import AbstractObstacle
 from ._path import BSplinePath
 from ._path_geometry import path_geometry
+from ._ray_wall import exact_walls_supported
 
 # A plant, or a function `U -> LinearSystem` of the speed; the start's covariance: `None`
 # (from rest), a `(q, q)` array or `"stationary"`; a uniform current `(c_x, c_y)`.
@@ -265,9 +266,12 @@ class PathOptimisation(eqx.Module):
       (`(B, steps + 1)` for many starts); entry 0 is the initial path. `inf` for a dropped start.
     - `best_step`: the iteration of `path` (`(B,)` for many starts).
     - `best`: the best path over all starts and steps; `best_start`: its start.
-    - `dropped`: `(B,)` starts not optimised because they enter or cross an obstacle.
-    - `rejected`: `(B,)` steps refused because they would have entered an obstacle (the start
-      then stays at its last clear iterate: projected back).
+    - `dropped`: `(B,)` starts not optimised because they enter or cross an obstacle, or
+      because their exact walls would need more than `max_jumps` switches a wall (or graze
+      a disc more than twice).
+    - `rejected`: `(B,)` steps refused because they would have entered an obstacle or
+      needed more wall switches than that (the start then stays at its last usable
+      iterate: projected back).
     """
 
     path: BSplinePath
@@ -314,11 +318,13 @@ def optimise_paths(paths: BSplinePath, obstacles: Sequence[AbstractObstacle], sy
       `U -> LinearSystem`): otherwise `J` falls as `U` grows and `U` runs to its bound.
 
     The gradient of the sum of the starts' `log J` is each start's own gradient (the starts are
-    independent). A start that enters or crosses an obstacle is dropped (`dropped`, cost
-    `inf`); a step that would enter one is refused (`rejected`). Returns a `PathOptimisation`.
+    independent). A start that enters or crosses an obstacle, or whose exact walls need more
+    than `max_jumps` switches a wall (or two grazes per disc), is dropped (`dropped`, cost
+    `inf`); a step that would lead to such a path is refused (`rejected`), so every reported
+    cost is that of walls that represent its path. Returns a `PathOptimisation`.
 
     **Raises:** `ValueError` for control points not of shape `(B, n, 2)`, a negative `steps`,
-    or when every start enters or crosses an obstacle; otherwise as `path_risk_cost`.
+    or when every start is dropped; otherwise as `path_risk_cost`.
     """
     options = _DescentOptions.of(locals())
     cps0 = jnp.asarray(paths.control_points)
@@ -338,9 +344,12 @@ def _optimise(paths: BSplinePath, obstacles: Sequence[AbstractObstacle], system:
     batch = cps0.shape[0]
     speeds0 = jnp.broadcast_to(jnp.asarray(paths.speed, cps0.dtype), (batch,))
     obstacles = tuple(obstacles)
-    clear = np.asarray(_paths_clear(cps0, speeds0, obstacles, int(cost.num_samples)))
+    clear = np.asarray(_paths_clear(cps0, speeds0, obstacles, int(cost.num_samples),
+                                    int(cost.max_jumps)))
     if not clear.any():
-        raise ValueError("every start enters or crosses an obstacle")
+        raise ValueError("every start enters or crosses an obstacle, or has more wall "
+                         "switches than `max_jumps` (or rays that graze discs more than "
+                         "twice per disc)")
     # Dropped starts ride along as copies of a clear one (their values are discarded).
     stand_in = int(np.argmax(clear))
     cps_in = jnp.where(clear[:, None, None], cps0, cps0[stand_in])
@@ -381,10 +390,19 @@ def _optimise(paths: BSplinePath, obstacles: Sequence[AbstractObstacle], system:
 
 
 @eqx.filter_jit
-def _paths_clear(cps, speeds, obstacles, num_samples):
-    """`path_is_clear` of each path `(B,)`, compiled once (not op by op on every call)."""
-    return jax.vmap(lambda cp, u: path_is_clear(BSplinePath(cp, u), obstacles,
-                                                num_samples=num_samples))(cps, speeds)
+def _paths_clear(cps, speeds, obstacles, num_samples, max_jumps):
+    """`_path_usable` of each path `(B,)`, compiled once (not op by op on every call)."""
+    return jax.vmap(lambda cp, u: _path_usable(BSplinePath(cp, u), obstacles, num_samples,
+                                               max_jumps))(cps, speeds)
+
+
+def _path_usable(path: BSplinePath, obstacles, num_samples: int, max_jumps: int):
+    """Whether the optimiser may evaluate `path`: clear of every obstacle (`path_is_clear`)
+    and within what its exact walls represent (`exact_walls_supported`: at most `max_jumps`
+    switches a wall, two disc grazes per disc). The descent's solves check no values (no
+    host callback), so an iterate that fails either is refused here instead."""
+    return (path_is_clear(path, obstacles, num_samples=num_samples)
+            & exact_walls_supported(path, obstacles, num_samples, max_jumps))
 
 
 @functools.cache
@@ -411,9 +429,8 @@ def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, options: 
         return total, (log_j, -jnp.expm1(log_rel), T, invalid)
 
     def clear(cps, log_u):
-        return jax.vmap(lambda cp, u: path_is_clear(BSplinePath(cp, u), obstacles,
-                                                    num_samples=num_samples))(
-            cps, jnp.exp(log_u))
+        return jax.vmap(lambda cp, u: _path_usable(BSplinePath(cp, u), obstacles, num_samples,
+                                                   options.max_jumps))(cps, jnp.exp(log_u))
 
     def body(carry, _):
         params, state, rejected, failed = carry
@@ -460,7 +477,8 @@ def optimise_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle], syst
     an int.
 
     **Raises:** `ValueError` for control points not of shape `(n, 2)` or an initial path that
-    enters or crosses an obstacle (with `corridor_from_path`'s message); otherwise as
+    enters or crosses an obstacle or needs more wall switches than `max_jumps` (with
+    `corridor_from_path`'s message); otherwise as
     `optimise_paths`.
     """
     options = _DescentOptions.of(locals())
@@ -469,9 +487,10 @@ def optimise_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle], syst
         raise ValueError(f"`optimise_path` takes one path (control points (n, 2)), got "
                          f"{cp.shape}; use `optimise_paths` for many starts")
     speed = jnp.asarray(path.speed, cp.dtype)
-    if not bool(_paths_clear(cp[None], speed[None], tuple(obstacles), int(num_samples))[0]):
+    if not bool(_paths_clear(cp[None], speed[None], tuple(obstacles), int(num_samples),
+                             int(max_jumps))[0]):
         # The same message as corridor_from_path, for concrete inputs.
-        corridor_from_path(path, obstacles, num_samples=num_samples)
+        corridor_from_path(path, obstacles, num_samples=num_samples, max_jumps=max_jumps)
         raise ValueError("the initial path enters or crosses an obstacle")
     res = _optimise(BSplinePath(cp[None], jnp.asarray(path.speed)[None]), obstacles, system,
                     options)

@@ -22,7 +22,7 @@ from .._walls import AbstractWall, value_and_time_derivative
 from ._path import BSplinePath
 from ._path_geometry import PathGeometry, path_geometry
 from ._rays import Primitives
-from ._switches import locate_switches, tangent_ladder, tangent_slots
+from ._switches import locate_switches, tangent_ladder, tangent_slots, walls_supported
 
 
 class RayClearanceWall(AbstractWall):
@@ -148,3 +148,10 @@ def ray_clearance_walls(path: BSplinePath, obstacles, num_samples: int, max_jump
     lower = RayClearanceWall(geometry, breaks[0], soft[0], pieces[0], signs[0])
     upper = RayClearanceWall(geometry, breaks[1], soft[1], pieces[1], signs[1])
     return lower, upper, jnp.max(count), tangencies
+
+
+def exact_walls_supported(path: BSplinePath, obstacles, num_samples: int, max_jumps: int):
+    """Whether `ray_clearance_walls(path, obstacles, num_samples, max_jumps)` represent the
+    path (`walls_supported`): a boolean scalar, from the rays at the samples only, without
+    locating the switches."""
+    return walls_supported(path_geometry(path, obstacles, num_samples), max_jumps)

@@ -12,6 +12,8 @@ respect to the control points and `U`.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -27,60 +29,97 @@ TANGENT_LAYERS = 4
 TANGENT_REACH = 4.0
 
 
-def locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
-    """`(breaks (J,), pieces (J+1,), count, tau (J,), prim (J,), tangent (J,), kind (J,))`
-    of one side: `count` switches at `breaks` (located at `tau`); `tangent` marks the slots
-    where disc `prim` appears (`kind` 2) or vanishes (`kind` 1); `kind` 0 is a crossing."""
-    knots = geometry.knots
+class _SampleSwitches(NamedTuple):
+    """The switches of one side as the path samples see them (`sample_switches`)."""
+
+    strict: jax.Array  # (N, S + D + 1) ray distances at the samples
+    hits: jax.Array  # (N,) the first primitive hit at each sample ('none' = S + D)
+    count: jax.Array  # switches found (may exceed `max_jumps`)
+    interval: jax.Array  # (J,) the sample interval of each switch slot
+    used: jax.Array  # (J,) slots holding a switch
+    before: jax.Array  # (J,) the primitive hit before the switch
+    after: jax.Array  # (J,) and after it
+    kind: jax.Array  # (J,) 0 a crossing, 1 a primitive vanishes, 2 one appears
+    tangent: jax.Array  # (J,) slots where a disc appears or vanishes
+
+
+def sample_switches(geometry: PathGeometry, sign, max_jumps: int) -> _SampleSwitches:
+    """The switches of one side at the path samples (the index of the first primitive hit
+    changes between samples `i` and `i + 1`), classified from the rays at those two samples:
+    the first `max_jumps` fill the slots; `count` and the disc tangencies decide whether the
+    walls support the path (`walls_supported`). No gradient flows through these."""
+    knots = jax.lax.stop_gradient(geometry.knots)
     N = knots.shape[0]
     none = geometry.prims.size
     frozen = jax.lax.stop_gradient(geometry)
-
-    def first_of(strict):
-        # Ties: the first index; nothing hit: the last ('none'), not argmin's 0.
-        return jnp.where(jnp.isfinite(jnp.min(strict)), jnp.argmin(strict), none)
-
-    def first_hit(g, t, interval):
-        return first_of(g.ray(t, sign, interval)[0])
-
-    strict_at_knots = jax.vmap(lambda t: frozen.ray(t, sign)[0])(jax.lax.stop_gradient(knots))
-    hits = jax.vmap(first_of)(strict_at_knots)
+    strict = jax.vmap(lambda t: frozen.ray(t, sign)[0])(knots)
+    hits = jax.vmap(_first_of, in_axes=(0, None))(strict, none)
     switch = hits[:-1] != hits[1:]
     count = jnp.sum(switch)
     (idx,) = jnp.nonzero(switch, size=max_jumps, fill_value=N - 2)
     used = jnp.arange(max_jumps) < count
     a = hits[idx]
     b = jnp.where(used, hits[idx + 1], hits[-1])
-    lo0 = jax.lax.stop_gradient(knots)[idx]
-    hi0 = jax.lax.stop_gradient(knots)[idx + 1]
+    # Classified at the samples on either side (the evaluations that found the switch: at a
+    # bisection's bracket a ray tangent to a disc meets it or not by rounding, and a
+    # vanishing disc could pass for a crossing).
+    rows = jnp.arange(max_jumps)
+    a_at_hi = jnp.isfinite(strict[idx + 1][rows, a])
+    b_at_lo = jnp.isfinite(strict[idx][rows, b])
+    crossing = a_at_hi & b_at_lo
+    vanish = ~crossing & (a != none) & ~a_at_hi
+    kind = jnp.where(crossing, 0, jnp.where(vanish, 1, 2))
+    prim = jnp.where(kind == 1, a, b)
+    num_segments = geometry.prims.starts.shape[0]
+    tangent = used & (kind > 0) & (prim >= num_segments) & (prim < none)
+    return _SampleSwitches(strict, hits, count, idx, used, a, b, kind, tangent)
+
+
+def _first_of(strict, none):
+    # Ties: the first index; nothing hit: the last ('none'), not argmin's 0.
+    return jnp.where(jnp.isfinite(jnp.min(strict)), jnp.argmin(strict), none)
+
+
+def walls_supported(geometry: PathGeometry, max_jumps: int):
+    """Whether exact walls with `max_jumps` slots per wall represent this path: no wall
+    switches more than `max_jumps` times and the rays graze discs at most
+    `tangent_slots(...)` times (both walls together). A boolean scalar, from the rays at the
+    samples only (the same evaluations that `locate_switches` starts from)."""
+    signs = jnp.array([-1.0, 1.0], geometry.knots.dtype)
+    found = jax.vmap(lambda sign: sample_switches(geometry, sign, max_jumps))(signs)
+    slots = tangent_slots(geometry.prims, max_jumps)
+    return (jnp.max(found.count) <= max_jumps) & (jnp.sum(found.tangent) <= slots)
+
+
+def locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
+    """`(breaks (J,), pieces (J+1,), count, tau (J,), prim (J,), tangent (J,), kind (J,))`
+    of one side: `count` switches at `breaks` (located at `tau`); `tangent` marks the slots
+    where disc `prim` appears (`kind` 2) or vanishes (`kind` 1); `kind` 0 is a crossing."""
+    found = sample_switches(geometry, sign, max_jumps)
+    knots = jax.lax.stop_gradient(geometry.knots)
+    none = geometry.prims.size
+    frozen = jax.lax.stop_gradient(geometry)
+    idx, used, a, b, kind = found.interval, found.used, found.before, found.after, found.kind
 
     def bisect(lo, hi, a, interval):
         # Inside sample interval `interval` throughout: no search for it in the loop.
         def body(_, bracket):
             lo, hi = bracket
             mid = 0.5 * (lo + hi)
-            still = first_hit(frozen, mid, interval) == a
+            still = _first_of(frozen.ray(mid, sign, interval)[0], none) == a
             return jnp.where(still, mid, lo), jnp.where(still, hi, mid)
         return jax.lax.fori_loop(0, BISECTION_STEPS, body, (lo, hi))
 
-    lo, hi = jax.vmap(bisect)(lo0, hi0, a, idx)
+    lo, hi = jax.vmap(bisect)(knots[idx], knots[idx + 1], a, idx)
 
-    def refine(lo, hi, a, b, strict_lo, strict_hi):
-        # Classify the switch at the samples on either side (the evaluations that found it,
-        # so consistent with `hits`: at the bisection's bracket a ray tangent to a disc meets
-        # it or not by rounding, and a vanishing disc could pass for a crossing), then one
-        # Newton step on its condition g(t) = 0 from the (constant) bisection point: exact
-        # gradient by the implicit function theorem.
-        a_at_hi = jnp.isfinite(strict_hi[a])
-        b_at_lo = jnp.isfinite(strict_lo[b])
-        crossing = a_at_hi & b_at_lo
-        vanish = ~crossing & (a != none) & ~a_at_hi
-
+    def refine(lo, hi, a, b, kind):
+        # One Newton step on the switch's condition g(t) = 0 from the (constant) bisection
+        # point: exact gradient by the implicit function theorem.
         def g(t):
             _, exist, smooth = geometry.ray(t, sign)
             diff = smooth[a] - smooth[b]
             diff = jnp.where(jnp.isfinite(diff), diff, 0.0)
-            return jnp.where(crossing, diff, jnp.where(vanish, exist[a], exist[b]))
+            return jnp.where(kind == 0, diff, jnp.where(kind == 1, exist[a], exist[b]))
 
         t_star = 0.5 * (lo + hi)
         value, slope = jax.jvp(g, (t_star,), (jnp.ones_like(t_star),))
@@ -89,20 +128,17 @@ def locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
         # The bracket is already at solver precision: keep the step inside it.
         width = hi - lo
         step = jnp.clip(step, -width, width)
-        kind = jnp.where(crossing, 0, jnp.where(vanish, 1, 2))
-        return t_star - step, kind
+        return t_star - step
 
-    tau, kind = jax.vmap(refine)(lo, hi, a, b, strict_at_knots[idx], strict_at_knots[idx + 1])
-    T = knots[-1]
+    tau = jax.vmap(refine)(lo, hi, a, b, kind)
+    T = geometry.knots[-1]
     breaks = jnp.where(used, tau, T)
-    pieces = jnp.concatenate([hits[:1], b])
+    pieces = jnp.concatenate([found.hits[:1], b])
     # Tangent ladders only where a disc appears or vanishes: the switches of that kind are
     # gathered into `tangent_slots(...)` slots (two per disc), so the unused ladders that
     # would otherwise become empty quadrature panels (five per switch slot) are not built.
     prim = jnp.where(kind == 1, a, b)
-    num_segments = geometry.prims.starts.shape[0]
-    tangent = used & (kind > 0) & (prim >= num_segments) & (prim < none)
-    return breaks, pieces, count, tau, prim, tangent, kind
+    return breaks, pieces, found.count, tau, prim, found.tangent, kind
 
 
 def tangent_slots(prims: Primitives, max_jumps: int) -> int:
