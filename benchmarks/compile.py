@@ -20,7 +20,9 @@ banks at ±2, two rocks and a ledge, 8 control points, 192 samples, float64):
 Run: `PYTHONPATH=src python benchmarks/compile.py [--count] [--optimise] [--cache DIR]`
 (`--count`: the equation counts only, a few seconds). `--cache-pair` runs
 `--optimise --cache DIR` twice in fresh processes on a new cache directory (cold, then warm)
-and writes `benchmarks/results/compile.md` with both.
+and writes `benchmarks/results/compile.md` with both. Those processes run with
+`EQX_ON_ERROR=nan` (equinox's run-time checks as NaN instead of a host callback), the
+documented way to let the cache keep a `jax.jit` of `path_risk_cost` of your own.
 """
 
 from __future__ import annotations
@@ -156,7 +158,8 @@ def cache_pair():
     import subprocess
     import tempfile
 
-    env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).parents[1] / "src"))
+    env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).parents[1] / "src"),
+               EQX_ON_ERROR="nan")
     with tempfile.TemporaryDirectory() as cache:
         runs = []
         for _ in range(2):
@@ -168,7 +171,8 @@ def cache_pair():
             f"cores; jax {jax.__version__}; float64; load average at the end "
             f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}. Command: "
             f"`PYTHONPATH=src python benchmarks/compile.py --cache-pair` (two fresh processes "
-            f"sharing a new persistent-cache directory).\n\n## Cold (empty cache)\n\n"
+            f"sharing a new persistent-cache directory, with `EQX_ON_ERROR=nan`: no host "
+            f"callback in the value and gradient).\n\n## Cold (empty cache)\n\n"
             + "\n".join(f"- {line}" for line in runs[0].splitlines())
             + "\n\n## Warm (second process)\n\n"
             + "\n".join(f"- {line}" for line in runs[1].splitlines()) + "\n")
