@@ -3,6 +3,7 @@ corridor in the solvers, gradients of the risk cost, and bad geometry."""
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -198,6 +199,28 @@ def test_path_crossing_a_bank_is_rejected():
     cp = jnp.array([[0.0, 0.0], [3.0, 0.0], [6.0, 4.0], [10.0, 4.0]])
     with pytest.raises(ValueError, match="enters or crosses"):
         planar.corridor_from_path(planar.BSplinePath(cp, 1.0), BANKS, num_samples=64)
+
+
+def test_path_checks_under_jit_raise_at_run_time():
+    # Traced control points: the same conditions are checked inside the program (one
+    # `eqx.branched_error_if`, on the walls' signs) and raise when the program runs.
+    crossing = jnp.array([[0.0, 0.0], [3.0, 0.0], [6.0, 4.0], [10.0, 4.0]])
+    straight = jnp.stack([jnp.linspace(0.0, 10.0, 4), jnp.zeros(4)], -1)
+    rocks = [*BANKS, planar.Disc([3.0, 0.9], 0.3), planar.Disc([7.0, 0.9], 0.3)]
+
+    @eqx.filter_jit
+    def upper_wall(cp, obstacles, max_jumps):
+        corridor = planar.corridor_from_path(planar.BSplinePath(cp, 1.0), obstacles,
+                                             num_samples=32, max_jumps=max_jumps)
+        return corridor.upper(1.0)
+
+    # The upper ray switches five times: each rock appears and vanishes, and the bank
+    # turns at its vertex x = 4.
+    assert np.isfinite(float(upper_wall(straight, rocks, 5)))
+    with pytest.raises(Exception, match="enters or crosses an obstacle"):
+        upper_wall(crossing, BANKS, 5)
+    with pytest.raises(Exception, match="more times than `max_jumps`"):
+        upper_wall(straight, rocks, 4)
 
 
 @pytest.mark.parametrize("U", [0.0, -1.0])

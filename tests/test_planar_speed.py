@@ -6,6 +6,11 @@ state, its gradient in `U` against central differences, and
 import dataclasses
 import functools
 import inspect
+import json
+import os
+import subprocess
+import sys
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -92,6 +97,43 @@ def test_optimiser_program_has_no_host_callback_so_the_persistent_cache_can_keep
         jnp.full(batch, 1.0), tuple(OBSTACLES), system, optax.adam(0.05), options))(
         jnp.stack([CP, CP]))
     assert "callback" not in str(jaxpr)
+
+
+NAN_MODE = textwrap.dedent("""
+    import json
+    import jax, jax.numpy as jnp
+    jax.config.update("jax_enable_x64", True)
+    import fxjax
+    from fxjax import planar
+    banks = [planar.Polyline([[-2.0, -2.0], [22.0, -2.0]]),
+             planar.Polyline([[-2.0, 2.0], [22.0, 2.0]])]
+    obstacles = banks + [planar.Disc([10.0, 0.8], 0.5)]
+    cp = jnp.stack([jnp.linspace(0.0, 20.0, 6), jnp.zeros(6)], -1)
+    f = jax.jit(jax.value_and_grad(lambda cp: planar.path_risk_cost(
+        planar.BSplinePath(cp, 0.5), obstacles, fxjax.examples.example1().system,
+        num_samples=48)))
+    ok, g_ok = f(cp)
+    bad, g_bad = f(cp.at[2:4, 1].set(0.8))  # through the rock
+    print(json.dumps(dict(callbacks=f.lower(cp).as_text().count("callback"),
+                          ok=float(ok), g_ok=bool(jnp.all(jnp.isfinite(g_ok))),
+                          bad=float(bad), g_bad=bool(jnp.all(jnp.isnan(g_bad))))))
+""")
+
+
+@pytest.mark.timeout(300)
+def test_with_eqx_on_error_nan_a_users_jit_has_no_callback_and_a_failed_check_is_nan():
+    # The documented way to let JAX's persistent cache keep a jit of `path_risk_cost` of the
+    # user's own: equinox's checks as NaN (no host callback). A failed path check must then
+    # make the value NaN, not leave a finite cost of wrong walls (the checks ride on the
+    # walls' signs, which every wall value depends on).
+    env = dict(os.environ, EQX_ON_ERROR="nan")
+    out = subprocess.run([sys.executable, "-c", NAN_MODE], env=env, capture_output=True,
+                         text=True, timeout=280)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["callbacks"] == 0
+    assert np.isfinite(res["ok"]) and res["g_ok"]
+    assert np.isnan(res["bad"]) and res["g_bad"]
 
 
 def test_optimise_path_and_paths_take_the_same_options_as_the_cost():

@@ -18,6 +18,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .._corridor import Corridor
 from .._linalg import cross_2d, is_concrete
+from .._validation import require_all
 from .._walls import AbstractSmoothWall, cubic_hermite
 from ._obstacles import AbstractObstacle
 from ._path import BSplinePath
@@ -240,23 +241,35 @@ def path_corridor(path: BSplinePath, obstacles: Sequence[AbstractObstacle], *,
                              f"winds round a disc or passes one more than once, which exact "
                              f"walls do not support; use `walls='interpolated'` for this "
                              f"path")
-    elif check:
-        s = eqx.error_if(s, bad[0], "the path starts inside an obstacle")
-        s = eqx.error_if(s, jnp.any(bad), "the path enters or crosses an obstacle")
-        s = eqx.error_if(s, ~(speed > 0), "the speed U must be positive")
+    checks = []
+    if check and not concrete:
+        checks = [(~bad[0], "the path starts inside an obstacle"),
+                  (~jnp.any(bad), "the path enters or crosses an obstacle"),
+                  (speed > 0, "the speed U must be positive")]
         if walls == "exact":
-            s = eqx.error_if(s, count > max_jumps, "a clearance wall switches obstacle more "
-                             "times than `max_jumps`; raise `max_jumps`")
-            s = eqx.error_if(s, (count <= max_jumps) & (tangencies > slots),
-                             "the path's rays graze discs more than twice per disc (both "
-                             "walls together): the path winds round a disc or passes one "
-                             "more than once, which exact walls do not support; use "
-                             "walls='interpolated' for this path")
+            checks += [(count <= max_jumps, "a clearance wall switches obstacle more times "
+                        "than `max_jumps`; raise `max_jumps`"),
+                       ((count > max_jumps) | (tangencies <= slots),
+                        "the path's rays graze discs more than twice per disc (both walls "
+                        "together): the path winds round a disc or passes one more than "
+                        "once, which exact walls do not support; use walls='interpolated' "
+                        "for this path")]
     speed_safe = jnp.where(speed > 0, speed, 1.0)
     knots = s / speed_safe
+    # The run-time checks (one `eqx.branched_error_if`) ride on leaves that every wall value
+    # depends on: the walls' signs (not their shared geometry, whose arrays must stay the
+    # same for both walls: `RayClearanceWall.pair_value_and_velocity`), or the interpolated
+    # clearances; so with `EQX_ON_ERROR=nan` a failed check makes the walls, and the cost,
+    # NaN.
     if walls == "interpolated":
+        d_lower, d_upper = require_all((d_lower, d_upper), checks)
         lower = ClearanceWall(knots, d_lower, sign=-1.0)
         upper = ClearanceWall(knots, d_upper, sign=1.0)
+    elif checks:
+        assert isinstance(lower, RayClearanceWall) and isinstance(upper, RayClearanceWall)
+        low_sign, up_sign = require_all((lower.sign, upper.sign), checks)
+        lower = eqx.tree_at(lambda w: w.sign, lower, low_sign)
+        upper = eqx.tree_at(lambda w: w.sign, upper, up_sign)
     assert lower is not None and upper is not None
     if walls == "exact" and eager:
         # The compiled construction returns the geometry twice, as distinct arrays; share
