@@ -175,23 +175,10 @@ def tangent_ladder(geometry: PathGeometry, knots, sign, tau, prim, kind, used):
     frozen = jax.lax.stop_gradient(geometry)
     t_frozen = jax.lax.stop_gradient(tau)
     h = knots[1] - knots[0]
-
-    def linear_guess(slope, h):
-        return jnp.clip(TANGENT_Q / jnp.where(slope > 0, slope, 1.0), 0.0, h)
-
-    def frozen_step(i, carry):
-        # One evaluation site for both steps on the frozen geometry: step 0 takes the slope
-        # at τ for the linear guess, step 1 is Newton's from there.
-        t, slope_at_tau = carry
-        new, slope = newton(frozen, t)
-        guess = linear_guess(slope, jax.lax.stop_gradient(h))
-        return (jnp.where(i == 0, t_frozen + side * guess, new),
-                jnp.where(i == 0, slope, slope_at_tau))
-
-    edge, slope_at_tau = jax.lax.fori_loop(0, 2, frozen_step,
-                                           (t_frozen, jnp.zeros_like(t_frozen)))
-    guess = linear_guess(slope_at_tau, h)
-    edge, _ = newton(geometry, edge)
+    _, slope = newton(frozen, t_frozen)
+    guess = jnp.clip(TANGENT_Q / jnp.where(slope > 0, slope, 1.0), 0.0, h)
+    edge, _ = newton(frozen, t_frozen + side * guess)
+    edge, _ = newton(geometry, jax.lax.stop_gradient(edge))
     width = jnp.clip(side * (edge - tau), 1e-3 * guess, h)
     width = jnp.where(is_disc & (width > 0), width, h)
     ratio = (TANGENT_REACH * h / width) ** (1.0 / TANGENT_LAYERS)
