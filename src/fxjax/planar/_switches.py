@@ -52,7 +52,9 @@ def sample_switches(geometry: PathGeometry, sign, max_jumps: int) -> _SampleSwit
     N = knots.shape[0]
     none = geometry.prims.size
     frozen = jax.lax.stop_gradient(geometry)
-    strict = jax.vmap(lambda t: frozen.ray(t, sign)[0])(knots)
+    # Sample i lies in interval i (the last in the last): no search for it, O(N) not O(N²).
+    intervals = jnp.minimum(jnp.arange(N), N - 2)
+    strict = jax.vmap(lambda t, i: frozen.ray(t, sign, i)[0])(knots, intervals)
     hits = jax.vmap(_first_of, in_axes=(0, None))(strict, none)
     switch = hits[:-1] != hits[1:]
     count = jnp.sum(switch)
