@@ -12,13 +12,17 @@ banks at ±2, two rocks and a ledge, 8 control points, 192 samples, float64):
 - `--optimise`: the first calls of `optimise_path` (60 steps) and `optimise_paths` (64
   starts × 60 steps);
 - `--cache DIR`: JAX's persistent compilation cache in `DIR` (run twice: cold, then warm);
+- `--kernels`: XLA's kernels (fusions) of the compiled value and gradient, attributed to the
+  stage of the program and the line of fxjax that made them (through the stack frames XLA
+  keeps in the optimised HLO): where the compile time goes, since it grows with the kernels;
 - `--joint`: the joint engine's program (Example 1 with the paper's and the look-back hazard,
   and Example 2's time-varying plant) compiled with XLA's defaults and with the options that
   `first_excursion` applies on CPU (`fxjax._compile.LOOP_OPTIONS`), compile and run time in
   the same process; writes `benchmarks/results/compile_joint.md`.
 
-Run: `PYTHONPATH=src python benchmarks/compile.py [--count] [--optimise] [--cache DIR]`
-(`--count`: the equation counts only, a few seconds). `--cache-pair` runs
+Run: `PYTHONPATH=src python benchmarks/compile.py [--count] [--kernels] [--optimise]
+[--cache DIR]` (`--count`: the equation counts only, a few seconds; `--kernels`: the kernel
+attribution only, one compile). `--cache-pair` runs
 `--optimise --cache DIR` twice in fresh processes on a new cache directory (cold, then warm)
 and writes `benchmarks/results/compile.md` with both. Those processes run with
 `EQX_ON_ERROR=nan` (equinox's run-time checks as NaN instead of a host callback), the
@@ -106,8 +110,86 @@ def equation_counts() -> str:
     return f"jaxpr equations (through every sub-jaxpr): forward {fwd}, value and gradient {vg}"
 
 
+# Stages of the planar value and gradient, by the fxjax function a kernel comes from (the
+# first one found, innermost first, names the stage).
+STAGES = ("tangent_ladder", "locate_switches", "ray_clearance_walls", "path_geometry",
+          "pair_value_and_velocity", "candidate", "make_grid", "path_corridor")
+
+
+def _stack_frames(hlo_lines):
+    """`frame id -> [(file, function, line), ...]` (innermost first) from the tables that
+    XLA prints after an HLO module (`FileNames`, `FunctionNames`, `FileLocations`,
+    `StackFrames`; a frame's `parent_frame_id` counts from 1, 0 is none)."""
+    import re
+
+    tables, name = {}, None
+    for line in hlo_lines:
+        if line in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+            name, tables[line] = line, {}
+        elif name and re.match(r"\d+ ", line):
+            key, value = line.split(" ", 1)
+            tables[name][int(key)] = value
+        elif name and not line.strip():
+            name = None
+    files = {k: v.strip('"') for k, v in tables.get("FileNames", {}).items()}
+    functions = {k: v.strip('"') for k, v in tables.get("FunctionNames", {}).items()}
+    locations = {}
+    for k, v in tables.get("FileLocations", {}).items():
+        fields = dict(re.findall(r"(\w+)=(\d+)", v))
+        locations[k] = (files[int(fields["file_name_id"])],
+                        functions.get(int(fields["function_name_id"]), "?"), int(fields["line"]))
+    parents = {}
+    for k, v in tables.get("StackFrames", {}).items():
+        fields = dict(re.findall(r"(\w+)=(\d+)", v))
+        parents[k] = (int(fields["file_location_id"]), int(fields["parent_frame_id"]) - 1)
+
+    def chain(frame):
+        out = []
+        while frame in parents and len(out) < 200:
+            location, frame = parents[frame]
+            out.append(locations[location])
+        return out
+
+    return chain
+
+
+def kernel_attribution() -> str:
+    """XLA's kernels of the compiled value and gradient by stage and by fxjax source line."""
+    import collections
+    import re
+
+    hlo = jax.jit(jax.value_and_grad(cost)).lower(STRAIGHT).compile().as_text()
+    lines = hlo.splitlines()
+    chain = _stack_frames(lines)
+    by_stage, by_line = collections.Counter(), collections.Counter()
+    fused = False
+    for line in lines:
+        if line and not line.startswith(" "):  # a computation's header
+            fused = "fused" in line.split(" ")[0] or "wrapped" in line.split(" ")[0]
+            continue
+        if fused or " fusion(" not in line:
+            continue
+        frame = re.search(r"stack_frame_id=(\d+)", line)
+        ours = [f for f in (chain(int(frame.group(1))) if frame else [])
+                if "/fxjax/" in f[0]]
+        names = [f[1] for f in ours]
+        by_stage[next((s for s in STAGES if any(s in n for n in names)), "other")] += 1
+        if ours:
+            file, function, number = ours[0]
+            by_line[f"{file.split('/src/')[-1]}:{number} ({function})"] += 1
+    total = sum(by_stage.values())
+    out = [f"XLA kernels (fusions) of the value and gradient: {total}", "", "by stage:"]
+    out += [f"  {n:5d}  {stage}" for stage, n in by_stage.most_common()]
+    out += ["", "by fxjax line (innermost), the 25 largest:"]
+    out += [f"  {n:5d}  {where}" for where, n in by_line.most_common(25)]
+    return "\n".join(out)
+
+
 def main():
     lines = []
+    if "--kernels" in sys.argv:
+        print(kernel_attribution())
+        return
     if "--count" in sys.argv:
         print(equation_counts())
         return
