@@ -24,7 +24,9 @@ class PathGeometry(eqx.Module):
 
     spans: Float[Array, "n-3 4 2"]  # `span_coefficients` of the control points
     knots: Float[Array, " N"]
-    coefficients: Float[Array, "N-1 6"]
+    # Interval i's row: its ends `knots[i]`, `knots[i + 1]` and the quintic's coefficients
+    # (`_quintic_hermite`), so that an evaluation gathers one row.
+    intervals: Float[Array, "N-1 8"]
     prims: Primitives
 
     def spline_parameter(self, t, interval=None):
@@ -38,10 +40,11 @@ class PathGeometry(eqx.Module):
             i = jnp.clip(i - 1, 0, k.shape[0] - 2)
         else:
             i = interval
-        h = k[i + 1] - k[i]
+        row = self.intervals[i]
+        h = row[1] - row[0]
         h = jnp.where(h > 0, h, 1.0)
-        s = jnp.clip((t - k[i]) / h, 0.0, 1.0)
-        c = self.coefficients[i]
+        s = jnp.clip((t - row[0]) / h, 0.0, 1.0)
+        c = row[2:]
         return c[0] + s * (c[1] + s * (c[2] + s * (c[3] + s * (c[4] + s * c[5]))))
 
     def frame(self, t, interval=None):
@@ -101,5 +104,6 @@ def path_geometry(path: BSplinePath, obstacles, num_samples: int) -> PathGeometr
     ddu = jnp.where(ok, -speed**2 * jnp.sum(dp * ddp, axis=-1) / norm2_safe**2, 0.0)
     speed_safe = jnp.where(speed > 0, speed, 1.0)
     knots = s / speed_safe
-    return PathGeometry(spans, knots, _quintic_hermite(knots, u, du, ddu),
-                        primitives(obstacles, dtype))
+    intervals = jnp.concatenate([knots[:-1, None], knots[1:, None],
+                                 _quintic_hermite(knots, u, du, ddu)], axis=1)
+    return PathGeometry(spans, knots, intervals, primitives(obstacles, dtype))
