@@ -1,6 +1,8 @@
 """An independent, plain float64 reference of the paper's equations (numpy + scipy), written
 separately from the library: Σ' = AΣ + ΣAᵀ + GGᵀ and P_a' = -C(t) P_a with Eq. (1)-(9)
-transcribed term by term, solved with scipy's DOP853 at tight tolerances."""
+transcribed term by term, solved with scipy's DOP853 at tight tolerances; and the helpers the
+tests share to check against references (central differences, a program in a fresh
+interpreter)."""
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -116,3 +118,18 @@ def path_central_differences(cost, control_points, speed, entries, h):
     fd_speed = (float(cost(control_points, speed + h))
                 - float(cost(control_points, speed - h))) / (2 * h)
     return fd_points, fd_speed
+
+
+def json_from_python(program: str, env: dict, timeout: float) -> dict:
+    """Run `program` (Python source) in a fresh interpreter with `env` added to this one's
+    environment (settings read at import or backend start, e.g. `XLA_FLAGS`, `EQX_ON_ERROR`)
+    and return the JSON object its last line of output prints."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", program], env=dict(os.environ, **env),
+                         capture_output=True, text=True, timeout=timeout)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])

@@ -5,10 +5,6 @@ Two choices of XLA's CPU emitters meet here: the suite's own (the classic emitte
 called from Python (`fxjax._compile.LOOP_OPTIONS`), which must give way to the caller's
 program under `jit`, `vmap` and `grad`."""
 
-import json
-import os
-import subprocess
-import sys
 import textwrap
 
 import jax
@@ -18,6 +14,7 @@ import pytest
 
 import fxjax
 from fxjax._compile import LOOP_OPTIONS, cpu_compiler_options
+from reference import json_from_python
 
 EX1 = fxjax.examples.example1()
 TS = EX1.ts(5)
@@ -48,11 +45,7 @@ PROGRAMS = textwrap.dedent("""
 
 
 def _run_programs(xla_flags: str) -> dict:
-    env = dict(os.environ, XLA_FLAGS=xla_flags)
-    out = subprocess.run([sys.executable, "-c", PROGRAMS], env=env, capture_output=True,
-                         text=True, timeout=240)
-    assert out.returncode == 0, out.stderr[-3000:]
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return json_from_python(PROGRAMS, dict(XLA_FLAGS=xla_flags), timeout=240)
 
 
 @pytest.mark.timeout(300)

@@ -6,10 +6,6 @@ state, its gradient in `U` against central differences, and
 import dataclasses
 import functools
 import inspect
-import json
-import os
-import subprocess
-import sys
 import textwrap
 
 import jax
@@ -20,6 +16,7 @@ import pytest
 
 import fxjax
 from fxjax import planar
+from reference import json_from_python
 
 BANKS = [planar.Polyline([[-2.0, -2.0], [22.0, -2.0]]),
          planar.Polyline([[-2.0, 2.0], [22.0, 2.0]])]
@@ -126,11 +123,7 @@ def test_with_eqx_on_error_nan_a_users_jit_has_no_callback_and_a_failed_check_is
     # user's own: equinox's checks as NaN (no host callback). A failed path check must then
     # make the value NaN, not leave a finite cost of wrong walls (the checks ride on the
     # walls' signs, which every wall value depends on).
-    env = dict(os.environ, EQX_ON_ERROR="nan")
-    out = subprocess.run([sys.executable, "-c", NAN_MODE], env=env, capture_output=True,
-                         text=True, timeout=280)
-    assert out.returncode == 0, out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
+    res = json_from_python(NAN_MODE, dict(EQX_ON_ERROR="nan"), timeout=280)
     assert res["callbacks"] == 0
     assert np.isfinite(res["ok"]) and res["g_ok"]
     assert np.isnan(res["bad"]) and res["g_bad"]

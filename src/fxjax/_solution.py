@@ -80,7 +80,6 @@ class FirstExcursionSolution(eqx.Module):
         return jnp.sqrt(jnp.maximum(self.cov_y, 0.0))
 
 
-
 class AbstractSampledSolution(eqx.Module):
     """What a sampling estimate of `P_hit` reports (`MonteCarloSolution`,
     `ImportanceSamplingSolution`): the estimate at the report times `ts`, `(times,)` each, its

@@ -344,8 +344,8 @@ def _optimise(paths: BSplinePath, obstacles: Sequence[AbstractObstacle], system:
     batch = cps0.shape[0]
     speeds0 = jnp.broadcast_to(jnp.asarray(paths.speed, cps0.dtype), (batch,))
     obstacles = tuple(obstacles)
-    clear = np.asarray(_paths_clear(cps0, speeds0, obstacles, int(cost.num_samples),
-                                    int(cost.max_jumps)))
+    clear = np.asarray(_paths_usable_compiled(cps0, speeds0, obstacles, int(cost.num_samples),
+                                              int(cost.max_jumps)))
     if not clear.any():
         raise ValueError("every start enters or crosses an obstacle, or has more wall "
                          "switches than `max_jumps` (or rays that graze discs more than "
@@ -389,20 +389,20 @@ def _optimise(paths: BSplinePath, obstacles: Sequence[AbstractObstacle], system:
                             jnp.asarray(~clear), rejected)
 
 
-@eqx.filter_jit
-def _paths_clear(cps, speeds, obstacles, num_samples, max_jumps):
-    """`_path_usable` of each path `(B,)`, compiled once (not op by op on every call)."""
-    return jax.vmap(lambda cp, u: _path_usable(BSplinePath(cp, u), obstacles, num_samples,
-                                               max_jumps))(cps, speeds)
+def _paths_usable(cps, speeds, obstacles, num_samples: int, max_jumps: int):
+    """Whether the optimiser may evaluate each path `(B,)`: clear of every obstacle
+    (`path_is_clear`) and within what its exact walls represent (`exact_walls_supported`: at
+    most `max_jumps` switches a wall, two disc grazes per disc). The descent's solves check
+    no values (no host callback), so an iterate that fails either is refused here instead."""
+    def usable(cp, u):
+        path = BSplinePath(cp, u)
+        return (path_is_clear(path, obstacles, num_samples=num_samples)
+                & exact_walls_supported(path, obstacles, num_samples, max_jumps))
+    return jax.vmap(usable)(cps, speeds)
 
 
-def _path_usable(path: BSplinePath, obstacles, num_samples: int, max_jumps: int):
-    """Whether the optimiser may evaluate `path`: clear of every obstacle (`path_is_clear`)
-    and within what its exact walls represent (`exact_walls_supported`: at most `max_jumps`
-    switches a wall, two disc grazes per disc). The descent's solves check no values (no
-    host callback), so an iterate that fails either is refused here instead."""
-    return (path_is_clear(path, obstacles, num_samples=num_samples)
-            & exact_walls_supported(path, obstacles, num_samples, max_jumps))
+# The starts' check, compiled once (not op by op on every call).
+_paths_usable_compiled = eqx.filter_jit(_paths_usable)
 
 
 @functools.cache
@@ -429,8 +429,7 @@ def _run(cps0, speeds0, valid, log_lo, log_hi, obstacles, system, opt, options: 
         return total, (log_j, -jnp.expm1(log_rel), T, invalid)
 
     def clear(cps, log_u):
-        return jax.vmap(lambda cp, u: _path_usable(BSplinePath(cp, u), obstacles, num_samples,
-                                                   options.max_jumps))(cps, jnp.exp(log_u))
+        return _paths_usable(cps, jnp.exp(log_u), obstacles, num_samples, options.max_jumps)
 
     def body(carry, _):
         params, state, rejected, failed = carry
@@ -487,8 +486,8 @@ def optimise_path(path: BSplinePath, obstacles: Sequence[AbstractObstacle], syst
         raise ValueError(f"`optimise_path` takes one path (control points (n, 2)), got "
                          f"{cp.shape}; use `optimise_paths` for many starts")
     speed = jnp.asarray(path.speed, cp.dtype)
-    if not bool(_paths_clear(cp[None], speed[None], tuple(obstacles), int(num_samples),
-                             int(max_jumps))[0]):
+    if not bool(_paths_usable_compiled(cp[None], speed[None], tuple(obstacles),
+                                       int(num_samples), int(max_jumps))[0]):
         # The same message as corridor_from_path, for concrete inputs.
         corridor_from_path(path, obstacles, num_samples=num_samples, max_jumps=max_jumps)
         raise ValueError("the initial path enters or crosses an obstacle")

@@ -32,7 +32,6 @@ TANGENT_REACH = 4.0
 class _SampleSwitches(NamedTuple):
     """The switches of one side as the path samples see them (`sample_switches`)."""
 
-    strict: jax.Array  # (N, S + D + 1) ray distances at the samples
     hits: jax.Array  # (N,) the first primitive hit at each sample ('none' = S + D)
     count: jax.Array  # switches found (may exceed `max_jumps`)
     interval: jax.Array  # (J,) the sample interval of each switch slot
@@ -48,10 +47,10 @@ def sample_switches(geometry: PathGeometry, sign, max_jumps: int) -> _SampleSwit
     changes between samples `i` and `i + 1`), classified from the rays at those two samples:
     the first `max_jumps` fill the slots; `count` and the disc tangencies decide whether the
     walls support the path (`walls_supported`). No gradient flows through these."""
-    knots = jax.lax.stop_gradient(geometry.knots)
+    frozen = jax.lax.stop_gradient(geometry)
+    knots = frozen.knots
     N = knots.shape[0]
     none = geometry.prims.size
-    frozen = jax.lax.stop_gradient(geometry)
     # Sample i lies in interval i (the last in the last): no search for it, O(N) not O(N²).
     intervals = jnp.minimum(jnp.arange(N), N - 2)
     strict = jax.vmap(lambda t, i: frozen.ray(t, sign, i)[0])(knots, intervals)
@@ -74,7 +73,7 @@ def sample_switches(geometry: PathGeometry, sign, max_jumps: int) -> _SampleSwit
     prim = jnp.where(kind == 1, a, b)
     num_segments = geometry.prims.starts.shape[0]
     tangent = used & (kind > 0) & (prim >= num_segments) & (prim < none)
-    return _SampleSwitches(strict, hits, count, idx, used, a, b, kind, tangent)
+    return _SampleSwitches(hits, count, idx, used, a, b, kind, tangent)
 
 
 def _first_of(strict, none):
@@ -98,9 +97,9 @@ def locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
     of one side: `count` switches at `breaks` (located at `tau`); `tangent` marks the slots
     where disc `prim` appears (`kind` 2) or vanishes (`kind` 1); `kind` 0 is a crossing."""
     found = sample_switches(geometry, sign, max_jumps)
-    knots = jax.lax.stop_gradient(geometry.knots)
-    none = geometry.prims.size
     frozen = jax.lax.stop_gradient(geometry)
+    knots = frozen.knots
+    none = geometry.prims.size
     idx, used, a, b, kind = found.interval, found.used, found.before, found.after, found.kind
 
     def bisect(lo, hi, a, interval):
