@@ -113,25 +113,23 @@ def locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
 
     lo, hi = jax.vmap(bisect)(knots[idx], knots[idx + 1], a, idx)
 
-    def refine(lo, hi, a, b, kind):
+    def refine(lo, hi, a, b, kind, interval):
         # One Newton step on the switch's condition g(t) = 0 from the (constant) bisection
         # point: exact gradient by the implicit function theorem.
-        def g(t):
-            _, exist, smooth = geometry.ray(t, sign)
+        def g(geometry, t):
+            _, exist, smooth = geometry.ray(t, sign, interval)
             diff = smooth[a] - smooth[b]
             diff = jnp.where(jnp.isfinite(diff), diff, 0.0)
             return jnp.where(kind == 0, diff, jnp.where(kind == 1, exist[a], exist[b]))
 
         t_star = 0.5 * (lo + hi)
-        value, slope = jax.jvp(g, (t_star,), (jnp.ones_like(t_star),))
-        ok = jnp.isfinite(slope) & (jnp.abs(slope) > 0) & jnp.isfinite(value)
-        step = jnp.where(ok, value / jnp.where(ok, slope, 1.0), 0.0)
+        step, _ = implicit_newton_step(g, geometry, frozen, t_star)
         # The bracket is already at solver precision: keep the step inside it.
         width = hi - lo
         step = jnp.clip(step, -width, width)
         return t_star - step
 
-    tau = jax.vmap(refine)(lo, hi, a, b, kind)
+    tau = jax.vmap(refine)(lo, hi, a, b, kind, idx)
     T = geometry.knots[-1]
     breaks = jnp.where(used, tau, T)
     pieces = jnp.concatenate([found.hits[:1], b])
@@ -140,6 +138,20 @@ def locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
     # would otherwise become empty quadrature panels (five per switch slot) are not built.
     prim = jnp.where(kind == 1, a, b)
     return breaks, pieces, found.count, tau, prim, found.tangent, kind
+
+
+def implicit_newton_step(g, geometry: PathGeometry, frozen: PathGeometry, t):
+    """`(g(geometry, t) / ∂_t g, ∂_t g)` at a constant `t`: a Newton step for a root of
+    `g(geometry, ·)` whose gradient is the implicit function theorem's, `-∂_θ g / ∂_t g`.
+    The slope comes from the frozen geometry (`stop_gradient`), so only the value is
+    differentiated: a first-order program, not the derivative of a `jvp`. At a root the
+    two agree; elsewhere they differ by `g · ∂_θ(∂_t g) / (∂_t g)²`, which vanishes with `g`.
+    A step is 0 where the slope is zero or anything is not finite."""
+    t = jax.lax.stop_gradient(t)
+    _, slope = jax.jvp(lambda s: g(frozen, s), (t,), (jnp.ones_like(t),))
+    value = g(geometry, t)
+    ok = jnp.isfinite(slope) & (jnp.abs(slope) > 0) & jnp.isfinite(value)
+    return jnp.where(ok, value / jnp.where(ok, slope, 1.0), 0.0), slope
 
 
 def tangent_slots(prims: Primitives, max_jumps: int) -> int:
@@ -162,24 +174,25 @@ def tangent_ladder(geometry: PathGeometry, knots, sign, tau, prim, kind, used):
     T = knots[-1]
     disc = jnp.clip(prim - num_segments, 0, max(prims.centres.shape[0] - 1, 0))
 
+    def q(g, t):
+        return g.disc_q(t, sign, disc) - TANGENT_Q
+
     def newton(g, t):
-        value, d = jax.jvp(lambda s: g.disc_q(s, sign, disc) - TANGENT_Q, (t,),
-                           (jnp.ones_like(t),))
-        good = jnp.isfinite(d) & (jnp.abs(d) > 0) & jnp.isfinite(value)
-        return t - jnp.where(good, value / jnp.where(good, d, 1.0), 0.0), jnp.abs(d)
+        step, slope = implicit_newton_step(q, g, frozen, t)
+        return t - step, jnp.abs(slope)
 
     # At the tangency q(τ) = 0, so Newton's first step from τ is the linear guess
     # τ ± TANGENT_Q / |q'(τ)|, kept within one sample interval on the right side; one more
-    # step on the frozen geometry, then one on the live geometry from that (constant) point,
-    # which carries the implicit-function gradient of the edge (the quadrature's panel ends
-    # move with the path, so its gradient is that of the computed value).
+    # step on the frozen geometry, then one from that (constant) point whose gradient is the
+    # implicit-function gradient of the edge (the quadrature's panel ends move with the path,
+    # so its gradient is that of the computed value).
     frozen = jax.lax.stop_gradient(geometry)
     t_frozen = jax.lax.stop_gradient(tau)
     h = knots[1] - knots[0]
     _, slope = newton(frozen, t_frozen)
     guess = jnp.clip(TANGENT_Q / jnp.where(slope > 0, slope, 1.0), 0.0, h)
     edge, _ = newton(frozen, t_frozen + side * guess)
-    edge, _ = newton(geometry, jax.lax.stop_gradient(edge))
+    edge, _ = newton(geometry, edge)
     width = jnp.clip(side * (edge - tau), 1e-3 * guess, h)
     width = jnp.where(is_disc & (width > 0), width, h)
     ratio = (TANGENT_REACH * h / width) ** (1.0 / TANGENT_LAYERS)
