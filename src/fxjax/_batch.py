@@ -434,7 +434,12 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
     if mesh is not None:
         spec = NamedSharding(mesh, PartitionSpec(None, "batch"))
         chunks = jax.tree.map(lambda c: jax.lax.with_sharding_constraint(c, spec), chunks)
-    if num_chunks == 1:
+    if padded == 1:
+        # One candidate (a planar cost of one path): traced without `vmap`, whose batching
+        # of every operation is most of the trace time of a large corridor.
+        outs = one(jax.tree.map(lambda c: c[0, 0], chunks))
+        outs = jax.tree.map(lambda x: x[None, None], outs)
+    elif num_chunks == 1:
         outs = jax.vmap(one)(jax.tree.map(lambda c: c[0], chunks))
         outs = jax.tree.map(lambda x: x[None], outs)
     else:

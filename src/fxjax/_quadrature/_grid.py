@@ -49,11 +49,10 @@ def interpolate(grid: SharedGrid, t, values=None):
     """`Σ(t)` (`t` of any shape) from the covariance panels' degree-`K-1` interpolants (or
     those of `values`, `(Pc, K, ...)`, e.g. the shared mean)."""
     values = grid.cov_panels if values is None else values
-    x, denom = grid.rule.nodes, grid.rule.denominators
     breaks = grid.cov_breaks
     p = panel_index(breaks, t)
     u = local_coordinate(t, breaks[p], breaks[p + 1] - breaks[p])
-    basis = lagrange_basis(u, x, denom)
+    basis = lagrange_basis(u, grid.rule)
     panels = values[p]  # (..., K, ...)
     extra = panels.ndim - basis.ndim
     return jnp.sum(basis.reshape(basis.shape + (1,) * extra) * panels, axis=basis.ndim - 1)
@@ -67,11 +66,10 @@ def interpolate_panels(grid: SharedGrid, nodes, values=None):
     panel is that of its middle node (all its nodes share it, up to rounding at a panel end,
     where the two interpolants agree)."""
     values = grid.cov_panels if values is None else values
-    x, denom = grid.rule.nodes, grid.rule.denominators
     breaks = grid.cov_breaks
     p = panel_index(breaks, nodes[:, nodes.shape[1] // 2])
     start, end = breaks[p][:, None], breaks[p + 1][:, None]
-    basis = lagrange_basis(local_coordinate(nodes, start, end - start), x, denom)
+    basis = lagrange_basis(local_coordinate(nodes, start, end - start), grid.rule)
     panels = values[p]  # (P, K, ...)
     flat = panels.reshape(panels.shape[:2] + (-1,))
     out = jnp.einsum("pnk,pkc->pnc", basis, flat)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -26,11 +27,12 @@ MAX_GAUSS_NODES = 16
 
 @functools.cache
 def gauss_kronrod(num_gauss: int):
-    """`(x, w_kronrod, w_gauss, basis_denominators, integral_coefficients)` of the
+    """`(x, w_kronrod, w_gauss, basis_denominators, integral_coefficients,
+    basis_derivatives)` of the
     `(2K+1)`-point Gauss-Kronrod rule, `K = num_gauss`, nodes increasing. `w_gauss` is the
     embedded Gauss rule on the same nodes (zero at the Kronrod nodes); `∫_{-1}^{x} ℓ_k(u) du
     = Σ_j coef[j, k] P_j(x)` (Legendre polynomials) for the Lagrange basis `ℓ_k` on the
-    nodes. NumPy, float64."""
+    nodes; `basis_derivatives[i, k] = ℓ_k'(x_i)`. NumPy, float64."""
     leg = np.polynomial.legendre
     k = num_gauss
     x_gauss, w_gauss = leg.leggauss(k)
@@ -59,7 +61,13 @@ def gauss_kronrod(num_gauss: int):
     # K, where monomial coefficients lose digits past 15 nodes).
     beta = np.linalg.solve(vander.T, np.eye(n))
     coef = np.stack([leg.legint(beta[:, i], lbnd=-1.0) for i in range(n)], axis=1)
-    return x, w_kronrod, w_embedded, denom, coef
+    # D[i, k] = ℓ_k'(x_i): `denom_i / ((x_i - x_k) denom_k)` off the diagonal,
+    # `Σ_{j≠k} 1 / (x_k - x_j)` on it.
+    gaps = x[:, None] - x[None, :]
+    np.fill_diagonal(gaps, 1.0)
+    derivatives = denom[:, None] / (gaps * denom[None, :])
+    np.fill_diagonal(derivatives, (1.0 / gaps - np.eye(n)).sum(axis=1))
+    return x, w_kronrod, w_embedded, denom, coef, derivatives
 
 
 class Rule(eqx.Module):
@@ -71,17 +79,23 @@ class Rule(eqx.Module):
     gauss_weights: Float[Array, " N"]
     denominators: Float[Array, " N"]
     integral_coefficients: Float[Array, "N+1 N"]
+    derivatives: Float[Array, "N N"]  # `ℓ_k'(x_i)`
 
 
 def make_rule(num_gauss: int, dtype, xp=jnp) -> Rule:
     return Rule(*(xp.asarray(a, dtype) for a in gauss_kronrod(num_gauss)))
 
 
-def lagrange_basis(x, nodes, denom):
-    """`ℓ_k(x)` for `x (...,)`: `(..., N)`, in product form (exact at the nodes, no 0/0):
-    `∏_{j≠k} (x - x_j)` as the product of the prefix and suffix products (`2N` products,
-    not a `(N, N)` masked product, whose reverse pass is `N` times larger)."""
-    diffs = x[..., None] - nodes  # (..., N)
+@jax.custom_jvp
+def lagrange_basis(x, rule: Rule):
+    """`ℓ_k(x)` on the rule's nodes for `x (...,)`: `(..., N)`, in product form (exact at the
+    nodes, no 0/0): `∏_{j≠k} (x - x_j)` as the product of the prefix and suffix products
+    (`2N` products, not a `(N, N)` masked product). Its derivative is `ℓ(x) D`
+    (`Rule.derivatives`), exact since `ℓ_k'` has degree `N - 2`: one matrix product in the
+    gradient instead of the reverse pass of the products. The rule is a constant (no
+    tangent)."""
+    nodes = rule.nodes
+    diffs = jnp.asarray(x)[..., None] - nodes  # (..., N)
     k = nodes.shape[0]
     ones = jnp.ones_like(x)
     prefix, suffix = [ones], [ones]
@@ -89,7 +103,15 @@ def lagrange_basis(x, nodes, denom):
         prefix.append(prefix[-1] * diffs[..., j - 1])
         suffix.append(suffix[-1] * diffs[..., k - j])
     numer = jnp.stack([prefix[j] * suffix[k - 1 - j] for j in range(k)], axis=-1)
-    return numer / denom
+    return numer / rule.denominators
+
+
+@lagrange_basis.defjvp
+def _lagrange_basis_jvp(primals, tangents):
+    x, rule = primals
+    dx, _ = tangents
+    basis = lagrange_basis(x, rule)
+    return basis, (basis @ rule.derivatives) * jnp.asarray(dx)[..., None]
 
 
 def basis_integral(x, coef):

@@ -140,16 +140,18 @@ def locate_switches(geometry: PathGeometry, sign: float, max_jumps: int):
     return breaks, pieces, found.count, tau, prim, found.tangent, kind
 
 
-def implicit_newton_step(g, geometry: PathGeometry, frozen: PathGeometry, t):
+def implicit_newton_step(g, geometry: PathGeometry | None, frozen: PathGeometry, t):
     """`(g(geometry, t) / ∂_t g, ∂_t g)` at a constant `t`: a Newton step for a root of
     `g(geometry, ·)` whose gradient is the implicit function theorem's, `-∂_θ g / ∂_t g`.
     The slope comes from the frozen geometry (`stop_gradient`), so only the value is
     differentiated: a first-order program, not the derivative of a `jvp`. At a root the
     two agree; elsewhere they differ by `g · ∂_θ(∂_t g) / (∂_t g)²`, which vanishes with `g`.
+    `geometry=None`: a step on the frozen geometry alone (no gradient, one evaluation).
     A step is 0 where the slope is zero or anything is not finite."""
     t = jax.lax.stop_gradient(t)
-    _, slope = jax.jvp(lambda s: g(frozen, s), (t,), (jnp.ones_like(t),))
-    value = g(geometry, t)
+    value, slope = jax.jvp(lambda s: g(frozen, s), (t,), (jnp.ones_like(t),))
+    if geometry is not None:
+        value = g(geometry, t)
     ok = jnp.isfinite(slope) & (jnp.abs(slope) > 0) & jnp.isfinite(value)
     return jnp.where(ok, value / jnp.where(ok, slope, 1.0), 0.0), slope
 
@@ -177,7 +179,7 @@ def tangent_ladder(geometry: PathGeometry, knots, sign, tau, prim, kind, used):
     def q(g, t):
         return g.disc_q(t, sign, disc) - TANGENT_Q
 
-    def newton(g, t):
+    def newton(g: PathGeometry | None, t):
         step, slope = implicit_newton_step(q, g, frozen, t)
         return t - step, jnp.abs(slope)
 
@@ -189,9 +191,9 @@ def tangent_ladder(geometry: PathGeometry, knots, sign, tau, prim, kind, used):
     frozen = jax.lax.stop_gradient(geometry)
     t_frozen = jax.lax.stop_gradient(tau)
     h = knots[1] - knots[0]
-    _, slope = newton(frozen, t_frozen)
+    _, slope = newton(None, t_frozen)
     guess = jnp.clip(TANGENT_Q / jnp.where(slope > 0, slope, 1.0), 0.0, h)
-    edge, _ = newton(frozen, t_frozen + side * guess)
+    edge, _ = newton(None, t_frozen + side * guess)
     edge, _ = newton(geometry, edge)
     width = jnp.clip(side * (edge - tau), 1e-3 * guess, h)
     width = jnp.where(is_disc & (width > 0), width, h)
