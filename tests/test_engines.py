@@ -283,6 +283,27 @@ def test_closed_form_covariance_at_the_nodes_matches_scipy_expm(layout, namespac
         np.testing.assert_allclose(mean[p, k], m[:4], rtol=0, atol=1e-14)
 
 
+@pytest.mark.parametrize("num_gauss", [1, 4, 7, 16])
+def test_lagrange_basis_derivative_is_the_derivative_of_its_products(num_gauss):
+    # The basis's derivative rule `ℓ'(x) = ℓ(x) D` (exact: `ℓ_k'` has degree N - 2) against
+    # forward-mode AD through the product form itself, at random points of the panel and
+    # beyond it, and at the nodes; float64 rounding of degree-32 products of O(1) factors.
+    from fxjax._quadrature._rule import lagrange_basis, make_rule
+
+    rule = make_rule(num_gauss, jnp.float64)
+    x = jnp.concatenate([jax.random.uniform(jax.random.PRNGKey(num_gauss), (25,),
+                                            jnp.float64, -1.2, 1.2), rule.nodes])
+    rule_derivative = jax.vmap(jax.jacfwd(lambda t: lagrange_basis(t, rule)))(x)
+    product_derivative = jax.vmap(jax.jacfwd(lambda t: lagrange_basis.fun(t, rule)))(x)
+    scale = float(jnp.max(jnp.abs(product_derivative)))
+    np.testing.assert_allclose(rule_derivative, product_derivative, rtol=0,
+                               atol=1e-13 * scale)
+    # Reverse mode through the rule: the same numbers.
+    weights = jnp.cos(jnp.arange(rule.nodes.shape[0]))
+    grad = jax.vmap(jax.grad(lambda t: weights @ lagrange_basis(t, rule)))(x)
+    np.testing.assert_allclose(grad, product_derivative @ weights, rtol=0, atol=1e-13 * scale)
+
+
 def test_batch_gradient_in_traced_t1_and_per_candidate_jumps():
     # The planning use: the arrival time T is `t1`, a report time and a removal time, and the
     # walls jump at per-candidate times.

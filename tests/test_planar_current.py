@@ -2,6 +2,7 @@
 planar costs): the batched cost against the joint solve with the same drift, and the
 optimiser moving the path upstream."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -55,6 +56,24 @@ def test_batched_cost_with_a_current_equals_the_joint_solve_with_its_drift():
     still = fxjax.first_excursion(SYSTEM, corridor, 0.0, T, **tight)
     assert float(joint.p_hit[-1]) > 3 * float(still.p_hit[-1])
     assert -0.2 < float(joint.mean_y[-1]) < -0.1
+
+
+def test_an_eager_cost_solves_its_fixed_grid_once_as_under_jit(monkeypatch):
+    # On concrete values the planar cost keeps its fixed grid (no refinement to the engine's
+    # tolerance, which compiled a program for each grid tried): one compiled program, and
+    # the value of the jitted cost up to rounding.
+    from fxjax import _batch
+
+    def refinement(*args, **kwargs):
+        raise AssertionError("the planar cost refined its grid")
+
+    monkeypatch.setattr(_batch, "refine_grid", refinement)
+    path = planar.BSplinePath(WIGGLE, 1.0)
+
+    def cost(path):
+        return planar.path_risk_cost(path, BANKS, SYSTEM, num_samples=NS, current=CURRENT)
+
+    np.testing.assert_allclose(cost(path), jax.jit(cost)(path), rtol=1e-13)
 
 
 def test_the_optimiser_moves_the_path_upstream_against_a_cross_current():

@@ -39,7 +39,7 @@ from ._quadrature._engine import (
     panel_limit,
     panels_for_tolerance,
     quadrature_stats,
-    refine,
+    refine as refine_grid,
     shared_panel_ends,
     vouch,
 )
@@ -210,11 +210,13 @@ def first_excursion_batch(
 def solve_batch(system, corridor_fn, params, t0, t1, *, ts, cov0, mean0, drift_fn, method,
                 num_panels, nodes_per_panel, grading, covariance, solver, rtol, atol,
                 max_steps, chunk_size, devices, throw: bool,
-                check_inputs: Literal["raise", "result"]) -> FirstExcursionSolution:
+                check_inputs: Literal["raise", "result"],
+                refine: bool = True) -> FirstExcursionSolution:
     """`first_excursion_batch`, with the failed value checks of traced inputs raising
     (`check_inputs="raise"`) or reported as `RESULTS.invalid_input` (`"result"`) apart
     from `throw` (the estimate's miss and the covariance ODE's failures): the planar costs
-    enforce the checks but not the estimate."""
+    enforce the checks but not the estimate. `refine=False`: the grid of `num_panels` on
+    concrete inputs too (as under `jit`), not refined to the tolerance."""
     if isinstance(system, LinearSystem) and system.C.ndim == 2:
         unsupported = {"drift_fn": drift_fn, "grading": grading, "solver": solver,
                        "devices": devices}
@@ -311,10 +313,10 @@ def solve_batch(system, corridor_fn, params, t0, t1, *, ts, cov0, mean0, drift_f
                             enforce=enforce, chunk_size=int(chunk_size), mesh=mesh,
                             throw=throw, batch=batch, drift_fn=drift_fn, base_grid=base)
 
-    if not is_concrete(*leaves, *jax.tree.leaves(problem)):
+    if not refine or not is_concrete(*leaves, *jax.tree.leaves(problem)):
         return solve(num_panels, True)[0]
-    return refine(solve, num_panels, max_panels=max_panels, nodes_per_panel=nodes_per_panel,
-                  throw=throw)
+    return refine_grid(solve, num_panels, max_panels=max_panels,
+                       nodes_per_panel=nodes_per_panel, throw=throw)
 
 
 def _batch_time_scale(corridor_fn, params, first):

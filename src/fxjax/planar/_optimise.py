@@ -171,12 +171,15 @@ def _batch_log_reliability(cps, speeds, obstacles, system, options: _CostOptions
     # the Gauss-Kronrod estimate stays pessimistic (on the notebook's channel: 1.5e-7 at 16,
     # 32 and 64 panels where the error against 256 panels is 5e-10 to 1.3e-10). The planar
     # cost's accuracy is tested against the joint solve instead.
+    # The grid stays fixed when called eagerly too (`refine=False`): the same value as under
+    # `jit` and one compiled program, where refining on concrete inputs would compile one for
+    # each grid it tries (three on the notebook's channel) for digits the estimate misjudges.
     # With `check=False` (the optimiser, which checks its iterates and its plant itself) the
     # engine's value checks become `RESULTS.invalid_input`: no host callback in the program.
     settings: dict[str, Any] = dict(
         num_panels=options.num_panels, nodes_per_panel=options.nodes_per_panel, grading=None,
         covariance="auto", solver=None, rtol=None, atol=None, max_steps=4096, chunk_size=None,
-        devices=None, throw=False)
+        devices=None, throw=False, refine=False)
     settings.update(solve_kwargs)
     kw: dict[str, Any] = dict(method=method, mean0=None,
                               check_inputs="raise" if check else "result", **settings)
