@@ -56,7 +56,7 @@ def test_cost_has_an_interior_optimum_in_speed_and_its_gradient_matches_central_
     i = int(np.argmin(values))
     assert 0 < i < len(us) - 1, values
     for u in (1.5, 2.5):
-        u = jnp.asarray(u)
+        u = jnp.asarray(u, jnp.float64)  # not weakly typed: the program compiled above
         h = 1e-5 * float(u)  # truncation ~h², roundoff ~1e-16/h
         fd = (vg(u + h)[0] - vg(u - h)[0]) / (2 * h)
         np.testing.assert_allclose(vg(u)[1], fd, rtol=1e-5, atol=1e-9)
