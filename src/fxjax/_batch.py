@@ -319,6 +319,15 @@ def solve_batch(system, corridor_fn, params, t0, t1, *, ts, cov0, mean0, drift_f
                        nodes_per_panel=nodes_per_panel, throw=throw)
 
 
+def map_candidates(fn, *args):
+    """`jax.vmap(fn)(*args)` over the leading (candidate) axis; a single candidate (a
+    planar cost of one path) is traced without `vmap`, whose batching of every operation is
+    most of the trace time of a large per-candidate program."""
+    if jax.tree.leaves(args)[0].shape[0] == 1:
+        return jax.tree.map(lambda x: x[None], fn(*jax.tree.map(lambda x: x[0], args)))
+    return jax.vmap(fn)(*args)
+
+
 def _batch_time_scale(corridor_fn, params, first):
     """The shortest wall `time_scale` over the (concrete) candidates, or `None` when the
     walls have none: traced once abstractly (a constant of `corridor_fn`, e.g. a fixed
@@ -436,13 +445,8 @@ def _solve_batch(problem: Problem, corridor_fn, params, hazard, *, num_panels,
     if mesh is not None:
         spec = NamedSharding(mesh, PartitionSpec(None, "batch"))
         chunks = jax.tree.map(lambda c: jax.lax.with_sharding_constraint(c, spec), chunks)
-    if padded == 1:
-        # One candidate (a planar cost of one path): traced without `vmap`, whose batching
-        # of every operation is most of the trace time of a large corridor.
-        outs = one(jax.tree.map(lambda c: c[0, 0], chunks))
-        outs = jax.tree.map(lambda x: x[None, None], outs)
-    elif num_chunks == 1:
-        outs = jax.vmap(one)(jax.tree.map(lambda c: c[0], chunks))
+    if num_chunks == 1:
+        outs = map_candidates(one, jax.tree.map(lambda c: c[0], chunks))
         outs = jax.tree.map(lambda x: x[None], outs)
     else:
         outs = jax.lax.map(jax.vmap(one), chunks)

@@ -20,7 +20,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
-from .._batch import CorridorFunction, solve_batch
+from .._batch import CorridorFunction, map_candidates, solve_batch
 from .._first_excursion import first_excursion
 from .._hazards import AbstractHazard
 from .._solution import RESULTS
@@ -164,7 +164,7 @@ def _batch_log_reliability(cps, speeds, obstacles, system, options: _CostOptions
                                   cov0=start, method=method,
                                   **{"engine": "joint", "throw": check, **solve_kwargs})
             return sol.log_reliability[-1], sol.result
-        log_rel, result = _each_path(one, cps, speeds, T)
+        log_rel, result = map_candidates(one, cps, speeds, T)
         return log_rel, T, result
     # The batch on its fixed grid (`num_panels`), its error estimate not enforced: the walls
     # are cubic Hermite curves through the path's samples, so panels straddle their knots and
@@ -200,16 +200,8 @@ def _batch_log_reliability(cps, speeds, obstacles, system, options: _CostOptions
                           cov0=_initial_covariance(plant, cov0), drift_fn=drift_fn(plant),
                           **kw)
         return sol.log_reliability[0, -1], sol.result
-    log_rel, result = _each_path(one, cps, speeds, T)
+    log_rel, result = map_candidates(one, cps, speeds, T)
     return log_rel, T, result
-
-
-def _each_path(one, *args):
-    """`jax.vmap(one)(*args)`; a single path (`path_risk_cost`) is traced without `vmap`,
-    whose batching of every operation is most of the trace time of a planar solve."""
-    if args[0].shape[0] == 1:
-        return jax.tree.map(lambda x: x[None], one(*(a[0] for a in args)))
-    return jax.vmap(one)(*args)
 
 
 def path_risk_cost(path: BSplinePath, obstacles: Sequence[AbstractObstacle], system: Plant, *,
