@@ -10,13 +10,17 @@ mappings; the next use of a shared compiled function recompiles it)."""
 import gc
 import os
 
-# The suite compiles with XLA's classic CPU emitters: the same results to rounding
-# (`tests/test_compile_options.py` compares a default process), in about 40 % less time over
-# compile-bound tests. Set before any backend starts; subprocesses (the notebooks, the
-# benchmark smoke test, the stress test) inherit it. An XLA_FLAGS that chooses already wins.
-SUITE_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
+# The suite compiles with XLA's classic CPU emitters at LLVM optimisation level 0: the same
+# results to rounding (`tests/test_compile_options.py` compares a default process), in less
+# time over a suite that is mostly compilation (its programs are small, each run a few times).
+# `tests/test_batch.py` on 2 cores: 130 s with XLA's defaults but the classic emitters, 85 s
+# at level 0; the run-time-heavy Monte Carlo tests run slower at level 0, and the planar
+# tests that pass `planar.compiler_options()` keep its level 1. Set before any backend
+# starts; subprocesses (the notebooks, the benchmark smoke test, the stress test) inherit
+# it. An XLA_FLAGS that chooses already wins.
+SUITE_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
 if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {SUITE_XLA_FLAG}".strip()
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {SUITE_XLA_FLAGS}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

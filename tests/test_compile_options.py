@@ -1,7 +1,7 @@
 """Compiler options change how fast a program compiles, never what it computes.
 
-Two choices of XLA's CPU emitters meet here: the suite's own (the classic emitters,
-`tests/conftest.py`) and the one `first_excursion`'s joint engine makes for itself when
+Two choices of XLA's CPU options meet here: the suite's own (the classic emitters at LLVM
+level 0, `tests/conftest.py`) and the one `first_excursion`'s joint engine makes for itself when
 called from Python (`fxjax._compile.LOOP_OPTIONS`), which must give way to the caller's
 program under `jit`, `vmap` and `grad`."""
 
@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import fxjax
+from conftest import SUITE_XLA_FLAGS
 from fxjax._compile import LOOP_OPTIONS, cpu_compiler_options
 from reference import json_from_python
 
@@ -49,9 +50,9 @@ def _run_programs(xla_flags: str) -> dict:
 
 
 @pytest.mark.timeout(300)
-def test_xla_defaults_and_the_suites_classic_emitters_agree_to_rounding():
-    defaults = _run_programs("")  # XLA's own emitters, as a user's process has them
-    classic = _run_programs("--xla_cpu_use_fusion_emitters=false")
+def test_xla_defaults_and_the_suites_options_agree_to_rounding():
+    defaults = _run_programs("")  # XLA's own emitters and level, as a user's process has them
+    classic = _run_programs(SUITE_XLA_FLAGS)
     for name in ("default", "joint", "grad"):
         np.testing.assert_allclose(classic[name], defaults[name], rtol=1e-12)
     np.testing.assert_allclose(classic["batch"], defaults["batch"], rtol=1e-12)
