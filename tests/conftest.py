@@ -14,8 +14,9 @@ import os
 # results to rounding (`tests/test_compile_options.py` compares a default process), in less
 # time over a suite that is mostly compilation (its programs are small, each run a few times).
 # `tests/test_batch.py` on 2 cores: 130 s with XLA's defaults but the classic emitters, 85 s
-# at level 0; the run-time-heavy Monte Carlo tests run slower at level 0, and the planar
-# tests that pass `planar.compiler_options()` keep its level 1. Set before any backend
+# at level 0; the run-time-heavy Monte Carlo tests run slower at level 0. fxjax's own
+# options give way to `XLA_FLAGS` (`fxjax._compile.cpu_compiler_options`), so the planar
+# programs compile at level 0 here too. Set before any backend
 # starts; subprocesses (the notebooks, the benchmark smoke test, the stress test) inherit
 # it. An XLA_FLAGS that chooses already wins.
 SUITE_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"

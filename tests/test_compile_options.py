@@ -14,7 +14,8 @@ import pytest
 
 import fxjax
 from conftest import SUITE_XLA_FLAGS
-from fxjax._compile import LOOP_OPTIONS, cpu_compiler_options
+from fxjax import planar
+from fxjax._compile import LOOP_OPTIONS, PLANAR_OPTIONS, cpu_compiler_options
 from reference import json_from_python
 
 EX1 = fxjax.examples.example1()
@@ -58,9 +59,21 @@ def test_xla_defaults_and_the_suites_options_agree_to_rounding():
     np.testing.assert_allclose(classic["batch"], defaults["batch"], rtol=1e-12)
 
 
-def test_joint_engine_options_give_way_under_transformations():
-    # On CPU the eager call compiles with the loop options; under the caller's jit, vmap and
-    # grad the same solve is part of the caller's program: the same numbers either way.
+def test_options_that_xla_flags_sets_are_left_to_it(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert cpu_compiler_options(PLANAR_OPTIONS) == dict(PLANAR_OPTIONS)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0")
+    assert planar.compiler_options() == {"xla_cpu_use_fusion_emitters": False}
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true "
+                       "--xla_backend_optimization_level=2")
+    assert planar.compiler_options() == {}
+
+
+def test_joint_engine_options_give_way_under_transformations(monkeypatch):
+    # On CPU the eager call compiles with the loop options (the suite's XLA_FLAGS, which
+    # would take their place, set aside); under the caller's jit, vmap and grad the same
+    # solve is part of the caller's program: the same numbers either way.
+    monkeypatch.setenv("XLA_FLAGS", "")
     assert cpu_compiler_options(LOOP_OPTIONS) == dict(LOOP_OPTIONS)
 
     def p_hit(a):

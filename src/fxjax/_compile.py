@@ -7,12 +7,15 @@ in 2.0 s instead of 5.1 s, and run it faster (7.2 ms instead of 12.7 ms; 2-core 
 float64). Vectorised programs (the quadrature engine, the batch, Monte Carlo) run up to 3.5×
 slower with them, so they keep XLA's defaults. These are documented XLA debug options
 (`xla_cpu_use_fusion_emitters`, `xla_backend_optimization_level`); an XLA that does not know
-them gets none (probed once), and other backends get none.
+them gets none (probed once), and other backends get none. An option that the environment's
+`XLA_FLAGS` sets already is left to it: the user's choice wins.
 """
 
 from __future__ import annotations
 
 import functools
+import os
+import re
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -38,9 +41,19 @@ def _supported(options: tuple) -> bool:
     return True
 
 
+def chosen_in_xla_flags() -> frozenset[str]:
+    """The XLA options that the environment's `XLA_FLAGS` sets (`--name=value`)."""
+    return frozenset(re.findall(r"--(\w+)", os.environ.get("XLA_FLAGS", "")))
+
+
 def cpu_compiler_options(options: tuple = PLANAR_OPTIONS) -> dict:
-    """`dict(options)` where the default backend is CPU and XLA accepts them, else `{}`."""
-    if jax.default_backend() != "cpu" or not _supported(options):
+    """`dict(options)` where the default backend is CPU and XLA accepts them, less those that
+    `XLA_FLAGS` sets (the user's choice wins), else `{}`."""
+    if jax.default_backend() != "cpu":
+        return {}
+    chosen = chosen_in_xla_flags()
+    options = tuple((name, value) for name, value in options if name not in chosen)
+    if not options or not _supported(options):
         return {}
     return dict(options)
 
