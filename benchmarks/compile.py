@@ -15,9 +15,6 @@ banks at ±2, two rocks and a ledge, 8 control points, 192 samples, float64):
 - `--kernels`: XLA's kernels (fusions) of the compiled value and gradient, attributed to the
   stage of the program and the line of fxjax that made them (through the stack frames XLA
   keeps in the optimised HLO): where the compile time goes, since it grows with the kernels;
-- `--levels`: the value and gradient lowered once and compiled at XLA's defaults, with
-  `planar.compiler_options()` and with LLVM level 0 instead of its level 1, compile and run
-  time in the same process; writes `benchmarks/results/compile_levels.md`;
 - `--joint`: the joint engine's program (Example 1 with the paper's and the look-back hazard,
   and Example 2's time-varying plant) compiled with XLA's defaults and with the options that
   `first_excursion` applies on CPU (`fxjax._compile.LOOP_OPTIONS`), compile and run time in
@@ -325,49 +322,9 @@ def joint_programs():
     print(text)
 
 
-def optimisation_levels():
-    """One lowered value and gradient compiled with three option sets, in the same process."""
-    import os
-
-    from _timing import alternating
-    from fxjax._compile import LOOP_OPTIONS
-
-    settings = [("XLA defaults", {}),
-                ("planar.compiler_options()", dict(planar.compiler_options())),
-                ("classic emitters, LLVM level 0",
-                 dict(LOOP_OPTIONS + (("xla_backend_optimization_level", 0),)))]
-    t = time.perf_counter()
-    lowered = jax.jit(jax.value_and_grad(cost)).lower(STRAIGHT)
-    t_lower = time.perf_counter() - t
-    compiled, seconds = {}, {}
-    for name, options in settings:
-        t = time.perf_counter()
-        compiled[name] = lowered.compile(options)
-        seconds[name] = time.perf_counter() - t
-        print(name, f"{seconds[name]:.2f} s", flush=True)
-    runs = alternating({name: (lambda f=f: f(STRAIGHT)) for name, f in compiled.items()})
-    cpu = machine()["cpu"]
-    lines = [f"# XLA compile and run time of the planning value and gradient by options\n\n"
-             f"Machine: {cpu}, {os.cpu_count()} cores; jax {jax.__version__}; float64; the "
-             f"notebook's channel ({NUM_SAMPLES} samples); load average at the end "
-             f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}. Command: "
-             f"`PYTHONPATH=src python benchmarks/compile.py --levels`. One lowered program "
-             f"(trace and lowering {t_lower:.2f} s, the same for every setting), compiled "
-             f"three times in the same process; run time: the median of 7 rounds, the "
-             f"settings in alternation.\n",
-             "| options | XLA compile | run |", "|---|---|---|"]
-    lines += [f"| {name} {dict(options) or ''} | {seconds[name]:.2f} s | "
-              f"{runs[name] * 1e3:.2f} ms |" for name, options in settings]
-    text = "\n".join(lines) + "\n"
-    (pathlib.Path(__file__).parent / "results" / "compile_levels.md").write_text(text)
-    print(text)
-
-
 if __name__ == "__main__":
     if "--cache-pair" in sys.argv:
         cache_pair()
-    elif "--levels" in sys.argv:
-        optimisation_levels()
     elif "--joint" in sys.argv:
         joint_programs()
     else:

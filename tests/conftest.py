@@ -10,16 +10,17 @@ mappings; the next use of a shared compiled function recompiles it)."""
 import gc
 import os
 
-# The suite compiles with XLA's classic CPU emitters at LLVM optimisation level 0: the same
-# results to rounding (`tests/test_compile_options.py` compares a default process), in less
-# time over a suite that is mostly compilation (its programs are small, each run a few times).
-# `tests/test_batch.py` on 2 cores: 130 s with XLA's defaults but the classic emitters, 85 s
-# at level 0; the run-time-heavy Monte Carlo tests run slower at level 0. fxjax's own
-# options give way to `XLA_FLAGS` (`fxjax._compile.cpu_compiler_options`), so the planar
-# programs compile at level 0 here too. Set before any backend
-# starts; subprocesses (the notebooks, the benchmark smoke test, the stress test) inherit
-# it. An XLA_FLAGS that chooses already wins.
-SUITE_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+# The suite compiles with XLA's classic CPU emitters at LLVM optimisation level 1, the options
+# of `planar.compiler_options()`: the same results to rounding (`tests/test_compile_options.py`
+# compares a default process), in less time over a suite that is mostly compilation
+# (`tests/test_batch.py` on 2 cores: 130 s at level 2, 116 s at level 1). Not level 0: with
+# the classic emitters one planar program computed a cost 0.057 off in `log J`, every time;
+# the same program is right at levels 1 and 2 and with XLA's own emitters at level 0
+# (`tests/test_planar_jumps.py`'s central differences caught it). fxjax's own options give way to
+# `XLA_FLAGS` (`fxjax._compile.cpu_compiler_options`). Set before any backend starts;
+# subprocesses (the notebooks, the benchmark smoke test, the stress test) inherit it. An
+# XLA_FLAGS that chooses already wins.
+SUITE_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1"
 if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {SUITE_XLA_FLAGS}".strip()
 

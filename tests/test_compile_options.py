@@ -1,7 +1,7 @@
 """Compiler options change how fast a program compiles, never what it computes.
 
 Two choices of XLA's CPU options meet here: the suite's own (the classic emitters at LLVM
-level 0, `tests/conftest.py`) and the one `first_excursion`'s joint engine makes for itself when
+level 1, `tests/conftest.py`) and the one `first_excursion`'s joint engine makes for itself when
 called from Python (`fxjax._compile.LOOP_OPTIONS`), which must give way to the caller's
 program under `jit`, `vmap` and `grad`."""
 

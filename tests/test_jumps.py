@@ -42,6 +42,24 @@ def test_piecewise_wall_values_left_limits_and_velocities():
     np.testing.assert_array_equal(wall.jump_times(), [2.0, 5.0])
 
 
+def test_walls_at_either_side_selects_the_side_per_time():
+    # A traced side per time (one evaluation site for a time grid seen from both sides):
+    # at a jump, at switch-on and at removal the left and right states differ, and each is
+    # that of `walls_at` from its side.
+    corridor = fxjax.Corridor(fxjax.PiecewiseWall(2.0, [-1.0, -0.5]),
+                              fxjax.SinusoidWall(1.0, 0.2, 3.0), t_on=1.0, t_off_upper=4.0)
+    ts = jnp.array([0.5, 1.0, 2.0, 3.0, 4.0, 2.0, 1.0, 4.0])
+    left = jnp.array([True, True, True, True, True, False, False, False])
+    either = jax.vmap(corridor.walls_at_either_side)(ts, left)
+    for i, t in enumerate(np.asarray(ts)):
+        own = corridor.walls_at(t, "left" if bool(left[i]) else "right")
+        np.testing.assert_array_equal([x[i] for x in jax.tree.leaves(either)],
+                                      jax.tree.leaves(own))
+    assert float(either.lower[2]) == -1.0 and float(either.lower[5]) == -0.5  # the jump
+    assert float(either.lower[1]) == -np.inf and float(either.lower[6]) == -1.0  # switch-on
+    assert np.isfinite(float(either.upper[4])) and float(either.upper[7]) == np.inf  # removal
+
+
 @pytest.mark.parametrize("before, after", [(3.0, 1.5), (1.5, 3.0)])
 def test_jump_multiplies_survival_by_the_truncated_gaussian_factor(before, after):
     # Reported just before and at the jump: the hazard over 1e-9 s is negligible (~1e-10).

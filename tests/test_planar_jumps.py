@@ -69,9 +69,17 @@ def test_the_two_walls_evaluated_together_equal_each_wall_on_its_own():
             np.testing.assert_allclose([state.lower, state.lower_velocity, state.upper,
                                         state.upper_velocity], [d_l, v_l, d_u, v_u],
                                        rtol=1e-10, atol=1e-15)
+    # One site for either side (the quadrature engine's: a traced side per time) gives the
+    # same numbers as each side's own evaluation.
+    for left in (True, False):
+        either = jax.vmap(corridor.walls_at_either_side)(ts, jnp.full(ts.shape, left))
+        own = jax.vmap(lambda t: corridor.walls_at(t, "left" if left else "right"))(ts)
+        np.testing.assert_allclose(jax.tree.leaves(either), jax.tree.leaves(own),
+                                   rtol=1e-10, atol=1e-15)
     # The two walls share the path's frame (one evaluation for both), not the generic pair.
-    assert type(corridor.lower).pair_value_and_velocity(corridor.lower, corridor.upper, 1.0,
-                                                        "right") is not None
+    for side in ("right", jnp.asarray(True)):
+        assert type(corridor.lower).pair_value_and_velocity(
+            corridor.lower, corridor.upper, 1.0, side) is not None
     # At a jump the two sides differ: at 34 s the right ray leaves the ledge's slanted edge
     # (falling at 0.8 / 1.5 * U = 0.27 m/s) for the bank; the distance is -2 on both sides
     # (the edge meets the bank there), the velocity is not.

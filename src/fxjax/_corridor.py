@@ -147,6 +147,14 @@ class Corridor(eqx.Module):
         return (self._switched(t, "left", lower[0], upper[0]),
                 self._switched(t, "right", lower[1], upper[1]))
 
+    def walls_at_either_side(self, t: Float[ArrayLike, ""], left) -> WallState:
+        """`walls_at(t, "left")` where the boolean scalar `left` holds, else
+        `walls_at(t, "right")`, for a traced `left`: one evaluation site for times seen from
+        either side (`vmap` it). Walls that evaluate as a pair take one side per time
+        (`AbstractWall.pair_value_and_velocity`); other walls evaluate both and select."""
+        lower, upper = value_and_velocity_pair(self.lower, self.upper, t, left)
+        return self._switched(t, left, lower, upper)
+
     def _switched(self, t, side, lower, upper) -> WallState:
         """The walls' `(d, ḋ)` as seen at `t` from `side`: `∓inf` with zero velocity before
         `t_on` and from a wall's removal on."""
@@ -179,7 +187,10 @@ class Corridor(eqx.Module):
 
 
 def _after(t, s, side):
-    """`t ≥ s` from the right, `t > s` from the left."""
+    """`t ≥ s` from the right, `t > s` from the left (`side`: a name, or a traced boolean
+    that is true for the left)."""
+    if not isinstance(side, str):
+        return jnp.where(side, t > s, t >= s)
     return t >= s if side == "right" else t > s
 
 

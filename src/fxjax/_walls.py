@@ -66,9 +66,10 @@ class AbstractWall(AbstractTimeFunction):
         return None
 
     @staticmethod
-    def pair_value_and_velocity(lower, upper, t, side: str):
+    def pair_value_and_velocity(lower, upper, t, side):
         """`value_and_velocity_pair` for two walls of this class when they can share work
-        (e.g. one path's frame for both clearance walls), or `None` for the generic way."""
+        (e.g. one path's frame for both clearance walls), or `None` for the generic way.
+        `side`: `"right"`, `"left"`, `"around"`, or a traced boolean (true: the left)."""
         return None
 
     def value_and_velocity_around(self, t: Float[ArrayLike, ""]):
@@ -89,7 +90,18 @@ def value_and_velocity_pair(lower: AbstractWall, upper: AbstractWall, t, side: s
     for `side="around"`). Walls of one class that sets `evaluate_as_pair` and of identical
     pytree structure (e.g. the two clearance walls of one planar path) are evaluated
     together, in one `vmap` over the pair: the same numbers, with one copy of an expensive
-    wall in the compiled program instead of two."""
+    wall in the compiled program instead of two. `side` may also be a traced boolean, true
+    for the left (`Corridor.walls_at_either_side`)."""
+    if not isinstance(side, str):
+        left = side
+        pair = None
+        if type(lower) is type(upper):
+            pair = type(lower).pair_value_and_velocity(lower, upper, t, left)
+        if pair is not None:
+            return pair
+        around = value_and_velocity_pair(lower, upper, t, "around")
+        return jax.tree.map(lambda a, b: jnp.where(left, a, b), *zip(*around))
+
     def one(w):
         return w.value_and_velocity_around(t) if side == "around" else w.value_and_velocity(
             t, side)

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from jax.typing import DTypeLike
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
-from .._corridor import Corridor, WallState, fluctuation_walls
+from .._corridor import Corridor, WallState, fluctuation_of, fluctuation_walls
 from .._gaussian import log_prob_inside, max_exponent, variance_floor
 from .._system import LinearSystem, output_moments
 
@@ -209,6 +209,7 @@ def hazard_rate(
     mean_y: Float[ArrayLike, ""] | None = None,
     mean_y_rate: Float[ArrayLike, ""] | None = None,
     t0: Float[ArrayLike, ""] | None = None,
+    walls: WallState | None = None,
 ) -> Float[Array, ""]:
     """`C(t)` for the corridor given `Σ(t)` and the hazard's `state = hazard.init(system)`
     (`side="left"`: with the walls just before `t`; `dtype`: the walls cast to it). The one
@@ -218,11 +219,15 @@ def hazard_rate(
     With a known output mean `m_y(t)` and its rate `ṁ_y(t)` (a drift or an initial mean),
     the hazard is that of the zero-mean fluctuation against the walls `d - m_y` moving at
     `ḋ - ṁ_y` (`fluctuation_walls`): every hazard works unchanged, since it sees only
-    `WallState`. `t0`: the start of the solve (for hazards with a memory of the path)."""
+    `WallState`. `t0`: the start of the solve (for hazards with a memory of the path).
+    `walls`: `corridor.walls_at(t, side)`, where the caller has evaluated it already."""
     A = system.A(t)
     cov = 0.5 * (cov + cov.T)
     inputs = HazardInputs.from_covariance(t, cov, A, system.C, t0)
-    walls = fluctuation_walls(corridor, t, side, mean_y, mean_y_rate)
+    if walls is None:
+        walls = fluctuation_walls(corridor, t, side, mean_y, mean_y_rate)
+    else:
+        walls = fluctuation_of(walls, mean_y, mean_y_rate)
     if dtype is not None:
         walls = WallState(*(jnp.asarray(x, dtype) for x in (
             walls.lower, walls.upper, walls.lower_velocity, walls.upper_velocity)))

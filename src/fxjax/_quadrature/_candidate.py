@@ -132,16 +132,36 @@ def candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state,
     # With a mean, against the walls of the fluctuation, `d - m_y` moving at `ḋ - ṁ_y`,
     # `ṁ_y = C (A m + b)` (C G = 0) ----
     flat_cov = cov.reshape((-1,) + cov.shape[-2:])
-    if mean_nodes is None:
-        rate = map_nodes(lambda t, S: hazard_rate(hazard, state, system, corridor, t, S,
-                                                  dtype=dtype, t0=t0), flat_nodes, flat_cov)
+    # The walls at the nodes, at the jumps (both sides), at `t0` and at the check samples.
+    # Walls that share work between them (`AbstractWall.evaluate_as_pair`: the clearance
+    # walls of a planar path) are evaluated at all of them from one site, one side per
+    # time, so the program holds one copy of the walls, not two; for other walls (cheap)
+    # the hazard evaluates them at the nodes, and one site the rest.
+    num_nodes, num_jumps = flat_nodes.shape[0], jumps.shape[0]
+    rest = [t0[None]] + ([] if samples is None else [samples])
+    node_walls = None
+    if getattr(corridor.lower, "evaluate_as_pair", False):
+        times = jnp.concatenate([flat_nodes, at, at] + rest).astype(dtype)
+        is_left = jnp.zeros(times.shape, bool).at[num_nodes:num_nodes + num_jumps].set(True)
+        walls = jax.vmap(corridor.walls_at_either_side)(times, is_left)
+        node_walls = jax.tree.map(lambda x: x[:num_nodes], walls)
+        left = jax.tree.map(lambda x: x[num_nodes:num_nodes + num_jumps], walls)
+        right = jax.tree.map(lambda x: x[num_nodes + num_jumps:], walls)
     else:
-        def node_rate(t, S, m):
+        times = jnp.concatenate([at] + rest).astype(dtype)
+        left, right = jax.vmap(corridor.walls_around)(times)
+    if mean_nodes is None:
+        def node_rate(t, S, walls):
+            return hazard_rate(hazard, state, system, corridor, t, S, dtype=dtype, t0=t0,
+                               walls=walls)
+        rate = map_nodes(node_rate, flat_nodes, flat_cov, node_walls)
+    else:
+        def node_rate(t, S, walls, m):
             b = system.drift_at(t) if drift is None else system.drift_at(t) + drift(t)
             dm = mean_rhs(system.A(t), b, m)
             return hazard_rate(hazard, state, system, corridor, t, S, dtype=dtype,
-                               mean_y=C @ m, mean_y_rate=C @ dm, t0=t0)
-        rate = map_nodes(node_rate, flat_nodes, flat_cov, mean_nodes)
+                               mean_y=C @ m, mean_y_rate=C @ dm, t0=t0, walls=walls)
+        rate = map_nodes(node_rate, flat_nodes, flat_cov, node_walls, mean_nodes)
     rate = rate.astype(dtype)
 
     # ---- Λ at the report times: Gauss-Legendre on whole panels, the integrated interpolant
@@ -151,11 +171,6 @@ def candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state,
 
     # ---- start and jumps (switch-on, removal, wall jumps): the truncated-Gaussian law, for
     # the fluctuation's walls with a mean (as the joint engine) ----
-    # The walls at the jumps (both sides), at `t0` and at the check samples from one
-    # evaluation site: one copy of the walls' program instead of three (compile time).
-    num_jumps = jumps.shape[0]
-    times = jnp.concatenate([at, t0[None]] + ([] if samples is None else [samples]))
-    left, right = jax.vmap(corridor.walls_around)(times.astype(dtype))
     mean_y0 = None if not with_mean else C @ problem.mean_at_start()
     walls0 = fluctuation_of(jax.tree.map(lambda x: x[num_jumps], right), mean_y0)
     log_n0 = log_prob_inside_walls(walls0, C @ problem.cov0 @ C)

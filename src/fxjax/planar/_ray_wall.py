@@ -74,7 +74,8 @@ class RayClearanceWall(AbstractWall):
         if len(shared[0]) != len(shared[1]) or any(a is not b for a, b in zip(*shared)):
             return None
         t = jnp.asarray(t, lower.breaks.dtype)
-        sides = ("left", "right") if side == "around" else (side,)
+        around = isinstance(side, str) and side == "around"
+        sides = ("left", "right") if around else (side,)
         geometry = lower.geometry
         # The two walls' breaks, pieces and signs stacked: one vmap over the pair.
         pair = [jnp.stack([getattr(lower, f), getattr(upper, f)])
@@ -86,7 +87,7 @@ class RayClearanceWall(AbstractWall):
                 geometry.prims, breaks, pieces, sign, p, normal, t, sides))(*pair)
 
         d, v = value_and_time_derivative(walls, t)  # (2, sides)
-        if side == "around":
+        if around:
             return (((d[0, 0], v[0, 0]), (d[0, 1], v[0, 1])),
                     ((d[1, 0], v[1, 0]), (d[1, 1], v[1, 1])))
         return (d[0, 0], v[0, 0]), (d[1, 0], v[1, 0])
@@ -108,11 +109,16 @@ class RayClearanceWall(AbstractWall):
 
 
 def _piece_distances(prims: Primitives, breaks, pieces, sign, p, normal, t, sides):
-    """A wall's `d` at `t` from each of `sides` (`"left"`: just before a break), given the
-    path's frame `(p, normal)` there: the ray distance of the primitive of each side's
-    piece (`pieces[j]` holds on `[breaks[j-1], breaks[j])`), that primitive only."""
-    ks = jnp.stack([pieces[jnp.searchsorted(breaks, t, side=side, method="compare_all")]
-                    for side in sides])
+    """A wall's `d` at `t` from each of `sides` (`"left"`: just before a break; a traced
+    boolean: the left where true), given the path's frame `(p, normal)` there: the ray
+    distance of the primitive of each side's piece (`pieces[j]` holds on
+    `[breaks[j-1], breaks[j])`), that primitive only."""
+    def piece(side):
+        if not isinstance(side, str):
+            return jnp.where(side, piece("left"), piece("right"))
+        return pieces[jnp.searchsorted(breaks, t, side=side, method="compare_all")]
+
+    ks = jnp.stack([piece(side) for side in sides])
     direction = sign * normal
     return sign * jax.vmap(lambda k: prims.smooth_distance(p, direction, k))(ks)
 
