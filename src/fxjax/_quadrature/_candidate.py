@@ -151,10 +151,10 @@ def candidate(corridor: Corridor, *, own_jumps, problem: Problem, hazard, state,
         times = jnp.concatenate([at] + rest).astype(dtype)
         left, right = jax.vmap(corridor.walls_around)(times)
     if mean_nodes is None:
-        def node_rate(t, S, walls):
+        def zero_mean_rate(t, S, walls):
             return hazard_rate(hazard, state, system, corridor, t, S, dtype=dtype, t0=t0,
                                walls=walls)
-        rate = map_nodes(node_rate, flat_nodes, flat_cov, node_walls)
+        rate = map_nodes(zero_mean_rate, flat_nodes, flat_cov, node_walls)
     else:
         def node_rate(t, S, walls, m):
             b = system.drift_at(t) if drift is None else system.drift_at(t) + drift(t)
