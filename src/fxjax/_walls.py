@@ -92,24 +92,18 @@ def value_and_velocity_pair(lower: AbstractWall, upper: AbstractWall, t, side: s
     together, in one `vmap` over the pair: the same numbers, with one copy of an expensive
     wall in the compiled program instead of two. `side` may also be a traced boolean, true
     for the left (`Corridor.walls_at_either_side`)."""
-    if not isinstance(side, str):
-        left = side
-        pair = None
-        if type(lower) is type(upper):
-            pair = type(lower).pair_value_and_velocity(lower, upper, t, left)
+    if type(lower) is type(upper):
+        pair = type(lower).pair_value_and_velocity(lower, upper, t, side)
         if pair is not None:
             return pair
+    if not isinstance(side, str):  # a traced side: both sides, then the one asked for
         around = value_and_velocity_pair(lower, upper, t, "around")
-        return jax.tree.map(lambda a, b: jnp.where(left, a, b), *zip(*around))
+        return jax.tree.map(lambda a, b: jnp.where(side, a, b), *zip(*around))
 
     def one(w):
         return w.value_and_velocity_around(t) if side == "around" else w.value_and_velocity(
             t, side)
 
-    if type(lower) is type(upper):
-        pair = type(lower).pair_value_and_velocity(lower, upper, t, side)
-        if pair is not None:
-            return pair
     if getattr(lower, "evaluate_as_pair", False) and _same_layout(lower, upper):
         pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), lower, upper)
         both = jax.vmap(one)(pair)
